@@ -1,5 +1,7 @@
 """Scenarios: the in-memory type, the AV2 and JSON formats, and prediction protocols."""
 
+from pathlib import Path
+
 from macformer.data.av2 import iter_scenario_dirs, read_map, read_scenario, write_map, write_scenario
 from macformer.data.errors import ScenarioError
 from macformer.data.json_format import json_schema, parse_scenario, read_json, scenario_to_dict, write_json
@@ -9,8 +11,6 @@ from macformer.data.scenario import LaneMap, LaneSegment, Scenario, Tracks
 
 def load_scenario(path) -> Scenario:
     """A scenario from an AV2 folder (or its parquet file) or a JSON file, by what `path` is."""
-    from pathlib import Path
-
     return read_json(path) if Path(path).suffix == ".json" else read_scenario(path)
 
 

@@ -1,0 +1,1 @@
+"""ONNX export of trained MacFormer checkpoints (needs the `train` extra)."""

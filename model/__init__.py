@@ -1,0 +1,1 @@
+"""The PyTorch MacFormer model, its losses and training (needs the `train` extra)."""
