@@ -58,7 +58,7 @@ def from_frame(points: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> n
 def agent_motion(agent_history: np.ndarray, agent_valid: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.ndarray:
     """[B, A, h, 5] motion [x, y, cos a, sin a, v] of every agent in every agent's frame.
 
-    Unobserved steps are zero (the model also gets the mask).
+    Unobserved steps, and every row of an empty slot b, are zero (the model also gets the mask).
     """
     num = len(origin)
     xy = to_frame(np.broadcast_to(agent_history[None, :, :, :2], (num,) + agent_history.shape[:2] + (2,)), origin, heading)
@@ -67,21 +67,28 @@ def agent_motion(agent_history: np.ndarray, agent_valid: np.ndarray, origin: np.
     motion = np.concatenate(
         [xy, np.cos(relative_heading)[..., None], np.sin(relative_heading)[..., None], speed[..., None]], axis=-1
     )  # [B, A, h, 5]
-    return np.where(agent_valid[None, :, :, None], motion, 0.0)
+    present = agent_valid.any(axis=1)  # [B] viewers that exist
+    return np.where(agent_valid[None, :, :, None] & present[:, None, None, None], motion, 0.0)
 
 
 def select_segments(
-    lane_points: np.ndarray, lane_valid: np.ndarray, origin: np.ndarray, k: int = SEGMENTS_PER_AGENT, radius: float = MAP_RADIUS_M
+    lane_points: np.ndarray,
+    lane_valid: np.ndarray,
+    origin: np.ndarray,
+    present: np.ndarray,
+    k: int = SEGMENTS_PER_AGENT,
+    radius: float = MAP_RADIUS_M,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The k pool segments nearest to each agent: index [B, k] into the pool, selected [B, k].
 
     Distance = closest valid point of the segment to the agent's origin; segments beyond
-    `radius` (or empty slots) are returned but not selected.
+    `radius`, empty lane slots, and everything of an absent agent (`present` [B] False)
+    are returned but not selected.
     """
     diff = lane_points[None, :, :, :2] - origin[:, None, None, :]  # [B, S, P, 2]
     distance = np.where(lane_valid[None], np.linalg.norm(diff, axis=-1), np.inf).min(axis=2)  # [B, S]
     index = np.argsort(distance, axis=1, kind="stable")[:, :k]  # [B, k]
-    selected = np.take_along_axis(distance, index, axis=1) <= radius
+    selected = (np.take_along_axis(distance, index, axis=1) <= radius) & present[:, None]
     return index, selected
 
 
@@ -122,7 +129,7 @@ def relative_motions(
 def agent_centric_features(agent_history: np.ndarray, agent_valid: np.ndarray, lane_points: np.ndarray, lane_valid: np.ndarray) -> dict:
     """Everything the encoder sees, from the four graph inputs (see contract.input_specs)."""
     origin, heading = agent_frames(agent_history, agent_valid)
-    index, selected = select_segments(lane_points, lane_valid, origin)
+    index, selected = select_segments(lane_points, lane_valid, origin, agent_valid.any(axis=1))
     map_points, map_valid = map_features(lane_points, lane_valid, index, selected, origin, heading)
     segment_xy = lane_points[index][..., :2]  # [B, k, P, 2] packing frame
     relative, relative_valid = relative_motions(agent_history[..., :2], agent_valid, segment_xy, map_valid, heading)

@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from macformer.data.errors import ScenarioError
-from macformer.data.scenario import TIMESTEP_S, Crossing, LaneMap, LaneSegment, Polygon, Scenario, Tracks
+from macformer.data.scenario import OBJECT_TYPES, TIMESTEP_S, Crossing, LaneMap, LaneSegment, Polygon, Scenario, Tracks
 
 # The AV2 scenario table, in column order, with the Arrow types AV2 writes.
 AV2_SCHEMA = pa.schema(
@@ -144,7 +144,7 @@ def _read_tracks(parquet_path: Path) -> Scenario:
         row = rows_by_track[1:][np.argmax(bad)]
         raise ScenarioError(
             f"{source}: column 'timestep'",
-            f"track {track_ids[row]!r} has non-increasing timesteps (repeated or out of order at row {row})",
+            f"track {str(track_ids[row])!r} has non-increasing timesteps (repeated or out of order at row {row})",
         )
 
     num_observed = int(timestep[observed].max()) + 1 if observed.any() else 0
@@ -169,11 +169,16 @@ def _read_tracks(parquet_path: Path) -> Scenario:
 
     object_type_of_row = _column(table, "object_type", "string", source).astype(str)
     category_of_row = _column(table, "object_category", "integer", source).astype(np.int64)
+    unknown = ~np.isin(object_type_of_row, OBJECT_TYPES)
+    if unknown.any():
+        raise ScenarioError(
+            f"{source}: column 'object_type'", f"unknown object type {str(object_type_of_row[np.argmax(unknown)])!r} (row {np.argmax(unknown)}); expected one of {OBJECT_TYPES}"
+        )
     for name, per_row in (("object_type", object_type_of_row), ("object_category", category_of_row)):
         changes = per_row[rows_by_track][1:] != per_row[rows_by_track][:-1]
         if (same_track & changes).any():
             row = rows_by_track[1:][np.argmax(same_track & changes)]
-            raise ScenarioError(f"{source}: column {name!r}", f"changes within track {track_ids[row]!r}")
+            raise ScenarioError(f"{source}: column {name!r}", f"changes within track {str(track_ids[row])!r}")
     object_types = [str(object_type_of_row[first_row[i]]) for i in order_of_unique]
     categories = category_of_row[first_row[order_of_unique]]
 

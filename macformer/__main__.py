@@ -1,0 +1,5 @@
+import sys
+
+from macformer.cli import main
+
+sys.exit(main())
