@@ -1,0 +1,124 @@
+"""The agent-centric geometry in torch, inside the model (and so inside the ONNX graph).
+
+A port of `macformer.runtime.geometry` (the numpy reference; tests compare the two) with
+one more leading axis G for a batch of scenes: the numpy reference's [B, ...] is
+[G, B, ...] here (G = 1 in the exported graph). Only ops that export to ONNX and run in
+onnxruntime: TopK, Gather, ArgMin, arithmetic.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from macformer.runtime.contract import FRAME_DEPENDENT_ATTRIBUTES, MAP_RADIUS_M
+
+
+def _lead(values: Tensor, ndim: int) -> Tensor:
+    """values [G, B] (or [G, B, 2]: pass the vector axis along) shaped to broadcast over ndim dims."""
+    if values.dim() == 2:
+        return values.reshape(values.shape + (1,) * (ndim - 3))
+    return values.reshape(values.shape[:2] + (1,) * (ndim - 3) + (values.shape[2],))
+
+
+def agent_frames(agent_history: Tensor, agent_valid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """origin [G, B, 2], heading [G, B], present [G, B] from agent_history [G, B, h, 5], agent_valid [G, B, h]."""
+    h = agent_valid.shape[-1]
+    steps = torch.arange(h, device=agent_valid.device)
+    last = torch.where(agent_valid, steps, -1).max(dim=-1).values  # [G, B], -1 if never observed
+    present = last >= 0
+    index = last.clamp(min=0)[..., None, None].expand(-1, -1, 1, agent_history.shape[-1])
+    state = torch.gather(agent_history, 2, index)[:, :, 0]  # [G, B, 5]
+    origin = torch.where(present[..., None], state[..., :2], torch.zeros_like(state[..., :2]))
+    heading = torch.where(present, state[..., 2], torch.zeros_like(state[..., 2]))
+    return origin, heading, present
+
+
+def rotate_into(vectors: Tensor, heading: Tensor) -> Tensor:
+    """Vectors [G, B, ..., 2] in the frames rotated by heading [G, B]."""
+    c, s = _lead(torch.cos(heading), vectors.dim()), _lead(torch.sin(heading), vectors.dim())
+    x, y = vectors[..., 0], vectors[..., 1]
+    return torch.stack([c * x + s * y, -s * x + c * y], dim=-1)
+
+
+def to_frame(points: Tensor, origin: Tensor, heading: Tensor) -> Tensor:
+    return rotate_into(points - _lead(origin, points.dim()), heading)
+
+
+def from_frame(points: Tensor, origin: Tensor, heading: Tensor) -> Tensor:
+    c, s = _lead(torch.cos(heading), points.dim()), _lead(torch.sin(heading), points.dim())
+    x, y = points[..., 0], points[..., 1]
+    return torch.stack([c * x - s * y, s * x + c * y], dim=-1) + _lead(origin, points.dim())
+
+
+def agent_motion(agent_history: Tensor, agent_valid: Tensor, origin: Tensor, heading: Tensor, present: Tensor) -> Tensor:
+    """[G, B, A, h, 5] motion [x, y, cos a, sin a, v] of every agent a in every agent b's frame."""
+    num = origin.shape[1]
+    xy = agent_history[:, None, :, :, :2].expand(-1, num, -1, -1, -1)  # [G, B, A, h, 2]
+    xy = to_frame(xy, origin, heading)
+    relative_heading = agent_history[:, None, :, :, 2] - heading[:, :, None, None]  # [G, B, A, h]
+    speed = torch.linalg.vector_norm(agent_history[..., 3:5], dim=-1)[:, None].expand_as(relative_heading)
+    motion = torch.cat(
+        [xy, torch.cos(relative_heading)[..., None], torch.sin(relative_heading)[..., None], speed[..., None]], dim=-1
+    )
+    mask = agent_valid[:, None, :, :, None] & present[:, :, None, None, None]
+    return torch.where(mask, motion, torch.zeros_like(motion))
+
+
+def select_segments(
+    lane_points: Tensor, lane_valid: Tensor, origin: Tensor, present: Tensor, k: int, radius: float = MAP_RADIUS_M
+) -> tuple[Tensor, Tensor]:
+    """index [G, B, k] of each agent's k nearest pool segments, and selected [G, B, k].
+
+    lane_points [G, S, P, 15], lane_valid [G, S, P], origin [G, B, 2], present [G, B].
+    """
+    diff = lane_points[:, None, :, :, :2] - origin[:, :, None, None, :]  # [G, B, S, P, 2]
+    distance = torch.linalg.vector_norm(diff, dim=-1)
+    distance = torch.where(lane_valid[:, None], distance, torch.full_like(distance, float("inf"))).amin(dim=-1)  # [G, B, S]
+    nearest, index = torch.topk(distance, k, dim=-1, largest=False, sorted=True)  # [G, B, k]
+    return index, (nearest <= radius) & present[..., None]
+
+
+def gather_segments(lane_points: Tensor, lane_valid: Tensor, index: Tensor) -> tuple[Tensor, Tensor]:
+    """points [G, B, k, P, 15] and valid [G, B, k, P] of the pool slots in index [G, B, k]."""
+    g, s = lane_points.shape[:2]
+    flat = index + (torch.arange(g, device=index.device) * s)[:, None, None]  # slot in the flattened pools
+    return lane_points.reshape((g * s,) + lane_points.shape[2:])[flat], lane_valid.reshape(g * s, -1)[flat]
+
+
+def map_features(
+    lane_points: Tensor, lane_valid: Tensor, index: Tensor, selected: Tensor, origin: Tensor, heading: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """points [G, B, k, P, 15] in each agent's frame, valid [G, B, k, P], xy [G, B, k, P, 2] packing frame."""
+    points, valid = gather_segments(lane_points, lane_valid, index)
+    valid = valid & selected[..., None]
+    xy = points[..., 0:2]
+    local = torch.cat(
+        [
+            to_frame(xy, origin, heading),
+            rotate_into(points[..., 2:FRAME_DEPENDENT_ATTRIBUTES], heading),
+            points[..., FRAME_DEPENDENT_ATTRIBUTES:],
+        ],
+        dim=-1,
+    )
+    return torch.where(valid[..., None], local, torch.zeros_like(local)), valid, xy
+
+
+def relative_motions(positions: Tensor, valid: Tensor, segment_xy: Tensor, segment_valid: Tensor, heading: Tensor) -> tuple[Tensor, Tensor]:
+    """The paper's phi: [G, B, k, T, 3] = [dist, cos beta, sin beta] and its mask [G, B, k, T].
+
+    positions [G, B, T, 2], segment_xy [G, B, k, P, 2] in the packing frame; the vector from
+    each segment's closest point to the agent is expressed in the agent's frame.
+    """
+    diff = positions[:, :, None, :, None, :] - segment_xy[:, :, :, None, :, :]  # [G, B, k, T, P, 2]
+    distance = torch.linalg.vector_norm(diff, dim=-1)  # [G, B, k, T, P]
+    distance = torch.where(segment_valid[:, :, :, None, :], distance, torch.full_like(distance, float("inf")))
+    closest = distance.argmin(dim=-1)  # [G, B, k, T]
+    vector = torch.gather(diff, 4, closest[..., None, None].expand(-1, -1, -1, -1, 1, 2))[..., 0, :]  # [G, B, k, T, 2]
+    vector = rotate_into(vector, heading)
+    length = torch.linalg.vector_norm(vector, dim=-1)  # [G, B, k, T]
+    unit_x = torch.tensor([1.0, 0.0], dtype=vector.dtype, device=vector.device)
+    direction = torch.where(length[..., None] > 1e-9, vector / length.clamp(min=1e-9)[..., None], unit_x)
+    mask = valid[:, :, None, :] & segment_valid.any(dim=-1)[..., None]
+    out = torch.cat([length[..., None], direction], dim=-1)
+    return torch.where(mask[..., None], out, torch.zeros_like(out)), mask

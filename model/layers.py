@@ -1,0 +1,169 @@
+"""Building blocks: MLP, masked multi-head attention, transformer layer, multi-scale node,
+and the paper's bilateral query.
+
+Attention is written out (not nn.MultiheadAttention) so that masks, the bilateral
+query's shared affinity and the ONNX export are all under our control.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+class MLP(nn.Sequential):
+    """Linear -> LayerNorm -> ReLU -> Linear (the paper's MLP blocks)."""
+
+    def __init__(self, d_in: int, d_hidden: int, d_out: int):
+        super().__init__(nn.Linear(d_in, d_hidden), nn.LayerNorm(d_hidden), nn.ReLU(inplace=True), nn.Linear(d_hidden, d_out))
+
+
+def _any_key(key_mask: Tensor) -> Tensor:
+    """Rows with no valid key attend to all keys (their output is unused) instead of NaN."""
+    return key_mask | ~key_mask.any(dim=-1, keepdim=True)
+
+
+def masked_softmax(logits: Tensor, key_mask: Tensor | None) -> Tensor:
+    """Softmax over the last axis; key_mask broadcastable to logits, True = attend."""
+    if key_mask is not None:
+        logits = logits.masked_fill(~_any_key(key_mask), float("-inf"))
+    return torch.softmax(logits, dim=-1)
+
+
+class Attention(nn.Module):
+    """Multi-head attention of queries [N, Lq, D] over keys/values [N, Lk, D], inner width E."""
+
+    def __init__(self, dim: int, heads: int, inner: int):
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(dim, inner)
+        self.kv = nn.Linear(dim, 2 * inner)
+        self.out = nn.Linear(inner, dim)
+
+    def forward(self, query: Tensor, context: Tensor, key_mask: Tensor | None = None) -> Tensor:
+        n, lq, _ = query.shape
+        lk = context.shape[1]
+        e = self.q.out_features
+        hd = e // self.heads
+        q = self.q(query).reshape(n, lq, self.heads, hd).transpose(1, 2)  # [N, H, Lq, hd]
+        k, v = self.kv(context).reshape(n, lk, 2, self.heads, hd).permute(2, 0, 3, 1, 4)  # each [N, H, Lk, hd]
+        logits = q @ k.transpose(-1, -2) / math.sqrt(hd)  # [N, H, Lq, Lk]
+        weights = masked_softmax(logits, None if key_mask is None else key_mask[:, None, None, :])
+        return self.out((weights @ v).transpose(1, 2).reshape(n, lq, e))
+
+
+class TransformerLayer(nn.Module):
+    """Post-norm transformer layer: x = LN(x + Attn(x, ctx)); x = LN(x + FFN(x))."""
+
+    def __init__(self, dim: int, heads: int, inner: int, ffn_hidden: int, dropout: float = 0.0):
+        super().__init__()
+        self.attention = Attention(dim, heads, inner)
+        self.norm1 = nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(nn.Linear(dim, ffn_hidden), nn.ReLU(inplace=True), nn.Linear(ffn_hidden, dim))
+        self.norm2 = nn.LayerNorm(dim)
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor, context: Tensor | None = None, key_mask: Tensor | None = None) -> Tensor:
+        x = self.norm1(x + self.dropout(self.attention(x, x if context is None else context, key_mask)))
+        return self.norm2(x + self.dropout(self.ffn(x)))
+
+
+class MultiScaleNode(nn.Module):
+    """The paper's MSN: three Conv1d of different kernel sizes, fused, then an LSTM.
+
+    Input [N, L, D] (a batch of sequences over points or over time) -> [N, L, D], the
+    LSTM's output at every position. Masked positions are zeroed before the convolutions.
+    """
+
+    def __init__(self, dim: int, kernels: tuple[int, ...]):
+        super().__init__()
+        self.convs = nn.ModuleList(nn.Conv1d(dim, dim, k, padding=k // 2) for k in kernels)
+        self.fuse = nn.Sequential(nn.Linear(len(kernels) * dim, dim), nn.LayerNorm(dim), nn.ReLU(inplace=True))
+        self.lstm = nn.LSTM(dim, dim, batch_first=True)
+
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        if mask is not None:
+            x = x * mask[..., None]
+        channels = x.transpose(1, 2)  # [N, D, L]
+        scales = torch.cat([F.relu(conv(channels)) for conv in self.convs], dim=1).transpose(1, 2)  # [N, L, 3D]
+        out, _ = self.lstm(self.fuse(scales))
+        return out
+
+
+class BilateralQuery(nn.Module):
+    """The paper's bilateral query: one shared affinity, read from both sides.
+
+    z_agent = W_bq F_A, z_map = W_bq F_C (one projection), M_aff = z_agent z_map^T per
+    head, computed once. The paper's "scaled element-product with the mean query" is read
+    as an input-dependent scale per head (see DESIGN.md section 2): the mean agent query
+    (one value per head) scales M_aff before the softmax over segments (agents gather map
+    values); the mean map query scales M_aff^T before the softmax over agents (segments
+    gather agent values). Then residual + LayerNorm + MLP on each side.
+    """
+
+    def __init__(self, dim: int, heads: int, inner: int, ffn_hidden: int):
+        super().__init__()
+        self.heads = heads
+        self.w_bq = nn.Linear(dim, inner)  # shared by both domains
+        self.q_agent = nn.Linear(dim, heads)
+        self.q_map = nn.Linear(dim, heads)
+        self.v_agent = nn.Linear(dim, dim)
+        self.v_map = nn.Linear(dim, dim)
+        for query in (self.q_agent, self.q_map):  # start as plain scaled dot-product: softplus(0.5413) = 1
+            nn.init.zeros_(query.weight)
+            nn.init.constant_(query.bias, math.log(math.e - 1))
+        self.norm_agent = nn.LayerNorm(dim)
+        self.norm_map = nn.LayerNorm(dim)
+        self.mlp_agent = nn.Sequential(nn.Linear(dim, ffn_hidden), nn.ReLU(inplace=True), nn.Linear(ffn_hidden, dim))
+        self.mlp_map = nn.Sequential(nn.Linear(dim, ffn_hidden), nn.ReLU(inplace=True), nn.Linear(ffn_hidden, dim))
+
+    @staticmethod
+    def _mean(x: Tensor, mask: Tensor) -> Tensor:
+        """Masked mean over axis 1 of [N, L, H] with mask [N, L]."""
+        weights = mask.to(x.dtype)[..., None]
+        return (x * weights).sum(1) / weights.sum(1).clamp(min=1.0)
+
+    def forward(self, agents: Tensor, agent_mask: Tensor, segments: Tensor, segment_mask: Tensor) -> tuple[Tensor, Tensor]:
+        """agents [N, A, D], segments [N, M, D], masks [N, A] / [N, M] -> updated (agents, segments)."""
+        n, a, d = agents.shape
+        m = segments.shape[1]
+        hz = self.w_bq.out_features // self.heads
+        hd = d // self.heads
+        z_agent = self.w_bq(agents).reshape(n, a, self.heads, hz).transpose(1, 2)  # [N, H, A, hz]
+        z_map = self.w_bq(segments).reshape(n, m, self.heads, hz).transpose(1, 2)  # [N, H, M, hz]
+        affinity = z_agent @ z_map.transpose(-1, -2) / math.sqrt(hz)  # [N, H, A, M], computed once
+        scale_agent = F.softplus(self._mean(self.q_agent(agents), agent_mask))[:, :, None, None]  # [N, H, 1, 1]
+        scale_map = F.softplus(self._mean(self.q_map(segments), segment_mask))[:, :, None, None]
+        v_map = self.v_map(segments).reshape(n, m, self.heads, hd).transpose(1, 2)  # [N, H, M, hd]
+        v_agent = self.v_agent(agents).reshape(n, a, self.heads, hd).transpose(1, 2)  # [N, H, A, hd]
+        to_agents = masked_softmax(scale_agent * affinity, segment_mask[:, None, None, :]) @ v_map  # [N, H, A, hd]
+        to_map = masked_softmax(scale_map * affinity.transpose(-1, -2), agent_mask[:, None, None, :]) @ v_agent  # [N, H, M, hd]
+        h_agent = self.norm_agent(to_agents.transpose(1, 2).reshape(n, a, d) + agents)
+        h_map = self.norm_map(to_map.transpose(1, 2).reshape(n, m, d) + segments)
+        return h_agent + self.mlp_agent(h_agent), h_map + self.mlp_map(h_map)
+
+
+class StackAttention(nn.Module):
+    """The ablation's context fusion: 2 cross-attention + 4 self-attention layers (SceneTransformer-style).
+
+    Order: agents <- map (cross), map <- agents (cross), then self-attention twice in each
+    domain.
+    """
+
+    def __init__(self, dim: int, heads: int, inner: int, ffn_hidden: int):
+        super().__init__()
+        self.agent_from_map = TransformerLayer(dim, heads, inner, ffn_hidden)
+        self.map_from_agents = TransformerLayer(dim, heads, inner, ffn_hidden)
+        self.agent_self = nn.ModuleList(TransformerLayer(dim, heads, inner, ffn_hidden) for _ in range(2))
+        self.map_self = nn.ModuleList(TransformerLayer(dim, heads, inner, ffn_hidden) for _ in range(2))
+
+    def forward(self, agents: Tensor, agent_mask: Tensor, segments: Tensor, segment_mask: Tensor) -> tuple[Tensor, Tensor]:
+        new_agents = self.agent_from_map(agents, segments, segment_mask)
+        new_segments = self.map_from_agents(segments, agents, agent_mask)
+        for agent_layer, map_layer in zip(self.agent_self, self.map_self):
+            new_agents = agent_layer(new_agents, key_mask=agent_mask)
+            new_segments = map_layer(new_segments, key_mask=segment_mask)
+        return new_agents, new_segments

@@ -1,0 +1,90 @@
+"""The multi-task optimisation strategy (MTOS) losses, exactly as in the paper.
+
+L = L_primary + L_couple + L_capture, with
+  L_primary = L_gmm + L_m:
+    L_gmm = -log sum_i p_i exp(-1/2 ||Y_i - Y_gt||^2)   (unit-variance GMM over the whole
+            future, all 5 motion attributes [x, y, cos a, sin a, v])
+    L_m   = 1/(K-1) sum_{i != best} max(0, p_i + 1/K - p_best)   (max margin, best = the
+            mode closest to the ground truth)
+  L_couple  = ||R - R_gt||^2 with R_gt = phi(Y_gt, M)   (coupled motion task)
+  L_capture = smooth-L1(J - Y_gt[x, y])                  (motion capture task)
+Each term is averaged over the targets that count (`loss_mask`) and their observed
+future steps.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from macformer.model import geometry
+from macformer.model.config import MacFormerConfig
+
+
+def local_future(agent_future: Tensor, future_valid: Tensor, outputs: dict) -> tuple[Tensor, Tensor, Tensor]:
+    """Targets' ground truth in their own frames.
+
+    agent_future [G, A, f, 5] (packing frame, AGENT_STATE), future_valid [G, A, f].
+    Returns Y_gt [G, Bt, f, 5] = [x, y, cos a, sin a, v], its mask [G, Bt, f] and the
+    packing-frame future positions [G, Bt, f, 2].
+    """
+    slots = outputs["target_slots"]
+    f = agent_future.shape[2]
+    future = torch.gather(agent_future, 1, slots[..., None, None].expand(-1, -1, f, agent_future.shape[-1]))  # [G, Bt, f, 5]
+    valid = torch.gather(future_valid, 1, slots[..., None].expand(-1, -1, f))  # [G, Bt, f]
+    geo = outputs["geometry"]
+    xy = geometry.to_frame(future[..., :2], geo["origin"], geo["heading"])
+    heading = future[..., 2] - geo["heading"][..., None]
+    speed = torch.linalg.vector_norm(future[..., 3:5], dim=-1)
+    states = torch.cat([xy, torch.cos(heading)[..., None], torch.sin(heading)[..., None], speed[..., None]], dim=-1)
+    return torch.where(valid[..., None], states, torch.zeros_like(states)), valid, future[..., :2]
+
+
+def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:
+    weights = mask.to(values.dtype)
+    return (values * weights).sum() / weights.sum().clamp(min=1.0)
+
+
+def gmm_and_margin(local_states: Tensor, probabilities: Tensor, target: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-target L_gmm [...], L_m [...] and the index of the closest mode [...].
+
+    local_states [..., K, f, 5], probabilities [..., K], target [..., f, 5], valid [..., f].
+    """
+    k = probabilities.shape[-1]
+    step_mask = valid[..., None, :, None].to(local_states.dtype)  # [..., 1, f, 1]
+    squared = ((local_states - target[..., None, :, :]) ** 2 * step_mask).sum(dim=(-1, -2))  # [..., K]
+    log_p = torch.log(probabilities.clamp(min=1e-12))
+    gmm = -torch.logsumexp(log_p - 0.5 * squared, dim=-1)
+    position_error = (((local_states[..., :2] - target[..., None, :, :2]) ** 2).sum(-1) * step_mask[..., 0]).sum(-1)  # [..., K]
+    best = position_error.argmin(dim=-1)
+    p_best = torch.gather(probabilities, -1, best[..., None])
+    violations = F.relu(probabilities + 1.0 / k - p_best)  # [..., K]; the best mode itself gives exactly 1/K
+    margin = (violations.sum(-1) - 1.0 / k) / (k - 1)
+    return gmm, margin, best
+
+
+def mtos_loss(outputs: dict, agent_future: Tensor, future_valid: Tensor, loss_mask: Tensor, config: MacFormerConfig) -> dict:
+    """The total loss and each term. loss_mask [G, Bt]: targets that are trained on."""
+    target, valid, future_xy = local_future(agent_future, future_valid, outputs)
+    counts = loss_mask & valid.any(dim=-1)  # [G, Bt]
+    gmm, margin, _ = gmm_and_margin(outputs["local_states"], outputs["probabilities"], target, valid)
+    terms = {"gmm": _masked_mean(gmm, counts), "margin": _masked_mean(margin, counts)}
+    terms["primary"] = terms["gmm"] + terms["margin"]
+    total = terms["primary"]
+
+    step_mask = valid & counts[..., None]  # [G, Bt, f]
+    capture = F.smooth_l1_loss(outputs["motion_capture"], target[..., :2], reduction="none", beta=1.0).sum(-1)  # [G, Bt, f]
+    terms["capture"] = _masked_mean(capture, step_mask)
+    if config.capture_loss:
+        total = total + terms["capture"]
+
+    geo = outputs["geometry"]
+    with torch.no_grad():
+        coupled_target, coupled_valid = geometry.relative_motions(future_xy, step_mask, geo["segment_xy"], geo["map_valid"], geo["heading"])
+    couple = ((outputs["coupled_motion"] - coupled_target) ** 2).sum(-1)  # [G, Bt, M, f]
+    terms["couple"] = _masked_mean(couple, coupled_valid)
+    if config.couple_loss:
+        total = total + terms["couple"]
+    terms["total"] = total
+    return terms

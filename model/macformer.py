@@ -1,0 +1,230 @@
+"""MacFormer: map-agent coupled transformer (Feng et al., RA-L 2023).
+
+Shapes: G scenes, A = 32 agent slots per scene, Bt targets per scene (Bt = A for joint
+prediction: every agent is a target in its own frame and context for the others; Bt = 1
+for single prediction), N = G*Bt, T = h + f timestamps, M = N_m segments per target,
+P = P_m points, K modes, D feature dim.
+
+Pipeline (paper Fig. 2):
+  coupled layer      agent motion + PE + MLP             -> F_A  [N, T, A, D]
+                     TopoGate(map) (+) MotionGate(r_H)    -> F_C  [N, T, M, D]
+  social interaction temporal + social self-attention (agents), self-attention (segments)
+  context fusion     bilateral query (or stack attention) -> F_A, F_C encoded
+  MTOS decoder       coupled motion R [N, M, f, 3], motion capture J [N, f, 2],
+                     reference extractor F_psi [N, T, K, D],
+                     Y = LSTM(MLP([F_psi, Pool(Z)])) [N, K, f, 5], P = softmax(MLP(F_psi)) [N, K]
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from macformer.model import geometry
+from macformer.model.config import MacFormerConfig
+from macformer.model.layers import MLP, BilateralQuery, MultiScaleNode, StackAttention, TransformerLayer
+
+
+def masked_max(x: Tensor, mask: Tensor, dim: int) -> Tensor:
+    """Max over `dim` of x [..., L, ..., D] where mask (x's shape without D) is True; 0 if none."""
+    filled = x.masked_fill(~mask[..., None], float("-inf")).amax(dim=dim)
+    return torch.where(torch.isfinite(filled), filled, torch.zeros_like(filled))
+
+
+class MacFormer(nn.Module):
+    def __init__(self, config: MacFormerConfig):
+        super().__init__()
+        self.config = config
+        d, kernels = config.dim, config.msn_kernels
+        attention = (config.heads, config.attention_dim, config.ffn_hidden)  # heads, inner width, FFN hidden
+        self.time_embedding = nn.Parameter(torch.randn(config.num_timesteps, d) * 0.02)  # PE per timestamp
+
+        # Coupled layer: agents ([x, y, cos a, sin a, v] + observed flag) and the coupled map.
+        self.agent_embed = MLP(5 + 1, d, d)
+        self.point_embed = MLP(config.point_attributes, d, d)
+        self.topo_gate = MultiScaleNode(d, kernels)  # spatial MSN over the P_m points
+        if config.relative_motions:
+            self.relative_embed = MLP(3 + 1, d, d)  # [dist, cos b, sin b] + observed flag
+            self.motion_gate = MultiScaleNode(d, kernels)  # temporal MSN over T
+            self.map_fuse = MLP(2 * d, d, d)
+
+        # Social interaction within each domain.
+        self.agent_temporal = TransformerLayer(d, *attention, config.dropout)
+        self.agent_social = TransformerLayer(d, *attention, config.dropout)
+        self.map_social = TransformerLayer(d, *attention, config.dropout)
+
+        # Context fusion.
+        fusion = BilateralQuery if config.context_fusion == "bilateral" else StackAttention
+        self.fusion = fusion(d, *attention)
+
+        # Map-conditioned decoder.
+        if config.reference_extractor:
+            self.mode_tokens = nn.Parameter(torch.randn(config.num_modes, d) * 0.02)
+            self.mode_embedding = nn.Parameter(torch.randn(config.num_modes, d) * 0.02)
+            self.token_fuse = nn.Linear(2 * d, d)
+            self.reference_cross = TransformerLayer(d, *attention, config.dropout)
+            self.reference_self = TransformerLayer(d, *attention, config.dropout)
+        else:
+            self.direct_modes = MLP(d, d, config.num_modes * d)
+
+        # MTOS heads.
+        self.couple_attention = TransformerLayer(d, *attention, config.dropout)
+        self.couple_head = MLP(d, d, 3)
+        self.capture_head = MLP(d, d, 2)
+        self.z_couple = MLP(3, d // 2, d // 2)
+        self.z_capture = MLP(2, d // 2, d // 2)
+        self.decoder_in = MLP(2 * d, d, d)
+        self.decoder_lstm = nn.LSTM(d, d, batch_first=True)
+        self.decoder_out = nn.Linear(d, 5)
+        self.probability_head = MLP(d, d, 1)
+
+    # --- geometry ------------------------------------------------------------------
+
+    def coupled_inputs(
+        self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor, target_slots: Tensor
+    ) -> dict:
+        """Agent-centric inputs (see runtime/geometry.py) of the Bt targets of each of G scenes.
+
+        target_slots [G, Bt]: which agent slots to predict (all 32 for joint prediction).
+        """
+        h = agent_valid.shape[-1]
+        origin, heading, present = geometry.agent_frames(agent_history, agent_valid)  # [G, A, ...]
+        origin = torch.gather(origin, 1, target_slots[..., None].expand(-1, -1, 2))  # [G, Bt, 2]
+        heading = torch.gather(heading, 1, target_slots)  # [G, Bt]
+        target_present = torch.gather(present, 1, target_slots)  # [G, Bt]
+        target_xy = torch.gather(agent_history[..., :2], 1, target_slots[..., None, None].expand(-1, -1, h, 2))  # [G, Bt, h, 2]
+        target_valid = torch.gather(agent_valid, 1, target_slots[..., None].expand(-1, -1, h))  # [G, Bt, h]
+        index, selected = geometry.select_segments(lane_points, lane_valid, origin, target_present, self.config.num_segments)
+        map_points, map_valid, segment_xy = geometry.map_features(lane_points, lane_valid, index, selected, origin, heading)
+        relative, relative_valid = geometry.relative_motions(target_xy, target_valid, segment_xy, map_valid, heading)
+        return {
+            "origin": origin,  # [G, Bt, 2]
+            "heading": heading,  # [G, Bt]
+            "agent_present": present,  # [G, A]: context agents that exist
+            "motion": geometry.agent_motion(agent_history, agent_valid, origin, heading, target_present),  # [G, Bt, A, h, 5]
+            "map_points": map_points,  # [G, Bt, M, P, 15]
+            "map_valid": map_valid,  # [G, Bt, M, P]
+            "segment_xy": segment_xy,  # [G, Bt, M, P, 2] packing frame
+            "relative_motion": relative,  # [G, Bt, M, h, 3]
+            "relative_valid": relative_valid,  # [G, Bt, M, h]
+        }
+
+    # --- network (time-major after the temporal layers: [N, T, L, D]) ----------------
+
+    def _pad_future(self, x: Tensor, observed: Tensor) -> tuple[Tensor, Tensor]:
+        """Append f masked (zero) future steps on the time axis -2 of x [..., h, C]; flag [..., T]."""
+        f = self.config.future
+        x = torch.cat([x, x.new_zeros(x.shape[:-2] + (f, x.shape[-1]))], dim=-2)
+        flag = torch.cat([observed, observed.new_zeros(observed.shape[:-1] + (f,))], dim=-1)
+        return x, flag
+
+    def encode_agents(self, motion: Tensor, agent_valid: Tensor, agent_mask: Tensor) -> Tensor:
+        """motion [N, A, h, 5], agent_valid [N, A, h], agent_mask [N, A] -> F_A [N, T, A, D]."""
+        n, a = motion.shape[:2]
+        t, d = self.config.num_timesteps, self.config.dim
+        motion, flag = self._pad_future(motion, agent_valid)
+        x = self.agent_embed(torch.cat([motion, flag[..., None].to(motion.dtype)], dim=-1)) + self.time_embedding
+        x = self.agent_temporal(x.reshape(n * a, t, d)).reshape(n, a, t, d).transpose(1, 2)  # [N, T, A, D]
+        mask = agent_mask[:, None, :].expand(n, t, a).reshape(n * t, a)
+        return self.agent_social(x.reshape(n * t, a, d), key_mask=mask).reshape(n, t, a, d)
+
+    def encode_map(self, map_points: Tensor, map_valid: Tensor, relative: Tensor, relative_valid: Tensor) -> tuple[Tensor, Tensor]:
+        """-> F_C [N, T, M, D] and the segment mask [N, M]."""
+        n, m, p = map_valid.shape
+        t, d = self.config.num_timesteps, self.config.dim
+        points = self.point_embed(map_points).reshape(n * m, p, d)
+        topology = self.topo_gate(points, map_valid.reshape(n * m, p).to(points.dtype))  # [N*M, P, D]
+        topology = masked_max(topology.reshape(n, m, p, d), map_valid, dim=2)[:, None]  # [N, 1, M, D]
+        segment_mask = map_valid.any(dim=-1)  # [N, M]
+        if self.config.relative_motions:
+            relative, flag = self._pad_future(relative, relative_valid)
+            r = self.relative_embed(torch.cat([relative, flag[..., None].to(relative.dtype)], dim=-1)) + self.time_embedding
+            r = self.motion_gate(r.reshape(n * m, t, d), flag.reshape(n * m, t).to(r.dtype))  # [N*M, T, D]
+            r = r.reshape(n, m, t, d).transpose(1, 2)  # [N, T, M, D]
+            coupled = self.map_fuse(torch.cat([topology.expand(-1, t, -1, -1), r], dim=-1))
+        else:
+            coupled = topology + self.time_embedding[None, :, None, :]  # map topology only (ablation)
+        mask = segment_mask[:, None, :].expand(n, t, m).reshape(n * t, m)
+        return self.map_social(coupled.reshape(n * t, m, d), key_mask=mask).reshape(n, t, m, d), segment_mask
+
+    def fuse(self, agents: Tensor, agent_mask: Tensor, segments: Tensor, segment_mask: Tensor) -> tuple[Tensor, Tensor]:
+        """Context fusion at every timestamp: [N, T, A, D], [N, T, M, D] -> same shapes."""
+        n, t, a, d = agents.shape
+        m = segments.shape[2]
+        agent_mask = agent_mask[:, None, :].expand(n, t, a).reshape(n * t, a)
+        map_mask = segment_mask[:, None, :].expand(n, t, m).reshape(n * t, m)
+        agents, segments = self.fusion(agents.reshape(n * t, a, d), agent_mask, segments.reshape(n * t, m, d), map_mask)
+        return agents.reshape(n, t, a, d), segments.reshape(n, t, m, d)
+
+    def references(self, segments: Tensor, segment_mask: Tensor, target: Tensor) -> Tensor:
+        """F_psi [N, T, K, D]: K learnable tokens read the encoded coupled map (or direct regression)."""
+        n, t, m, d = segments.shape
+        k = self.config.num_modes
+        if not self.config.reference_extractor:
+            return self.direct_modes(target).reshape(n, t, k, d)
+        pooled = masked_max(segments, segment_mask[:, None, :].expand(n, t, m), dim=2)  # [N, T, D]
+        tokens = (self.mode_tokens + self.mode_embedding)[None] + self.time_embedding[:, None]  # [T, K, D]
+        tokens = self.token_fuse(torch.cat([tokens.expand(n, -1, -1, -1), pooled[:, :, None].expand(-1, -1, k, -1)], dim=-1))
+        mask = segment_mask[:, None, :].expand(n, t, m).reshape(n * t, m)
+        queries = self.reference_cross(tokens.reshape(n * t, k, d), segments.reshape(n * t, m, d), mask)
+        return self.reference_self(queries).reshape(n, t, k, d)
+
+    def forward(
+        self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor, target_slots: Tensor | None = None
+    ) -> dict:
+        """agent_history [G, A, h, 5], agent_valid [G, A, h], lane_points [G, S, P, 15], lane_valid [G, S, P].
+
+        target_slots [G, Bt] (default: every slot, joint prediction). Returns trajectories
+        [G, Bt, K, f, 2] (packing frame) and probabilities [G, Bt, K], plus what the MTOS
+        losses need.
+        """
+        cfg = self.config
+        g, a, h = agent_valid.shape
+        if target_slots is None:
+            target_slots = torch.arange(a, device=agent_valid.device)[None].expand(g, a)
+        bt = target_slots.shape[1]
+        n, f, k = g * bt, cfg.future, cfg.num_modes
+        geo = self.coupled_inputs(agent_history, agent_valid, lane_points, lane_valid, target_slots)
+        m, p = geo["map_valid"].shape[2:]
+
+        agent_mask = geo["agent_present"][:, None, :].expand(g, bt, a).reshape(n, a)  # context agents of each target
+        context_valid = agent_valid[:, None].expand(g, bt, a, h).reshape(n, a, h)
+        agents = self.encode_agents(geo["motion"].reshape(n, a, h, 5), context_valid, agent_mask)  # [N, T, A, D]
+        segments, segment_mask = self.encode_map(
+            geo["map_points"].reshape(n, m, p, -1),
+            geo["map_valid"].reshape(n, m, p),
+            geo["relative_motion"].reshape(n, m, h, 3),
+            geo["relative_valid"].reshape(n, m, h),
+        )  # [N, T, M, D], [N, M]
+        agents, segments = self.fuse(agents, agent_mask, segments, segment_mask)
+        own = target_slots.reshape(n)  # each target's own slot among its context agents
+        target = torch.gather(agents, 2, own[:, None, None, None].expand(-1, agents.shape[1], 1, cfg.dim))[:, :, 0]  # [N, T, D]
+
+        # MTOS: coupled motion R and motion capture J on the future timestamps.
+        future_mask = segment_mask[:, None, :].expand(n, f, m)  # [N, f, M]
+        coupled = self.couple_attention(segments[:, h:].reshape(n * f, m, -1), key_mask=future_mask.reshape(n * f, m))
+        coupled_motion = self.couple_head(coupled.reshape(n, f, m, -1))  # R [N, f, M, 3]
+        motion_capture = self.capture_head(target[:, h:])  # J [N, f, 2]
+        z = torch.cat([self.z_couple(coupled_motion), self.z_capture(motion_capture)[:, :, None].expand(-1, -1, m, -1)], dim=-1)
+        z_pooled = masked_max(z, future_mask, dim=2)  # Pool(Z) [N, f, D]
+
+        # Primary task: map-conditioned regression guided by the references.
+        refs = self.references(segments, segment_mask, target)  # F_psi [N, T, K, D]
+        decoder_input = self.decoder_in(torch.cat([refs[:, h:], z_pooled[:, :, None].expand(-1, -1, k, -1)], dim=-1))
+        hidden, _ = self.decoder_lstm(decoder_input.transpose(1, 2).reshape(n * k, f, -1))  # over the f steps
+        local_states = self.decoder_out(hidden).reshape(g, bt, k, f, 5)  # Y in each target's frame
+        probabilities = torch.softmax(self.probability_head(refs.mean(dim=1))[..., 0], dim=-1).reshape(g, bt, k)
+        trajectories = geometry.from_frame(local_states[..., :2], geo["origin"], geo["heading"])  # [G, Bt, K, f, 2]
+        return {
+            "trajectories": trajectories,
+            "probabilities": probabilities,
+            "local_states": local_states,  # [G, Bt, K, f, 5] = [x, y, cos a, sin a, v]
+            "coupled_motion": coupled_motion.reshape(g, bt, f, m, 3).transpose(2, 3),  # R [G, Bt, M, f, 3]
+            "motion_capture": motion_capture.reshape(g, bt, f, 2),  # J
+            "target_slots": target_slots,
+            "geometry": geo,
+        }
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
