@@ -70,6 +70,52 @@ def cmd_plot(args) -> None:
     print(f"wrote {args.out}", file=sys.stderr)
 
 
+def cmd_eval(args) -> None:
+    from macformer.data import get_protocol
+    from macformer.evaluation.baselines import BASELINES
+    from macformer.evaluation.runner import evaluate, format_table, load_predictor, scenario_paths, write_submission
+
+    models = [load_predictor(spec) for spec in args.model]
+    if not models:
+        print("note: no --model given and no trained model is bundled yet; evaluating the baselines", file=sys.stderr)
+    baselines = [] if args.no_baselines else [cls() for name, cls in BASELINES.items() if name not in args.model]
+    predictors = models + baselines
+    if not predictors:
+        raise ScenarioError("--model", "nothing to evaluate (give --model or drop --no-baselines)")
+    model_protocols = {p.protocol.name for p in models if hasattr(p, "protocol")}
+    protocol_name = args.protocol or (model_protocols.pop() if len(model_protocols) == 1 else "av1")
+    report = evaluate(predictors, scenario_paths(args.data, args.limit), get_protocol(protocol_name), args.agents)
+    predictions = report.pop("_predictions")
+    report["data"] = [str(d) for d in args.data]
+    print(f"{report['scenarios']} scenarios, protocol {protocol_name}, {args.agents} agents")
+    print(format_table(report))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+        print(f"wrote {args.json}", file=sys.stderr)
+    if args.submission:
+        rows = write_submission(predictions[predictors[0].name], args.submission)
+        print(f"wrote {rows} rows of {predictors[0].name} predictions to {args.submission}", file=sys.stderr)
+
+
+def cmd_info(args) -> None:
+    try:
+        from macformer.model.config import PAPER_PARAMETERS, preset
+        from macformer.model.macformer import MacFormer, count_parameters
+    except ImportError:
+        raise SystemExit("`macformer info` builds the PyTorch model: pip install 'macformer[train]'") from None
+
+    print("| preset | D | context fusion | parameters | paper | difference |")
+    print("|---|---|---|---|---|---|")
+    for name, paper in PAPER_PARAMETERS.items():
+        for fusion in ("bilateral", "stack"):
+            config = preset(name, context_fusion=fusion, protocol=args.protocol)
+            count = count_parameters(MacFormer(config))
+            reference = f"{paper / 1e6:.3f} M" if fusion == "bilateral" else "-"
+            difference = f"{(count - paper) / paper:+.1%}" if fusion == "bilateral" else "-"
+            print(f"| {name} | {config.dim} | {fusion} | {count / 1e6:.3f} M | {reference} | {difference} |")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="macformer", description="MacFormer trajectory prediction toolkit")
     from macformer import __version__
@@ -95,6 +141,21 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--current-step", type=int, default=None, help="prediction time for --protocol (default: last observed)")
     plot.add_argument("--radius", type=float, default=60.0, help="half width of the view in metres")
     plot.set_defaults(run=cmd_plot)
+
+    evaluate = commands.add_parser("eval", help="minADE/minFDE/MR/brier-minFDE of models and baselines")
+    evaluate.add_argument("data", nargs="+", help="dataset folder(s) of AV2 scenarios (or .json scenarios)")
+    evaluate.add_argument("--model", action="append", default=[], help="checkpoint .pt or baseline:cv|cv6|lane (repeatable)")
+    evaluate.add_argument("--protocol", choices=("av1", "av2"), help="default: the model's, else av1")
+    evaluate.add_argument("--agents", choices=("focal", "scored"), default="focal", help="focal only, or focal + scored tracks")
+    evaluate.add_argument("--no-baselines", action="store_true", help="skip the baselines that run by default")
+    evaluate.add_argument("--limit", type=int, help="evaluate only the first N scenarios")
+    evaluate.add_argument("--json", help="write the results to this JSON file")
+    evaluate.add_argument("--submission", help="write the first model's predictions as an AV2 submission parquet")
+    evaluate.set_defaults(run=cmd_eval)
+
+    info = commands.add_parser("info", help="parameter counts of the presets next to the paper's")
+    info.add_argument("--protocol", choices=("av1", "av2"), default="av1")
+    info.set_defaults(run=cmd_info)
     return parser
 
 

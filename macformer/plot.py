@@ -6,19 +6,10 @@ the most probable mode's endpoint as a blue star and its probability in the corn
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from macformer.data.prediction import Prediction
 from macformer.data.scenario import FOCAL_CATEGORY, SCORED_CATEGORY, Scenario
-
-
-@dataclass
-class Prediction:
-    """K predicted trajectories of one track, world frame."""
-
-    trajectories: np.ndarray  # [K, f, 2]
-    probabilities: np.ndarray  # [K]
 
 
 def plot_scenario(

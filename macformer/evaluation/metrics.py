@@ -1,0 +1,55 @@
+"""Argoverse motion-forecasting metrics (the AV1/AV2 leaderboard definitions).
+
+For each agent the *best* mode is the one with the smallest endpoint error; then
+  minFDE_K = its final displacement error,
+  minADE_K = its average displacement error (the leaderboard convention: the ADE of the
+             best-endpoint mode, not the smallest ADE over modes),
+  MR_K     = 1 if minFDE_K > 2.0 m,
+  brier-minFDE_K = minFDE_K + (1 - p_best)^2.
+The K = 1 metrics use the most probable mode. Agents whose ground truth lacks the final
+future step have no endpoint and are not scored.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+MISS_THRESHOLD_M = 2.0
+
+
+def displacement_errors(trajectories: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ADE [N, K] (over valid steps) and FDE [N, K] (at the final step).
+
+    trajectories [N, K, f, 2], truth [N, f, 2], valid [N, f] (valid[:, -1] must be True).
+    """
+    error = np.linalg.norm(trajectories - truth[:, None], axis=-1)  # [N, K, f]
+    weights = valid[:, None, :].astype(float)
+    ade = (error * weights).sum(-1) / weights.sum(-1).clip(min=1.0)
+    return ade, error[..., -1]
+
+
+def agent_metrics(trajectories: np.ndarray, probabilities: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-agent metrics [N] for predictions [N, K, f, 2] with probabilities [N, K]."""
+    ade, fde = displacement_errors(trajectories, truth, valid)
+    rows = np.arange(len(fde))
+    best = fde.argmin(axis=1)
+    top = probabilities.argmax(axis=1)
+    min_fde = fde[rows, best]
+    return {
+        "minADE": ade[rows, best],
+        "minFDE": min_fde,
+        "MR": (min_fde > MISS_THRESHOLD_M).astype(float),
+        "brier-minFDE": min_fde + (1.0 - probabilities[rows, best]) ** 2,
+        "ADE1": ade[rows, top],
+        "FDE1": fde[rows, top],
+    }
+
+
+def summarise(per_agent: dict[str, np.ndarray], num_modes: int) -> dict[str, float]:
+    """Means over agents, named with K (minADE6, ...), plus the agent count."""
+    names = {"minADE": f"minADE{num_modes}", "minFDE": f"minFDE{num_modes}", "MR": f"MR{num_modes}",
+             "brier-minFDE": f"brier-minFDE{num_modes}", "ADE1": "minADE1", "FDE1": "minFDE1"}
+    count = len(per_agent["minFDE"])
+    summary = {names[key]: float(np.mean(values)) if count else float("nan") for key, values in per_agent.items()}
+    summary["agents"] = count
+    return summary

@@ -1,0 +1,118 @@
+"""`macformer eval`: every predictor on the same windows, one table, optional submission file."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from macformer.data import cut_window, iter_scenario_dirs, load_scenario
+from macformer.data.errors import ScenarioError
+from macformer.data.protocol import Protocol
+from macformer.data.scenario import FOCAL_CATEGORY, SCORED_CATEGORY
+from macformer.evaluation.baselines import BASELINES
+from macformer.evaluation.metrics import agent_metrics, summarise
+
+TABLE_MODES = 6
+
+
+def load_predictor(spec: str):
+    """`baseline:cv|cv6|lane`, a PyTorch checkpoint (.pt), or (with the runtime) an .onnx file."""
+    if spec.startswith("baseline:"):
+        if spec not in BASELINES:
+            raise ScenarioError("--model", f"unknown baseline {spec!r}; expected one of {sorted(BASELINES)}")
+        return BASELINES[spec]()
+    path = Path(spec)
+    if not path.is_file():
+        raise ScenarioError("--model", f"{spec} is not a file (nor baseline:cv, baseline:cv6, baseline:lane)")
+    if path.suffix == ".onnx":
+        raise ScenarioError("--model", "evaluating an ONNX file needs the ONNX runtime predictor, which is not built yet")
+    try:
+        from macformer.model.predictor import TorchPredictor
+    except ImportError:
+        raise ScenarioError("--model", "a PyTorch checkpoint needs torch: pip install 'macformer[train]'") from None
+    return TorchPredictor(path)
+
+
+def evaluation_targets(window, agents: str) -> list[str]:
+    """Focal track (default) or focal + scored tracks, each with a ground-truth endpoint."""
+    tracks = window.tracks
+    h = window.num_observed
+    wanted = (FOCAL_CATEGORY,) if agents == "focal" else (FOCAL_CATEGORY, SCORED_CATEGORY)
+    usable = tracks.valid[:, :h].any(1) & tracks.valid[:, -1]
+    rows = [i for i in np.flatnonzero(usable) if tracks.categories[i] in wanted]
+    rows.sort(key=lambda i: -tracks.categories[i])
+    return [tracks.ids[i] for i in rows]
+
+
+def scenario_paths(roots: list[str | Path], limit: int | None = None) -> list[Path]:
+    paths = []
+    for root in roots:
+        root = Path(root)
+        paths.extend([root] if root.suffix == ".json" else iter_scenario_dirs(root))
+    if not paths:
+        raise ScenarioError(", ".join(map(str, roots)), "holds no scenario")
+    return paths[:limit] if limit else paths
+
+
+def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: str = "focal", progress: bool = True) -> dict:
+    per_agent = {p.name: [] for p in predictors}
+    seconds = {p.name: 0.0 for p in predictors}
+    predictions = {p.name: {} for p in predictors}  # scenario_id -> {track_id: Prediction}
+    for path in tqdm(paths, desc="eval", unit="scenario", disable=not progress):
+        window = cut_window(load_scenario(path), protocol)
+        targets = evaluation_targets(window, agents)
+        if not targets:
+            continue
+        rows = [window.tracks.index(t) for t in targets]
+        truth = window.tracks.position[rows, window.num_observed :]  # [N, f, 2]
+        valid = window.tracks.valid[rows, window.num_observed :]
+        for predictor in predictors:
+            start = time.perf_counter()
+            predicted = predictor.predict(window, targets)
+            seconds[predictor.name] += time.perf_counter() - start
+            predictions[predictor.name][window.scenario_id] = predicted
+            trajectories = np.stack([predicted[t].trajectories for t in targets])  # [N, K, f, 2]
+            probabilities = np.stack([predicted[t].probabilities for t in targets])
+            per_agent[predictor.name].append(agent_metrics(trajectories, probabilities, truth, valid))
+    results = {}
+    for predictor in predictors:
+        chunks = per_agent[predictor.name]
+        merged = {key: np.concatenate([c[key] for c in chunks]) if chunks else np.zeros(0) for key in
+                  ("minADE", "minFDE", "MR", "brier-minFDE", "ADE1", "FDE1")}
+        results[predictor.name] = summarise(merged, TABLE_MODES) | {
+            "modes": predictor.num_modes, "seconds_per_scenario": seconds[predictor.name] / max(len(paths), 1)}
+    return {"protocol": protocol.name, "agents": agents, "scenarios": len(paths), "results": results, "_predictions": predictions}
+
+
+def format_table(report: dict) -> str:
+    k = TABLE_MODES
+    columns = [f"minADE{k}", f"minFDE{k}", f"MR{k}", f"brier-minFDE{k}", "minADE1", "minFDE1", "agents"]
+    header = "| model | " + " | ".join(columns) + " |"
+    lines = [header, "|" + "---|" * (len(columns) + 1)]
+    for name, row in report["results"].items():
+        cells = [f"{row[c]:.3f}" if c != "agents" else str(row[c]) for c in columns]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_submission(predictions: dict, path: str | Path) -> int:
+    """Argoverse 2 challenge layout: one row per (scenario, track, mode) with
+    scenario_id, track_id, probability, predicted_trajectory_x, predicted_trajectory_y."""
+    columns = {name: [] for name in ("scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y")}
+    for scenario_id, tracks in predictions.items():
+        for track_id, prediction in tracks.items():
+            for mode, probability in enumerate(prediction.probabilities):
+                columns["scenario_id"].append(scenario_id)
+                columns["track_id"].append(track_id)
+                columns["probability"].append(float(probability))
+                columns["predicted_trajectory_x"].append(prediction.trajectories[mode, :, 0].tolist())
+                columns["predicted_trajectory_y"].append(prediction.trajectories[mode, :, 1].tolist())
+    schema = pa.schema([("scenario_id", pa.string()), ("track_id", pa.string()), ("probability", pa.float64()),
+                        ("predicted_trajectory_x", pa.list_(pa.float64())), ("predicted_trajectory_y", pa.list_(pa.float64()))])
+    pq.write_table(pa.table(columns, schema=schema), path)
+    return len(columns["scenario_id"])

@@ -1,0 +1,30 @@
+"""Saving and loading MacFormer checkpoints (plain tensors and dicts: `weights_only` loads)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from macformer.model.config import MacFormerConfig
+from macformer.model.macformer import MacFormer
+
+FORMAT = "macformer-checkpoint/1"
+
+
+def save_checkpoint(path: str | Path, model: MacFormer, **extra) -> None:
+    """Write the config, the weights and any `extra` (plain data: numbers, strings, dicts, tensors)."""
+    torch.save({"format": FORMAT, "config": model.config.to_dict(), "state_dict": model.state_dict(), **extra}, path)
+
+
+def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[MacFormer, dict]:
+    """(model in eval mode, the whole checkpoint dict). Never unpickles arbitrary objects."""
+    try:
+        checkpoint = torch.load(path, map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"no checkpoint at {path}") from None
+    if not isinstance(checkpoint, dict) or checkpoint.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a MacFormer checkpoint (expected format {FORMAT!r})")
+    model = MacFormer(MacFormerConfig.from_dict(checkpoint["config"]))
+    model.load_state_dict(checkpoint["state_dict"])
+    return model.eval(), checkpoint
