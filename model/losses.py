@@ -60,7 +60,7 @@ def gmm_and_margin(local_states: Tensor, probabilities: Tensor, target: Tensor, 
     best = position_error.argmin(dim=-1)
     p_best = torch.gather(probabilities, -1, best[..., None])
     violations = F.relu(probabilities + 1.0 / k - p_best)  # [..., K]; the best mode itself gives exactly 1/K
-    margin = (violations.sum(-1) - 1.0 / k) / (k - 1)
+    margin = (violations.sum(-1) - 1.0 / k) / max(k - 1, 1)
     return gmm, margin, best
 
 

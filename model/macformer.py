@@ -101,6 +101,7 @@ class MacFormer(nn.Module):
             "origin": origin,  # [G, Bt, 2]
             "heading": heading,  # [G, Bt]
             "agent_present": present,  # [G, A]: context agents that exist
+            "segment_index": index,  # [G, Bt, M]: pool slot of each selected segment
             "motion": geometry.agent_motion(agent_history, agent_valid, origin, heading, target_present),  # [G, Bt, A, h, 5]
             "map_points": map_points,  # [G, Bt, M, P, 15]
             "map_valid": map_valid,  # [G, Bt, M, P]

@@ -80,3 +80,18 @@ def test_missing_frames_survive_the_round_trip(tmp_path):
     back = read_scenario(write_scenario(scenario, tmp_path))
     assert not back.tracks.valid[3, 10:15].any()
     np.testing.assert_array_equal(back.tracks.valid, scenario.tracks.valid)
+
+
+def test_written_files_load_with_the_official_av2_devkit(av2_scenario, tmp_path):
+    serialization = pytest.importorskip("av2.datasets.motion_forecasting.scenario_serialization", reason="av2 devkit not installed")
+    map_api = pytest.importorskip("av2.map.map_api", reason="av2 devkit map API not installed")
+    folder = write_scenario(av2_scenario, tmp_path)
+    parquet, map_json = scenario_files(folder)
+    official = serialization.load_argoverse_scenario_parquet(parquet)
+    assert official.focal_track_id == "138951" and len(official.tracks) == 58
+    assert len(official.timestamps_ns) == 110
+    focal = next(t for t in official.tracks if t.track_id == "138951")
+    i = av2_scenario.tracks.index("138951")
+    np.testing.assert_allclose([s.position for s in focal.object_states], av2_scenario.tracks.position[i])
+    static_map = map_api.ArgoverseStaticMap.from_json(map_json)
+    assert len(static_map.vector_lane_segments) == 71

@@ -1,0 +1,152 @@
+"""Metrics (by hand and against the official av2 functions), baselines on known answers, `macformer eval`."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from conftest import NGSIM_VAL
+from macformer.data import AV1, cut_window, read_scenario
+from macformer.evaluation.baselines import ConstantVelocity, Kinematic, LaneFollowing
+from macformer.evaluation.metrics import agent_metrics, summarise
+from macformer.data.scenario import LaneMap, LaneSegment
+from synthetic import make_scenario, straight_lane
+
+
+def test_metrics_by_hand():
+    truth = np.zeros((1, 3, 2))
+    truth[0, :, 0] = [1.0, 2.0, 3.0]
+    modes = np.repeat(truth[:, None], 2, axis=1).copy()  # [1, 2, 3, 2]
+    modes[0, 0, :, 1] = [0.0, 0.0, 3.0]  # mode 0: ADE 1, FDE 3
+    modes[0, 1, :, 1] = [2.0, 2.0, 2.0]  # mode 1: ADE 2, FDE 2 -> best endpoint
+    probabilities = np.array([[0.7, 0.3]])
+    m = agent_metrics(modes, probabilities, truth, np.ones((1, 3), bool))
+    assert m["minFDE"][0] == pytest.approx(2.0)
+    assert m["minADE"][0] == pytest.approx(2.0)  # ADE of the best-endpoint mode (leaderboard convention)
+    assert m["MR"][0] == 0.0  # 2.0 m is not a miss (> 2.0 is)
+    assert m["brier-minFDE"][0] == pytest.approx(2.0 + 0.7**2)
+    assert m["FDE1"][0] == pytest.approx(3.0) and m["ADE1"][0] == pytest.approx(1.0)  # the most probable mode
+    summary = summarise(m, 6)
+    assert summary["minFDE6"] == pytest.approx(2.0) and summary["agents"] == 1
+
+
+def test_metrics_match_the_official_av2_functions():
+    official = pytest.importorskip("av2.datasets.motion_forecasting.eval.metrics", reason="the av2 devkit is not installed")
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        truth = rng.normal(size=(60, 2)).cumsum(0)
+        modes = truth[None] + rng.normal(scale=2.0, size=(6, 60, 2)).cumsum(1) * 0.3
+        p = rng.dirichlet(np.ones(6))
+        ours = agent_metrics(modes[None], p[None], truth[None], np.ones((1, 60), bool))
+        fde = official.compute_fde(modes, truth)
+        ade = official.compute_ade(modes, truth)
+        best = int(np.argmin(fde))
+        assert ours["minFDE"][0] == pytest.approx(fde.min())
+        assert ours["minADE"][0] == pytest.approx(ade[best])
+        assert ours["brier-minFDE"][0] == pytest.approx(official.compute_brier_fde(modes, truth, p)[best])
+        assert ours["MR"][0] == official.compute_is_missed_prediction(modes, truth, 2.0)[best]
+
+
+def _straight_track(speed=8.0, steps=50, heading=0.3):
+    t = np.arange(steps) * 0.1
+    direction = np.array([np.cos(heading), np.sin(heading)])
+    positions = (t[:, None] * speed) * direction + np.array([5.0, -2.0])
+    velocity = np.broadcast_to(direction * speed, positions.shape)
+    return make_scenario(positions[None], num_observed=20, velocities=velocity[None], headings=np.full((1, steps), heading))
+
+
+def _errors(predictor, window):
+    prediction = predictor.predict(window, ["agent0"])["agent0"]
+    truth = window.tracks.position[0, window.num_observed:]
+    return np.linalg.norm(prediction.trajectories - truth[None], axis=-1), prediction
+
+
+def test_constant_velocity_is_exact_on_a_straight_track():
+    errors, prediction = _errors(ConstantVelocity(), _straight_track())
+    assert prediction.trajectories.shape == (1, 30, 2) and prediction.probabilities.tolist() == [1.0]
+    assert errors.max() < 1e-9
+
+
+def test_constant_velocity_extrapolates_over_missing_last_frames():
+    window = _straight_track()
+    window.tracks.valid[0, 15:20] = False  # last seen 0.5 s before the prediction time
+    errors, _ = _errors(ConstantVelocity(), window)
+    assert errors.max() < 1e-9
+
+
+def test_kinematic_first_mode_is_exact_on_a_constant_turn():
+    speed, yaw_rate, steps = 10.0, 0.2, 50
+    t = np.arange(steps) * 0.1
+    heading = yaw_rate * t
+    # Integrate the same discrete model the baseline uses: a heading change, then a 0.1 s step.
+    step = np.stack([np.cos(heading), np.sin(heading)], -1) * speed * 0.1
+    positions = np.concatenate([[[0.0, 0.0]], np.cumsum(step[1:], 0)])
+    velocity = np.stack([np.cos(heading), np.sin(heading)], -1) * speed
+    window = make_scenario(positions[None], num_observed=20, velocities=velocity[None], headings=heading[None])
+    errors, prediction = _errors(Kinematic(), window)
+    assert prediction.trajectories.shape == (6, 30, 2)
+    assert prediction.probabilities.sum() == pytest.approx(1.0)
+    assert errors[0].max() < 1e-6  # keep speed and turn rate
+    assert errors[1].max() > 1.0  # the straight mode is not
+
+
+def test_lane_following_tracks_a_curved_lane():
+    # A lane that goes straight 40 m, then bends left on a 30 m radius arc.
+    arc = np.linspace(0, np.pi / 2, 40)
+    bend = np.stack([40 + 30 * np.sin(arc), 30 - 30 * np.cos(arc)], 1)
+    centerline = np.concatenate([np.stack([np.linspace(0, 40, 41), np.zeros(41)], 1), bend[1:]])
+    lane = straight_lane(1, (0, 0), (1, 0))
+    lane.centerline = np.concatenate([centerline, np.zeros((len(centerline), 1))], 1)
+    lane.left_boundary = lane.right_boundary = np.zeros((0, 3))
+    speed, steps = 10.0, 50
+    arc_length = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(centerline, axis=0), axis=1))])
+    s = 10.0 + speed * np.arange(steps) * 0.1  # starts 10 m along the lane
+    positions = np.stack([np.interp(s, arc_length, centerline[:, d]) for d in range(2)], 1)
+    velocity = np.gradient(positions, 0.1, axis=0)
+    window = make_scenario(positions[None], num_observed=20, velocities=velocity[None], lanes=[lane])
+    lane_errors, prediction = _errors(LaneFollowing(), window)
+    cv_errors, _ = _errors(ConstantVelocity(), window)
+    assert prediction.trajectories.shape == (6, 30, 2)
+    assert lane_errors[0, -1] < 0.5  # follows the bend
+    assert cv_errors[0, -1] > 5.0  # constant velocity runs off it
+
+
+def test_lane_following_without_lanes_falls_back_to_kinematic():
+    window = _straight_track()
+    lane_prediction = LaneFollowing().predict(window, ["agent0"])["agent0"]
+    kinematic_prediction = Kinematic().predict(window, ["agent0"])["agent0"]
+    np.testing.assert_allclose(lane_prediction.trajectories, kinematic_prediction.trajectories)
+
+
+def test_baselines_on_every_ngsim_val_scenario_are_finite():
+    for folder in sorted(NGSIM_VAL.iterdir())[:10]:
+        window = cut_window(read_scenario(folder), AV1)
+        for predictor in (ConstantVelocity(), Kinematic(), LaneFollowing()):
+            prediction = predictor.predict(window, [window.focal_track_id])[window.focal_track_id]
+            assert np.isfinite(prediction.trajectories).all()
+            assert prediction.probabilities.sum() == pytest.approx(1.0)
+
+
+def test_eval_command_prints_a_table_and_writes_json_and_submission(tmp_path):
+    out, submission = tmp_path / "eval.json", tmp_path / "submission.parquet"
+    result = subprocess.run(
+        [sys.executable, "-m", "macformer", "eval", str(NGSIM_VAL), "--json", str(out), "--model", "baseline:lane",
+         "--submission", str(submission)],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "| baseline:lane |" in result.stdout and "| baseline:cv |" in result.stdout and "| baseline:cv6 |" in result.stdout
+    report = json.loads(out.read_text())
+    assert report["scenarios"] == 36 and report["protocol"] == "av1"
+    results = report["results"]
+    assert set(results) == {"baseline:lane", "baseline:cv", "baseline:cv6"}
+    assert all(row["agents"] == 36 for row in results.values())
+    # Six modes beat one: the 6-mode baselines have a lower minFDE6 than constant velocity.
+    assert results["baseline:cv6"]["minFDE6"] < results["baseline:cv"]["minFDE6"]
+    table = pq.read_table(submission)
+    assert table.column_names == ["scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y"]
+    assert table.num_rows == 36 * 6
+    assert len(table.column("predicted_trajectory_x")[0].as_py()) == 30

@@ -1,0 +1,219 @@
+"""The PyTorch model: every module's shapes and masks, parameter counts, ablation switches."""
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import NGSIM_VAL
+from macformer.data import AV1, cut_window, read_scenario
+from macformer.model import geometry
+from macformer.model.config import PAPER_PARAMETERS, MacFormerConfig, preset
+from macformer.model.layers import Attention, BilateralQuery, MultiScaleNode, StackAttention
+from macformer.model.macformer import MacFormer, count_parameters
+from macformer.runtime.batching import pack_batches
+from macformer.runtime.geometry import agent_centric_features
+from synthetic import transformed
+
+torch.manual_seed(0)
+TINY = MacFormerConfig(dim=16, heads=4, attention_dim=16, ffn_multiplier=2, num_segments=16)
+
+
+def _inputs(window, targets=None):
+    (batch,) = pack_batches(window, targets=targets)[:1]
+    return batch, [torch.from_numpy(x)[None] for x in batch.graph_inputs().values()]
+
+
+@pytest.fixture(scope="module")
+def av1_window(av2_scenario):
+    return cut_window(av2_scenario, AV1)
+
+
+# --- layers -------------------------------------------------------------------------
+
+
+def test_attention_ignores_masked_keys():
+    attention = Attention(16, 4, 32)
+    query, context = torch.randn(3, 5, 16), torch.randn(3, 7, 16)
+    mask = torch.ones(3, 7, dtype=torch.bool)
+    mask[:, 4:] = False
+    out = attention(query, context, mask)
+    changed = context.clone()
+    changed[:, 4:] = 100.0
+    assert out.shape == (3, 5, 16)
+    torch.testing.assert_close(attention(query, changed, mask), out)
+    mask[0] = False  # no valid key at all: finite output, not NaN
+    assert torch.isfinite(attention(query, context, mask)).all()
+
+
+def test_multi_scale_node_shapes_and_mask():
+    node = MultiScaleNode(16, (3, 5, 7))
+    assert len(node.convs) == 3 and [c.kernel_size[0] for c in node.convs] == [3, 5, 7]
+    x = torch.randn(4, 31, 16)
+    mask = torch.ones(4, 31)
+    mask[:, 20:] = 0
+    out = node(x, mask)
+    assert out.shape == (4, 31, 16)
+    changed = x.clone()
+    changed[:, 20:] = 50.0
+    torch.testing.assert_close(node(changed, mask), out)  # masked points do not leak in
+
+
+def test_bilateral_query_shares_one_affinity_and_respects_masks():
+    bq = BilateralQuery(16, 4, 32, 64)
+    agents, segments = torch.randn(2, 5, 16), torch.randn(2, 9, 16)
+    agent_mask = torch.ones(2, 5, dtype=torch.bool)
+    segment_mask = torch.ones(2, 9, dtype=torch.bool)
+    segment_mask[:, 6:] = False
+    agent_mask[:, 4:] = False
+    calls = []
+    bq.w_bq.register_forward_hook(lambda *_: calls.append(1))
+    new_agents, new_segments = bq(agents, agent_mask, segments, segment_mask)
+    assert new_agents.shape == agents.shape and new_segments.shape == segments.shape
+    assert len(calls) == 2  # one shared projection, applied once per domain
+    changed_segments = segments.clone()
+    changed_segments[:, 6:] = 30.0
+    changed_agents = agents.clone()
+    changed_agents[:, 4:] = 30.0
+    a2, s2 = bq(changed_agents, agent_mask, changed_segments, segment_mask)
+    torch.testing.assert_close(a2[:, :4], new_agents[:, :4])  # masked segments/agents are not read
+    torch.testing.assert_close(s2[:, :6], new_segments[:, :6])
+
+
+def test_stack_attention_has_two_cross_and_four_self_layers():
+    stack = StackAttention(16, 4, 32, 64)
+    layers = [stack.agent_from_map, stack.map_from_agents, *stack.agent_self, *stack.map_self]
+    assert len(layers) == 6
+    a, s = stack(torch.randn(2, 5, 16), torch.ones(2, 5, dtype=torch.bool), torch.randn(2, 9, 16), torch.ones(2, 9, dtype=torch.bool))
+    assert a.shape == (2, 5, 16) and s.shape == (2, 9, 16)
+
+
+# --- geometry: torch port == numpy reference ---------------------------------------------
+
+
+@pytest.mark.parametrize("source", ["av2", "ngsim"])
+def test_torch_geometry_matches_the_numpy_reference(av2_scenario, source):
+    scenario = av2_scenario if source == "av2" else read_scenario(sorted(NGSIM_VAL.iterdir())[3])
+    batch = pack_batches(cut_window(scenario, AV1))[0]
+    reference = agent_centric_features(**batch.graph_inputs())
+    model = MacFormer(preset("S"))
+    inputs = [torch.from_numpy(x)[None] for x in batch.graph_inputs().values()]
+    geo = model.coupled_inputs(*inputs, target_slots=torch.arange(32)[None])
+    torch.testing.assert_close(geo["motion"][0], torch.as_tensor(reference["motion"]), atol=1e-4, rtol=1e-5)
+    # Segments tie in distance where lanes share end points, so TopK and a stable sort may
+    # order them differently; the model is invariant to that order. Compare by pool slot.
+    selected = reference["map_valid"].any(-1)  # [B, k]
+    torch_selected = geo["map_valid"][0].any(-1).numpy()
+    for b in range(32):
+        ref_slots = reference["segment_index"][b][selected[b]]
+        torch_slots = geo["segment_index"][0, b].numpy()[torch_selected[b]]
+        assert sorted(ref_slots) == sorted(torch_slots)
+        ref_order, torch_order = np.argsort(ref_slots), np.argsort(torch_slots)
+        for key in ("map_points", "relative_motion"):
+            ref_values = reference[key][b][selected[b]][ref_order]
+            torch_values = geo[key][0, b].numpy()[torch_selected[b]][torch_order]
+            np.testing.assert_allclose(torch_values, ref_values, atol=1e-4, err_msg=key)
+
+
+# --- the whole model ----------------------------------------------------------------------
+
+
+def test_forward_shapes_and_probabilities(av1_window):
+    model = MacFormer(TINY).eval()
+    batch, inputs = _inputs(av1_window)
+    with torch.no_grad():
+        out = model(*inputs)
+    k, f, m = TINY.num_modes, AV1.future, TINY.num_segments
+    assert out["trajectories"].shape == (1, 32, k, f, 2)
+    assert out["probabilities"].shape == (1, 32, k)
+    assert out["local_states"].shape == (1, 32, k, f, 5)
+    assert out["coupled_motion"].shape == (1, 32, m, f, 3)
+    assert out["motion_capture"].shape == (1, 32, f, 2)
+    torch.testing.assert_close(out["probabilities"].sum(-1), torch.ones(1, 32))
+    assert torch.isfinite(out["trajectories"]).all()
+
+
+def test_av2_protocol_shapes(av2_scenario):
+    from macformer.data import AV2
+
+    config = TINY.with_(protocol="av2")
+    batch, inputs = _inputs(cut_window(av2_scenario, AV2))
+    with torch.no_grad():
+        out = MacFormer(config).eval()(*inputs, target_slots=torch.tensor([[0]]))
+    assert out["trajectories"].shape == (1, 1, 6, 60, 2)
+
+
+def test_single_target_equals_its_row_of_joint_prediction(av1_window):
+    model = MacFormer(TINY).eval()
+    _, inputs = _inputs(av1_window)
+    with torch.no_grad():
+        joint = model(*inputs)
+        single = model(*inputs, target_slots=torch.tensor([[3]]))
+    torch.testing.assert_close(single["trajectories"][0, 0], joint["trajectories"][0, 3], atol=1e-5, rtol=1e-5)
+
+
+def test_padding_values_do_not_change_predictions(av1_window):
+    model = MacFormer(TINY).eval()
+    batch, inputs = _inputs(av1_window)
+    with torch.no_grad():
+        reference = model(*inputs)
+        noisy = [x.clone() for x in inputs]
+        noisy[0][~noisy[1]] = 1e3  # values at unobserved steps / empty agent slots
+        noisy[2][~noisy[3]] = -1e3  # values at empty lane points / slots
+        changed = model(*noisy)
+    real = torch.from_numpy(batch.track_index >= 0)
+    torch.testing.assert_close(changed["trajectories"][0, real], reference["trajectories"][0, real])
+
+
+def test_predictions_move_with_the_scene(av1_window):
+    """Agent-centric: moving the whole scene moves the predictions and nothing else."""
+    model = MacFormer(TINY).eval()
+    angle, shift = 0.8, np.array([120.0, -45.0])
+    targets = [av1_window.focal_track_id]
+    batch, inputs = _inputs(av1_window, targets)
+    moved_batch, moved_inputs = _inputs(transformed(av1_window, angle, shift), targets)
+    with torch.no_grad():
+        out = model(*inputs, target_slots=torch.tensor([[0]]))
+        moved = model(*moved_inputs, target_slots=torch.tensor([[0]]))
+    torch.testing.assert_close(moved["local_states"], out["local_states"], atol=2e-4, rtol=1e-4)
+    world = out["trajectories"][0, 0].double().numpy() + batch.origin
+    moved_world = moved["trajectories"][0, 0].double().numpy() + moved_batch.origin
+    rotation = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    np.testing.assert_allclose(moved_world, world @ rotation.T + shift, atol=2e-3)
+
+
+# --- sizes and ablations --------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["S", "L"])
+def test_parameter_counts_near_the_paper(name):
+    count = count_parameters(MacFormer(preset(name)))
+    paper = PAPER_PARAMETERS[name]
+    assert abs(count - paper) / paper <= 0.20, f"{name}: {count} vs paper {paper}"
+
+
+def test_ablation_switches_change_the_architecture(av1_window):
+    base = preset("S")
+    full = count_parameters(MacFormer(base))
+    stack = MacFormer(base.with_(context_fusion="stack"))
+    assert isinstance(stack.fusion, StackAttention) and count_parameters(stack) > full
+    no_relative = MacFormer(base.with_(relative_motions=False))
+    assert not hasattr(no_relative, "motion_gate") and count_parameters(no_relative) < full
+    no_reference = MacFormer(base.with_(reference_extractor=False))
+    assert not hasattr(no_reference, "reference_cross") and hasattr(no_reference, "direct_modes")
+    _, inputs = _inputs(av1_window)
+    for variant in ("stack", "no_relative", "no_reference"):
+        config = {"stack": TINY.with_(context_fusion="stack"), "no_relative": TINY.with_(relative_motions=False),
+                  "no_reference": TINY.with_(reference_extractor=False)}[variant]
+        with torch.no_grad():
+            out = MacFormer(config).eval()(*inputs, target_slots=torch.tensor([[0, 1]]))
+        assert out["trajectories"].shape == (1, 2, 6, 30, 2) and torch.isfinite(out["trajectories"]).all(), variant
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="context_fusion"):
+        MacFormerConfig(context_fusion="sideways")
+    with pytest.raises(ValueError, match="divisible"):
+        MacFormerConfig(dim=30, heads=4)
+    with pytest.raises(ValueError, match="protocol"):
+        MacFormerConfig(protocol="nuscenes")
+    assert MacFormerConfig.from_dict(preset("L").to_dict()) == preset("L")
