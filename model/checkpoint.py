@@ -23,6 +23,8 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[MacFor
         checkpoint = torch.load(path, map_location=map_location, weights_only=True)
     except FileNotFoundError:
         raise FileNotFoundError(f"no checkpoint at {path}") from None
+    except Exception as error:  # torch raises several types for a file that is not a checkpoint
+        raise ValueError(f"{path}: cannot be read as a MacFormer checkpoint ({type(error).__name__})") from None
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != FORMAT:
         raise ValueError(f"{path}: not a MacFormer checkpoint (expected format {FORMAT!r})")
     model = MacFormer(MacFormerConfig.from_dict(checkpoint["config"]))

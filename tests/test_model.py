@@ -217,3 +217,48 @@ def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="protocol"):
         MacFormerConfig(protocol="nuscenes")
     assert MacFormerConfig.from_dict(preset("L").to_dict()) == preset("L")
+
+
+def test_encoder_stages_shapes(av1_window):
+    model = MacFormer(TINY).eval()
+    _, inputs = _inputs(av1_window)
+    slots = torch.tensor([[0, 1, 2]])
+    geo = model.coupled_inputs(*inputs, target_slots=slots)
+    n, a, h, t, m, d = 3, 32, AV1.history, AV1.num_timesteps, TINY.num_segments, TINY.dim
+    agent_mask = geo["agent_present"][:, None].expand(1, 3, a).reshape(n, a)
+    with torch.no_grad():
+        agents = model.encode_agents(geo["motion"].reshape(n, a, h, 5), inputs[1].expand(n, a, h), agent_mask)
+        segments, segment_mask = model.encode_map(
+            geo["map_points"].reshape(n, m, 31, 15), geo["map_valid"].reshape(n, m, 31),
+            geo["relative_motion"].reshape(n, m, h, 3), geo["relative_valid"].reshape(n, m, h))
+        fused_agents, fused_segments = model.fuse(agents, agent_mask, segments, segment_mask)
+        references = model.references(fused_segments, segment_mask, fused_agents[:, :, 0])
+    assert agents.shape == (n, t, a, d) and segments.shape == (n, t, m, d) and segment_mask.shape == (n, m)
+    assert fused_agents.shape == agents.shape and fused_segments.shape == segments.shape
+    assert references.shape == (n, t, TINY.num_modes, d)
+    assert segment_mask.sum() == geo["map_valid"].any(-1).sum()
+
+
+def test_checkpoint_round_trip_and_eval_with_a_checkpoint(tmp_path):
+    import subprocess
+    import sys
+
+    from macformer.model.checkpoint import load_checkpoint, save_checkpoint
+
+    model = MacFormer(TINY)
+    path = tmp_path / "tiny.pt"
+    save_checkpoint(path, model, note="untrained, for this test only")
+    loaded, checkpoint = load_checkpoint(path)
+    assert loaded.config == TINY and checkpoint["note"] == "untrained, for this test only"
+    for key, value in model.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[key], value)
+    result = subprocess.run(
+        [sys.executable, "-m", "macformer", "eval", str(NGSIM_VAL), "--model", str(path), "--limit", "2", "--no-baselines"],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "| macformer:tiny.pt |" in result.stdout and "| 2 |" in result.stdout
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    bad = subprocess.run([sys.executable, "-m", "macformer", "eval", str(NGSIM_VAL), "--model", str(tmp_path / "junk.pt")],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "junk.pt" in bad.stderr

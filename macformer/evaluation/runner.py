@@ -35,7 +35,10 @@ def load_predictor(spec: str):
         from macformer.model.predictor import TorchPredictor
     except ImportError:
         raise ScenarioError("--model", "a PyTorch checkpoint needs torch: pip install 'macformer[train]'") from None
-    return TorchPredictor(path)
+    try:
+        return TorchPredictor(path)
+    except (ValueError, FileNotFoundError) as error:
+        raise ScenarioError("--model", str(error)) from None
 
 
 def evaluation_targets(window, agents: str) -> list[str]:
