@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -98,6 +99,23 @@ def cmd_eval(args) -> None:
         print(f"wrote {rows} rows of {predictors[0].name} predictions to {args.submission}", file=sys.stderr)
 
 
+def cmd_generate(args) -> None:
+    from macformer.data import get_protocol
+    from macformer.sim.generate import generate
+
+    if args.scenarios < 1:
+        raise ScenarioError("--scenarios", "must be at least 1")
+    summary = generate(Path(args.out), args.scenarios, args.seed, get_protocol(args.protocol), workers=args.workers)
+    print(
+        f"wrote {summary['scenarios']} {summary['protocol']} scenarios from {summary['simulations']} simulations to {args.out}: "
+        f"{summary['agents_per_scenario']:.1f} agents per scenario, {summary['turning_share']:.0%} turning focal agents, "
+        f"{summary['cpu_seconds_per_scenario']:.3f} CPU s per scenario ({summary['scenarios_per_cpu_minute']:.0f} per CPU-minute), "
+        f"{summary['wall_seconds']:.0f} s wall"
+    )
+    if args.summary:
+        Path(args.summary).write_text(json.dumps(summary, indent=2) + "\n")
+
+
 def cmd_info(args) -> None:
     try:
         from macformer.model.config import PAPER_PARAMETERS, preset
@@ -152,6 +170,15 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--json", help="write the results to this JSON file")
     evaluate.add_argument("--submission", help="write the first model's predictions as an AV2 submission parquet")
     evaluate.set_defaults(run=cmd_eval)
+
+    generate = commands.add_parser("generate", help="simulate traffic with SUMO and write AV2 scenarios")
+    generate.add_argument("--out", required=True, help="dataset folder to write <id>/ scenario folders into")
+    generate.add_argument("--scenarios", type=int, required=True, help="number of scenarios to write")
+    generate.add_argument("--seed", type=int, default=0, help="same seed -> byte-identical files")
+    generate.add_argument("--protocol", choices=("av1", "av2"), default="av1", help="window length: av1 5 s, av2 11 s")
+    generate.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel simulations (default: one per core)")
+    generate.add_argument("--summary", help="also write the summary as JSON to this file")
+    generate.set_defaults(run=cmd_generate)
 
     info = commands.add_parser("info", help="parameter counts of the presets next to the paper's")
     info.add_argument("--protocol", choices=("av1", "av2"), default="av1")

@@ -330,7 +330,7 @@ def read_map(path: str | Path, drop_dangling: bool = True) -> LaneMap:
 
 
 def _point_list(points: np.ndarray) -> list[dict[str, float]]:
-    return [{"x": float(x), "y": float(y), "z": float(z)} for x, y, z in points]
+    return [{"x": x, "y": y, "z": z} for x, y, z in points.tolist()]
 
 
 def write_map(lane_map: LaneMap, path: str | Path) -> None:
@@ -357,5 +357,6 @@ def write_map(lane_map: LaneMap, path: str | Path) -> None:
         str(c.id): {"edge1": _point_list(c.edge1), "edge2": _point_list(c.edge2), "id": c.id}
         for c in lane_map.pedestrian_crossings
     }
+    document = {"drivable_areas": areas, "lane_segments": lanes, "pedestrian_crossings": crossings}
     with open(path, "w") as f:
-        json.dump({"drivable_areas": areas, "lane_segments": lanes, "pedestrian_crossings": crossings}, f, sort_keys=True)
+        f.write(json.dumps(document, sort_keys=True))  # dumps uses the C encoder; dump(f) does not

@@ -309,4 +309,4 @@ def scenario_to_dict(scenario: Scenario) -> dict:
 
 def write_json(scenario: Scenario, path, indent: int | None = None) -> None:
     with open(path, "w") as f:
-        json.dump(scenario_to_dict(scenario), f, indent=indent)
+        f.write(json.dumps(scenario_to_dict(scenario), indent=indent))  # dumps uses the C encoder; dump(f) does not

@@ -1,0 +1,107 @@
+"""`macformer generate`: many short simulations in parallel, each cut into AV2 scenarios.
+
+Deterministic by seed: simulation i draws everything from numpy's generator seeded with
+(seed, i) and gets its quota of windows before any simulation runs, so the files do not
+depend on the number of workers or on which worker finishes first.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from macformer.data.av2 import write_scenario
+from macformer.data.protocol import Protocol
+from macformer.sim.convert import lane_map_from_net, tracks_from_fcd
+from macformer.sim.network import build_network, random_spec
+from macformer.sim.traffic import random_traffic, simulate
+from macformer.sim.windows import WARMUP_S, _lane_boxes, choose_windows, window_scenario
+
+WINDOWS_PER_SIMULATION = 200
+
+
+@dataclass
+class SimulationResult:
+    index: int
+    written: int
+    agents: int
+    turning: int
+    seconds: float
+    network: str
+
+
+def simulation_seconds(protocol: Protocol) -> float:
+    """Long enough for the window quota: warm-up plus a few window lengths of traffic."""
+    return WARMUP_S + max(150.0, 12 * protocol.num_timesteps * 0.1)
+
+
+def run_simulation(index: int, seed: int, quota: int, protocol: Protocol, out: Path) -> SimulationResult:
+    start = time.process_time()
+    rng = np.random.default_rng([seed, index])
+    with tempfile.TemporaryDirectory(prefix=f"macformer-sim{index}-") as tmp:
+        workdir = Path(tmp)
+        spec = random_spec(rng)
+        net = build_network(spec, rng, workdir)
+        traffic = random_traffic(rng, simulation_seconds(protocol))
+        vehicles, persons = simulate(net, traffic, workdir)
+        lane_map, _ = lane_map_from_net(net)
+        tracks = tracks_from_fcd(vehicles, persons, traffic.lengths)
+    windows = choose_windows(tracks, protocol, quota, rng)
+    boxes = _lane_boxes(lane_map)
+    agents = 0
+    for number, window in enumerate(windows):
+        scenario_id = f"sumo-{seed}-{index:05d}-{number:03d}"
+        scenario = window_scenario(tracks, lane_map, boxes, window, protocol, scenario_id, f"sumo-{spec.kind}", index)
+        write_scenario(scenario, out)
+        agents += scenario.tracks.num_tracks
+    # Child processes' CPU time (SUMO) is counted when they have been waited for.
+    import resource
+
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = time.process_time() - start + children.ru_utime + children.ru_stime
+    return SimulationResult(index, len(windows), agents, sum(w.turning for w in windows), cpu, spec.kind)
+
+
+def generate(out: Path, scenarios: int, seed: int, protocol: Protocol, workers: int = 1, progress: bool = True) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    results: list[SimulationResult] = []
+    remaining, next_index = scenarios, 0
+    wall = time.perf_counter()
+    bar = tqdm(total=scenarios, desc="generate", unit="scenario", disable=not progress)
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        while remaining > 0:
+            count = math.ceil(remaining / WINDOWS_PER_SIMULATION)
+            quotas = [min(WINDOWS_PER_SIMULATION, remaining - i * WINDOWS_PER_SIMULATION) for i in range(count)]
+            futures = [pool.submit(run_simulation, next_index + i, seed, q, protocol, out) for i, q in enumerate(quotas)]
+            for future in as_completed(futures):
+                bar.update(future.result().written)
+            round_results = [f.result() for f in futures]  # in simulation order
+            written = sum(r.written for r in round_results)
+            if written == 0:
+                raise RuntimeError("a whole round of simulations produced no window; check the SUMO installation")
+            results.extend(round_results)
+            remaining -= written
+            next_index += count
+    bar.close()
+    total = sum(r.written for r in results)
+    cpu = sum(r.seconds for r in results)
+    return {
+        "scenarios": total,
+        "simulations": len(results),
+        "protocol": protocol.name,
+        "seed": seed,
+        "agents_per_scenario": sum(r.agents for r in results) / max(total, 1),
+        "turning_share": sum(r.turning for r in results) / max(total, 1),
+        "networks": {kind: sum(r.network == kind for r in results) for kind in ("rand", "grid", "spider")},
+        "cpu_seconds": cpu,
+        "wall_seconds": time.perf_counter() - wall,
+        "scenarios_per_cpu_minute": total / (cpu / 60) if cpu else float("nan"),
+        "cpu_seconds_per_scenario": cpu / max(total, 1),
+    }

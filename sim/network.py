@@ -1,0 +1,104 @@
+"""Random road networks with netgenerate, curved edges, randomised traffic-light offsets.
+
+netgenerate makes straight edges and traffic lights whose plans all start together. We
+export the network as plain XML, give long edges a smooth bulge (sin^2 profile: zero
+offset and zero slope at both ends, so junctions stay clean), shift every traffic
+light's offset at random, and rebuild with netconvert.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from macformer.sim.tools import binary, run
+
+NETWORK_KINDS = ("rand", "grid", "spider")
+CURVE_MIN_LENGTH_M = 80.0
+CURVE_POINTS = 12
+
+
+@dataclass(frozen=True)
+class NetworkSpec:
+    kind: str
+    seed: int
+    lanes: int
+    turn_lanes: int
+    options: tuple[str, ...]
+
+
+def random_spec(rng: np.random.Generator) -> NetworkSpec:
+    kind = NETWORK_KINDS[int(rng.integers(len(NETWORK_KINDS)))]
+    if kind == "rand":
+        options = ("--rand", "--rand.iterations", str(int(rng.integers(40, 120))), "--rand.min-distance", "60",
+                   "--rand.max-distance", str(int(rng.integers(150, 300))), "--rand.min-angle", "35")
+    elif kind == "grid":
+        options = ("--grid", "--grid.x-number", str(int(rng.integers(3, 7))), "--grid.y-number", str(int(rng.integers(3, 7))),
+                   "--grid.x-length", str(int(rng.integers(80, 200))), "--grid.y-length", str(int(rng.integers(80, 200))),
+                   "--grid.attach-length", "100")
+    else:
+        arms = int(rng.integers(4, 8))
+        options = ("--spider", "--spider.arm-number", str(arms), "--spider.circle-number", str(int(rng.integers(2, 5))),
+                   "--spider.space-radius", str(int(rng.integers(80, 160))), *(("--spider.omit-center",) if arms >= 6 else ()))
+    return NetworkSpec(kind, int(rng.integers(1 << 30)), int(rng.integers(1, 4)), int(rng.integers(0, 2)), options)
+
+
+def build_network(spec: NetworkSpec, rng: np.random.Generator, workdir: Path) -> Path:
+    """netgenerate -> plain XML -> curved edges + random TLS offsets -> netconvert. Returns the .net.xml."""
+    workdir = workdir.resolve()
+    raw = workdir / "raw.net.xml"
+    run([binary("netgenerate"), *spec.options, "--seed", str(spec.seed), "--tls.guess", "--turn-lanes", str(spec.turn_lanes),
+         "--default.lanenumber", str(spec.lanes), "--sidewalks.guess", "--junctions.internal-link-detail", "8",
+         "--no-turnarounds", "true", "-o", str(raw)], workdir)
+    run([binary("netconvert"), "--sumo-net-file", str(raw), "--plain-output-prefix", str(workdir / "plain")], workdir)
+    _curve_edges(workdir / "plain.edg.xml", workdir / "plain.nod.xml", rng)
+    _shift_tls_offsets(workdir / "plain.tll.xml", rng)
+    net = workdir / "net.net.xml"
+    inputs = ["--node-files", "plain.nod.xml", "--edge-files", "plain.edg.xml", "--connection-files", "plain.con.xml"]
+    if (workdir / "plain.tll.xml").exists():
+        inputs += ["--tllogic-files", "plain.tll.xml"]
+    if (workdir / "plain.typ.xml").exists():
+        inputs += ["--type-files", "plain.typ.xml"]
+    run([binary("netconvert"), *inputs, "--junctions.internal-link-detail", "8", "--crossings.guess", "--no-turnarounds", "true",
+         "-o", str(net)], workdir)
+    return net
+
+
+def _curve_edges(edge_file: Path, node_file: Path, rng: np.random.Generator) -> None:
+    nodes = {n.get("id"): np.array([float(n.get("x")), float(n.get("y"))]) for n in ET.parse(node_file).getroot().iter("node")}
+    tree = ET.parse(edge_file)
+    bulge: dict[tuple[str, str], float] = {}  # one amplitude per node pair, so both directions share a shape
+    for edge in tree.getroot().iter("edge"):
+        start, end = edge.get("from"), edge.get("to")
+        if start not in nodes or end not in nodes or edge.get("shape"):
+            continue
+        a, b = nodes[start], nodes[end]
+        length = float(np.linalg.norm(b - a))
+        if length < CURVE_MIN_LENGTH_M:
+            continue
+        key = (min(start, end), max(start, end))
+        if key not in bulge:
+            bulge[key] = float(rng.uniform(-0.12, 0.12)) * length if rng.random() < 0.7 else 0.0
+        if bulge[key] == 0.0:
+            continue
+        p, q = (nodes[key[0]], nodes[key[1]])
+        s = np.linspace(0.0, 1.0, CURVE_POINTS)
+        normal = np.array([-(q - p)[1], (q - p)[0]]) / length
+        points = p[None] + s[:, None] * (q - p)[None] + (bulge[key] * np.sin(np.pi * s) ** 2)[:, None] * normal[None]
+        if start != key[0]:
+            points = points[::-1]
+        edge.set("shape", " ".join(f"{x:.2f},{y:.2f}" for x, y in points))
+    tree.write(edge_file)
+
+
+def _shift_tls_offsets(tll_file: Path, rng: np.random.Generator) -> None:
+    if not tll_file.exists():
+        return
+    tree = ET.parse(tll_file)
+    for logic in tree.getroot().iter("tlLogic"):
+        cycle = sum(float(phase.get("duration")) for phase in logic.iter("phase"))
+        logic.set("offset", f"{rng.uniform(0, max(cycle, 1.0)):.1f}")
+    tree.write(tll_file)

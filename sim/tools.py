@@ -1,0 +1,34 @@
+"""Where SUMO's binaries and tools are, and running them with clear errors."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+
+def sumo_home() -> Path:
+    try:
+        import sumo  # the eclipse-sumo wheel; importing it sets SUMO_HOME
+    except ImportError:
+        raise SystemExit("scenario generation needs SUMO: pip install 'macformer[sim]'") from None
+    return Path(sumo.SUMO_HOME)
+
+
+def binary(name: str) -> str:
+    return str(sumo_home() / "bin" / name)
+
+
+def tool(name: str) -> list[str]:
+    return [sys.executable, str(sumo_home() / "tools" / name)]
+
+
+def run(command: list[str], cwd: Path) -> None:
+    """Run a SUMO program; on failure raise with the end of its output."""
+    env = dict(os.environ, SUMO_HOME=str(sumo_home()))
+    result = subprocess.run(command, cwd=cwd, capture_output=True, text=True, env=env)
+    if result.returncode != 0:
+        tail = (result.stderr or result.stdout).strip().splitlines()[-5:]
+        program = Path(command[1] if command[0] == sys.executable else command[0]).name
+        raise RuntimeError(f"{program} failed: " + " | ".join(tail))

@@ -1,0 +1,72 @@
+"""Traffic for one simulation: vehicle types with varied drivers, random trips, one SUMO run.
+
+Settings that matter at 10 Hz (measured on this project's machines): step length 0.1 s;
+lane changes take 2 s (`--lanechange.duration 2`; SUMO's default moves a car one lane
+width in one step); EIDM car following (the default Krauss model is jerky at 0.1 s);
+floating-car data written as parquet (about 10x faster to read than XML).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from macformer.sim.tools import binary, run, tool
+
+# SUMO vehicle type -> AV2 object type.
+OBJECT_TYPE = {"car": "vehicle", "aggressive": "vehicle", "bus": "bus", "bike": "cyclist"}
+
+
+@dataclass(frozen=True)
+class TrafficSpec:
+    seed: int
+    duration_s: float
+    car_density: float  # vehicles per hour per km of road (randomTrips --insertion-density)
+    lengths: dict  # vehicle type -> length in metres (needed to move SUMO's front bumper to the centre)
+    vtypes_xml: str
+
+
+def random_traffic(rng: np.random.Generator, duration_s: float) -> TrafficSpec:
+    """Driver parameters vary per simulation: speed factors, headways, acceleration, lane-change eagerness."""
+    car_length = round(float(rng.uniform(4.2, 5.0)), 2)
+    lengths = {"car": car_length, "aggressive": car_length, "bus": 12.0, "bike": 1.6}
+    mean_speed = rng.uniform(0.95, 1.15)
+    car = (f'<vType id="car" vClass="passenger" carFollowModel="EIDM" length="{car_length}" '
+           f'tau="{rng.uniform(0.9, 1.6):.2f}" accel="{rng.uniform(1.8, 3.0):.2f}" decel="4.5" '
+           f'speedFactor="normc({mean_speed:.2f},0.10,0.70,1.50)" lcAssertive="{rng.uniform(1.0, 2.0):.2f}" '
+           f'lcSpeedGain="{rng.uniform(1.0, 3.0):.2f}" probability="0.8"/>')
+    aggressive = (f'<vType id="aggressive" vClass="passenger" carFollowModel="EIDM" length="{car_length}" '
+                  f'tau="{rng.uniform(0.6, 0.9):.2f}" accel="3.5" decel="6.0" speedFactor="normc(1.25,0.10,0.90,1.60)" '
+                  f'lcAssertive="3.0" lcSpeedGain="5.0" lcCooperative="0.3" probability="0.2"/>')
+    xml = ("<additional>\n"
+           f'  <vTypeDistribution id="cars">\n    {car}\n    {aggressive}\n  </vTypeDistribution>\n'
+           '  <vType id="bus" vClass="bus" carFollowModel="EIDM" length="12.0" tau="1.5" accel="1.2" decel="4.0"/>\n'
+           '  <vType id="bike" vClass="bicycle" carFollowModel="EIDM" length="1.6" maxSpeed="6.0" tau="1.2"/>\n'
+           "</additional>\n")
+    return TrafficSpec(int(rng.integers(1 << 30)), duration_s, float(rng.uniform(40, 110)), lengths, xml)
+
+
+def simulate(net: Path, spec: TrafficSpec, workdir: Path) -> tuple[Path, Path]:
+    """Write trips, run SUMO; returns (vehicle FCD parquet, person FCD parquet)."""
+    workdir, net = workdir.resolve(), net.resolve()
+    (workdir / "vtypes.add.xml").write_text(spec.vtypes_xml)
+    end = str(spec.duration_s)
+    trips = {
+        "cars.trips.xml": ["--insertion-density", f"{spec.car_density:.1f}", "--fringe-factor", "5", "--prefix", "car",
+                           "--trip-attributes", 'type="cars"'],
+        "buses.trips.xml": ["--period", "20", "--prefix", "bus", "--trip-attributes", 'type="bus"'],
+        "bikes.trips.xml": ["--period", "8", "--prefix", "bike", "--trip-attributes", 'type="bike"'],
+        "persons.trips.xml": ["--pedestrians", "--period", "4", "--prefix", "ped"],
+    }
+    for index, (name, options) in enumerate(trips.items()):
+        run([*tool("randomTrips.py"), "-n", str(net), "-o", name, "-r", name.replace(".trips", ".rou"), "--seed",
+             str(spec.seed + index), "--end", end, "--min-distance", "200", *options], workdir)
+    vehicles, persons = workdir / "fcd.parquet", workdir / "persons.parquet"
+    routes = ",".join(name.replace(".trips", ".rou") for name in trips)
+    run([binary("sumo"), "-n", str(net), "-a", "vtypes.add.xml", "-r", routes, "--step-length", "0.1", "--lanechange.duration", "2",
+         "--begin", "0", "--end", end, "--seed", str(spec.seed), "--time-to-teleport", "60", "--ignore-route-errors",
+         "--no-step-log", "--no-warnings", "--duration-log.disable", "--fcd-output", str(vehicles),
+         "--person-fcd-output", str(persons), "--fcd-output.attributes", "x,y,angle,type,speed,lane,pos"], workdir)
+    return vehicles, persons

@@ -1,0 +1,153 @@
+"""The SUMO training-data engine: AV2 round trip, geometry, determinism."""
+
+import hashlib
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+pytest.importorskip("sumo", reason="the sim extra (eclipse-sumo) is not installed")
+
+from macformer.data import AV1, iter_scenario_dirs, read_scenario  # noqa: E402
+from macformer.sim.convert import front_to_centre, lane_map_from_net, tracks_from_fcd, yaw_from_sumo_angle  # noqa: E402
+from macformer.sim.generate import generate  # noqa: E402
+from macformer.sim.network import build_network, random_spec  # noqa: E402
+from macformer.sim.traffic import random_traffic, simulate  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sumo") / "data"
+    summary = generate(out, 8, seed=11, protocol=AV1, workers=1, progress=False)
+    return out, summary
+
+
+@pytest.fixture(scope="module")
+def simulation(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("sim")
+    rng = np.random.default_rng(7)
+    net = build_network(random_spec(rng), rng, workdir)
+    traffic = random_traffic(rng, 80.0)
+    vehicles, persons = simulate(net, traffic, workdir)
+    return net, traffic, vehicles, persons
+
+
+def _point_to_polyline(points, polyline):
+    """Distance of each point [N, 2] to the polyline [P, 2] (exact, segment projection)."""
+    a, b = polyline[:-1], polyline[1:]
+    ab = b - a
+    t = np.clip(((points[:, None] - a[None]) * ab[None]).sum(-1) / np.maximum((ab**2).sum(-1), 1e-12)[None], 0, 1)
+    closest = a[None] + t[..., None] * ab[None]
+    return np.linalg.norm(points[:, None] - closest, axis=-1).min(1)
+
+
+def test_generated_scenarios_round_trip_through_the_av2_reader(dataset):
+    out, summary = dataset
+    folders = list(iter_scenario_dirs(out))
+    assert len(folders) == summary["scenarios"] == 8
+    for folder in folders:
+        scenario = read_scenario(folder)
+        assert scenario.num_timesteps == 50 and scenario.num_observed == 20
+        focal = scenario.tracks.index(scenario.focal_track_id)
+        assert scenario.tracks.categories[focal] == 3 and scenario.tracks.valid[focal].all()
+        moved = np.linalg.norm(scenario.tracks.position[focal, -1] - scenario.tracks.position[focal, 0])
+        assert moved > 2.0
+        assert "AV" in scenario.tracks.ids
+        assert set(scenario.tracks.object_types) <= {"vehicle", "bus", "cyclist", "pedestrian"}
+        assert len(scenario.lane_map.lanes) > 0
+        assert any(lane.is_intersection for lane in scenario.lane_map.lanes.values())
+    assert 0.0 < summary["turning_share"] <= 1.0
+
+
+def test_focal_tracks_lie_on_centerlines(dataset):
+    out, _ = dataset
+    distances = []
+    for folder in iter_scenario_dirs(out):
+        scenario = read_scenario(folder)
+        focal = scenario.tracks.position[scenario.tracks.index(scenario.focal_track_id)]
+        per_lane = [_point_to_polyline(focal, lane.centerline[:, :2]) for lane in scenario.lane_map.lanes.values()]
+        distances.append(np.min(per_lane, axis=0))
+    median = float(np.median(np.concatenate(distances)))
+    assert median < 0.5, median
+
+
+def test_same_seed_gives_byte_identical_files_whatever_the_workers(dataset, tmp_path):
+    out, _ = dataset
+    again = tmp_path / "again"
+    generate(again, 8, seed=11, protocol=AV1, workers=2, progress=False)
+
+    def digest(root):
+        return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+
+    assert digest(again) == digest(out)
+    other = tmp_path / "other"
+    generate(other, 2, seed=12, protocol=AV1, workers=1, progress=False)
+    assert set(digest(other).values()).isdisjoint(digest(out).values())
+
+
+def test_sumo_angle_and_front_bumper_conversion():
+    yaw = yaw_from_sumo_angle(np.array([0.0, 90.0, 180.0, 270.0]))  # north, east, south, west
+    np.testing.assert_allclose(np.cos(yaw), [0, 1, 0, -1], atol=1e-12)
+    np.testing.assert_allclose(np.sin(yaw), [1, 0, -1, 0], atol=1e-12)
+    x, y = front_to_centre(np.array([10.0]), np.array([20.0]), yaw[:1], np.array([5.0]))  # heading north
+    np.testing.assert_allclose([x[0], y[0]], [10.0, 17.5])
+
+
+def test_vehicle_centres_sit_half_a_length_behind_sumos_front_position(simulation):
+    """On straight lanes, SUMO's `pos` (front bumper along the lane) = our centre's lane position + length/2."""
+    import sumolib
+
+    net_path, traffic, vehicles, persons = simulation
+    net = sumolib.net.readNet(str(net_path), withInternal=True)
+    tracks = tracks_from_fcd(vehicles, persons, traffic.lengths)
+    rows = pq.read_table(vehicles).to_pydict()
+    index = {track_id: i for i, track_id in enumerate(tracks.ids)}
+    checked = 0
+    for k in range(0, len(rows["vehicle_id"]), 37):
+        lane = net.getLane(rows["vehicle_lane"][k])
+        shape = np.array(lane.getShape())
+        if len(shape) != 2 or lane.getEdge().getFunction() == "internal" or rows["vehicle_id"][k] not in index:
+            continue
+        length = traffic.lengths[rows["vehicle_type"][k]]
+        front = rows["vehicle_pos"][k]
+        if front < length + 1 or front > lane.getLength() - 1:
+            continue  # the centre would lie on the previous lane
+        step = round(rows["timestep_time"][k] / 0.1)
+        centre = tracks.position[index[rows["vehicle_id"][k]], step]
+        direction = (shape[1] - shape[0]) / np.linalg.norm(shape[1] - shape[0])
+        along = float((centre - shape[0]) @ direction) * lane.getLength() / np.linalg.norm(shape[1] - shape[0])
+        assert along == pytest.approx(front - length / 2, abs=0.15)
+        checked += 1
+    assert checked > 20
+
+
+def test_lane_map_of_a_network(simulation):
+    net_path = simulation[0]
+    lane_map, ids = lane_map_from_net(net_path)
+    import sumolib
+
+    lane_map.validate()  # every reference points to a lane in the map
+    net = sumolib.net.readNet(str(net_path), withInternal=True)
+    sidewalks = [lane.getID() for edge in net.getEdges() for lane in edge.getLanes() if lane.getPermissions() == {"pedestrian"}]
+    assert sidewalks and not set(sidewalks) & set(ids)  # sidewalks are not lanes of the map
+    internal = [lane_map.lanes[i] for sumo_id, i in ids.items() if sumo_id.startswith(":")]
+    assert internal and all(lane.predecessors and lane.successors for lane in internal)
+    widths = [np.linalg.norm(lane.left_boundary[0, :2] - lane.right_boundary[0, :2]) for lane in lane_map.lanes.values()]
+    assert 2.0 < np.median(widths) < 4.5
+
+
+def test_generate_command(tmp_path):
+    summary_file = tmp_path / "summary.json"
+    result = subprocess.run(
+        [sys.executable, "-m", "macformer", "generate", "--out", str(tmp_path / "d"), "--scenarios", "3", "--seed", "4",
+         "--workers", "1", "--summary", str(summary_file)],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "wrote 3 av1 scenarios" in result.stdout
+    summary = json.loads(summary_file.read_text())
+    assert summary["scenarios"] == 3 and summary["scenarios_per_cpu_minute"] > 0
+    assert len(list(iter_scenario_dirs(tmp_path / "d"))) == 3
