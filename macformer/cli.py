@@ -116,6 +116,14 @@ def cmd_generate(args) -> None:
         Path(args.summary).write_text(json.dumps(summary, indent=2) + "\n")
 
 
+def cmd_train(args) -> None:
+    try:
+        from macformer.model.train import main as train_main
+    except ImportError:
+        raise SystemExit("training needs torch: pip install 'macformer[train]'") from None
+    train_main(args.arguments)
+
+
 def cmd_info(args) -> None:
     try:
         from macformer.model.config import PAPER_PARAMETERS, preset
@@ -180,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     generate.add_argument("--summary", help="also write the summary as JSON to this file")
     generate.set_defaults(run=cmd_generate)
 
+    commands.add_parser("train", help="train MacFormer (see macformer train --help)", add_help=False)
+
     info = commands.add_parser("info", help="parameter counts of the presets next to the paper's")
     info.add_argument("--protocol", choices=("av1", "av2"), default="av1")
     info.set_defaults(run=cmd_info)
@@ -187,7 +197,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser()
+    if argv[:1] == ["train"]:  # the trainer has its own parser (it is also run by torchrun)
+        args = argparse.Namespace(run=cmd_train, arguments=argv[1:])
+    else:
+        args = parser.parse_args(argv)
     try:
         args.run(args)
     except ScenarioError as error:

@@ -75,6 +75,7 @@ def select_segments(
     diff = lane_points[:, None, :, :, :2] - origin[:, :, None, None, :]  # [G, B, S, P, 2]
     distance = torch.linalg.vector_norm(diff, dim=-1)
     distance = torch.where(lane_valid[:, None], distance, torch.full_like(distance, float("inf"))).amin(dim=-1)  # [G, B, S]
+    k = min(k, distance.shape[-1])  # a trimmed pool (training batches) may hold fewer than k slots
     nearest, index = torch.topk(distance, k, dim=-1, largest=False, sorted=True)  # [G, B, k]
     return index, (nearest <= radius) & present[..., None]
 

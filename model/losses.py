@@ -8,8 +8,9 @@ L = L_primary + L_couple + L_capture, with
             mode closest to the ground truth)
   L_couple  = ||R - R_gt||^2 with R_gt = phi(Y_gt, M)   (coupled motion task)
   L_capture = smooth-L1(J - Y_gt[x, y])                  (motion capture task)
-Each term is averaged over the targets that count (`loss_mask`) and their observed
-future steps.
+Each term is first averaged within a target (over its observed future steps and
+segments), then over the targets that count (`loss_mask`), so every target weighs the
+same and data-parallel ranks with equal batch sizes average to the single-process loss.
 """
 
 from __future__ import annotations
@@ -41,9 +42,12 @@ def local_future(agent_future: Tensor, future_valid: Tensor, outputs: dict) -> t
     return torch.where(valid[..., None], states, torch.zeros_like(states)), valid, future[..., :2]
 
 
-def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:
+def _masked_mean(values: Tensor, mask: Tensor, dims: tuple[int, ...] | None = None) -> Tensor:
+    """Mean of values where mask, over `dims` (all if None); 0 where nothing is masked in."""
     weights = mask.to(values.dtype)
-    return (values * weights).sum() / weights.sum().clamp(min=1.0)
+    if dims is None:
+        return (values * weights).sum() / weights.sum().clamp(min=1.0)
+    return (values * weights).sum(dims) / weights.sum(dims).clamp(min=1.0)
 
 
 def gmm_and_margin(local_states: Tensor, probabilities: Tensor, target: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -75,7 +79,7 @@ def mtos_loss(outputs: dict, agent_future: Tensor, future_valid: Tensor, loss_ma
 
     step_mask = valid & counts[..., None]  # [G, Bt, f]
     capture = F.smooth_l1_loss(outputs["motion_capture"], target[..., :2], reduction="none", beta=1.0).sum(-1)  # [G, Bt, f]
-    terms["capture"] = _masked_mean(capture, step_mask)
+    terms["capture"] = _masked_mean(_masked_mean(capture, step_mask, dims=(-1,)), counts)
     if config.capture_loss:
         total = total + terms["capture"]
 
@@ -83,7 +87,7 @@ def mtos_loss(outputs: dict, agent_future: Tensor, future_valid: Tensor, loss_ma
     with torch.no_grad():
         coupled_target, coupled_valid = geometry.relative_motions(future_xy, step_mask, geo["segment_xy"], geo["map_valid"], geo["heading"])
     couple = ((outputs["coupled_motion"] - coupled_target) ** 2).sum(-1)  # [G, Bt, M, f]
-    terms["couple"] = _masked_mean(couple, coupled_valid)
+    terms["couple"] = _masked_mean(_masked_mean(couple, coupled_valid, dims=(-2, -1)), counts & coupled_valid.flatten(-2).any(-1))
     if config.couple_loss:
         total = total + terms["couple"]
     terms["total"] = total

@@ -213,7 +213,10 @@ class MacFormer(nn.Module):
         refs = self.references(segments, segment_mask, target)  # F_psi [N, T, K, D]
         decoder_input = self.decoder_in(torch.cat([refs[:, h:], z_pooled[:, :, None].expand(-1, -1, k, -1)], dim=-1))
         hidden, _ = self.decoder_lstm(decoder_input.transpose(1, 2).reshape(n * k, f, -1))  # over the f steps
-        local_states = self.decoder_out(hidden).reshape(g, bt, k, f, 5)  # Y in each target's frame
+        steps = self.decoder_out(hidden).reshape(g, bt, k, f, 5)
+        # Positions are the running sum of per-step displacements (each point builds on the
+        # previous ones, and holding a velocity is the easy case); cos a, sin a, v are direct.
+        local_states = torch.cat([torch.cumsum(steps[..., :2], dim=-2), steps[..., 2:]], dim=-1)  # Y in each target's frame
         probabilities = torch.softmax(self.probability_head(refs.mean(dim=1))[..., 0], dim=-1).reshape(g, bt, k)
         trajectories = geometry.from_frame(local_states[..., :2], geo["origin"], geo["heading"])  # [G, Bt, K, f, 2]
         return {

@@ -1,0 +1,170 @@
+"""Training data: AV2 folders -> a cache of array shards -> padded batches.
+
+One sample = one target agent of one scenario window, packed by the runtime's own
+`pack_batches` (so training and serving can never disagree about features) and then
+trimmed without changing what the model computes for that target: only real agent slots
+are kept, and only the pool segments the target can see (its 128 nearest within 50 m).
+Batches pad agents and segments to the largest sample in the batch; masked slots do not
+change the target's outputs.
+
+Shards are compressed .npz files of concatenated samples with offsets; building them runs
+in parallel with a progress bar, and a finished cache is reused (its settings are checked).
+"""
+
+from __future__ import annotations
+
+import json
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from macformer.data import cut_window, get_protocol, load_scenario
+from macformer.evaluation.runner import evaluation_targets, scenario_paths
+from macformer.runtime.batching import pack_batches
+from macformer.runtime.geometry import agent_frames, select_segments
+
+ARRAYS = ("agent_history", "agent_valid", "agent_future", "future_valid", "lane_points", "lane_valid")
+AGENT_ARRAYS, LANE_ARRAYS = ARRAYS[:4], ARRAYS[4:]
+SHARD_SIZE = 2000
+CACHE_VERSION = 1
+
+
+def samples_of_scenario(path: Path, protocol_name: str, targets: str) -> list[dict]:
+    """Trimmed single-target samples of one scenario (targets: 'focal' or 'scored')."""
+    window = cut_window(load_scenario(path), get_protocol(protocol_name))
+    samples = []
+    for target in evaluation_targets(window, targets):
+        (batch,) = pack_batches(window, targets=[target])
+        real = batch.track_index >= 0
+        origin, _ = agent_frames(batch.agent_history[:1], batch.agent_valid[:1])
+        index, selected = select_segments(batch.lane_points, batch.lane_valid, origin, batch.agent_valid[:1].any(1))
+        seen = np.sort(index[0][selected[0]])
+        samples.append({
+            "agent_history": batch.agent_history[real],
+            "agent_valid": batch.agent_valid[real],
+            "agent_future": batch.agent_future[real],
+            "future_valid": batch.future_valid[real],
+            "lane_points": batch.lane_points[seen],
+            "lane_valid": batch.lane_valid[seen],
+        })
+    return samples
+
+
+def _write_shard(path: Path, samples: list[dict]) -> None:
+    arrays = {name: np.concatenate([s[name] for s in samples]) for name in ARRAYS}
+    arrays["agent_offsets"] = np.cumsum([0] + [len(s["agent_history"]) for s in samples])
+    arrays["lane_offsets"] = np.cumsum([0] + [len(s["lane_points"]) for s in samples])
+    np.savez_compressed(path, **arrays)
+
+
+def build_cache(data: list[str | Path], cache: Path, protocol: str, targets: str = "focal", workers: int = 1,
+                limit: int | None = None) -> dict:
+    """Preprocess every scenario under `data` once; returns the cache's manifest."""
+    settings = {"version": CACHE_VERSION, "data": [str(Path(d).resolve()) for d in data], "protocol": protocol,
+                "targets": targets, "limit": limit}
+    manifest_path = cache / "manifest.json"
+    if manifest_path.exists():
+        manifest = json.loads(manifest_path.read_text())
+        if manifest["settings"] == settings:
+            return manifest
+        raise ValueError(f"{cache} holds a cache built with other settings ({manifest['settings']}); use another --cache folder")
+    cache.mkdir(parents=True, exist_ok=True)
+    paths = scenario_paths(data, limit)
+    buffer, shards, count = [], [], 0
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        results = pool.map(samples_of_scenario, paths, [protocol] * len(paths), [targets] * len(paths), chunksize=16)
+        for samples in tqdm(results, total=len(paths), desc=f"cache {cache.name}", unit="scenario"):
+            buffer.extend(samples)
+            if len(buffer) >= SHARD_SIZE:
+                shards.append(f"shard-{len(shards):04d}.npz")
+                _write_shard(cache / shards[-1], buffer)
+                count += len(buffer)
+                buffer = []
+    if buffer:
+        shards.append(f"shard-{len(shards):04d}.npz")
+        _write_shard(cache / shards[-1], buffer)
+        count += len(buffer)
+    manifest = {"settings": settings, "scenarios": len(paths), "samples": count, "shards": shards}
+    manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
+    return manifest
+
+
+@dataclass
+class SampleSet:
+    """All samples of a cache in memory: concatenated arrays plus offsets."""
+
+    arrays: dict[str, np.ndarray]
+    agent_offsets: np.ndarray  # [n + 1]
+    lane_offsets: np.ndarray  # [n + 1]
+
+    def __len__(self) -> int:
+        return len(self.agent_offsets) - 1
+
+    @classmethod
+    def load(cls, cache: Path) -> "SampleSet":
+        manifest = json.loads((cache / "manifest.json").read_text())
+        shards = [np.load(cache / shard) for shard in manifest["shards"]]
+        return cls.concatenate([cls({name: p[name] for name in ARRAYS}, p["agent_offsets"], p["lane_offsets"]) for p in shards])
+
+    @classmethod
+    def concatenate(cls, sets: list["SampleSet"]) -> "SampleSet":
+        arrays = {name: np.concatenate([s.arrays[name] for s in sets]) for name in ARRAYS}
+        agent, lane = [np.zeros(1, np.int64)], [np.zeros(1, np.int64)]
+        for s in sets:
+            agent.append(s.agent_offsets[1:] + agent[-1][-1])
+            lane.append(s.lane_offsets[1:] + lane[-1][-1])
+        return cls(arrays, np.concatenate(agent), np.concatenate(lane))
+
+    def head(self, n: int) -> "SampleSet":
+        """The first n samples."""
+        n = min(n, len(self))
+        a, c = self.agent_offsets[n], self.lane_offsets[n]
+        arrays = {name: self.arrays[name][:a] if name in AGENT_ARRAYS else self.arrays[name][:c] for name in ARRAYS}
+        return SampleSet(arrays, self.agent_offsets[: n + 1], self.lane_offsets[: n + 1])
+
+    def sample(self, i: int) -> dict[str, np.ndarray]:
+        a, b = self.agent_offsets[i], self.agent_offsets[i + 1]
+        c, d = self.lane_offsets[i], self.lane_offsets[i + 1]
+        return {name: self.arrays[name][a:b] if name in AGENT_ARRAYS else self.arrays[name][c:d] for name in ARRAYS}
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """Robustness augmentation of the history (the paper's imperfect-tracklet setting)."""
+
+    drop_frames: float = 0.0  # probability that each observed history frame goes missing
+    position_noise_m: float = 0.0  # std of Gaussian noise on observed history positions
+
+    def apply(self, sample: dict, rng: np.random.Generator) -> dict:
+        if not (self.drop_frames or self.position_noise_m):
+            return sample
+        history, valid = sample["agent_history"].copy(), sample["agent_valid"].copy()
+        if self.drop_frames:
+            valid &= rng.random(valid.shape) >= self.drop_frames
+            # An agent that lost every frame keeps its latest one: it stays observed (the target must).
+            original = sample["agent_valid"]
+            latest = original.shape[1] - 1 - np.argmax(original[:, ::-1], axis=1)
+            lost = original.any(1) & ~valid.any(1)
+            valid[np.flatnonzero(lost), latest[lost]] = True
+        if self.position_noise_m:
+            history[..., :2] += rng.normal(0.0, self.position_noise_m, history[..., :2].shape).astype(history.dtype)
+        history[~valid] = 0.0
+        return {**sample, "agent_history": history, "agent_valid": valid}
+
+
+def collate(samples: list[dict]) -> dict[str, np.ndarray]:
+    """Pad to the largest sample: agents [G, A, ...], lanes [G, S, P, 15]; the target is slot 0."""
+    a = max(len(s["agent_history"]) for s in samples)
+    s_max = max(1, max(len(s["lane_points"]) for s in samples))
+    out = {}
+    for name in ARRAYS:
+        width = a if name in AGENT_ARRAYS else s_max
+        first = samples[0][name]
+        batch = np.zeros((len(samples), width) + first.shape[1:], first.dtype)
+        for i, sample in enumerate(samples):
+            batch[i, : len(sample[name])] = sample[name]
+        out[name] = batch
+    return out

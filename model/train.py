@@ -1,0 +1,241 @@
+"""`macformer train`: MTOS training with validation, checkpoints, exact resume and DDP.
+
+    macformer train --data DIR [DIR ...] --val DIR --preset S --protocol av1 --out runs/NAME
+    torchrun --nproc_per_node 2 -m macformer.model.train --data ... (data parallel; gloo on CPU, nccl on GPU)
+
+Everything random is derived from (seed, epoch, step): the epoch's sample order from
+(seed, epoch), each batch's augmentation from (seed, step). A run resumed from a
+checkpoint therefore continues exactly as if it had not stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from macformer.evaluation.metrics import agent_metrics, summarise
+from macformer.model.checkpoint import load_checkpoint, save_checkpoint
+from macformer.model.config import preset
+from macformer.model.dataset import Augmentation, SampleSet, build_cache, collate
+from macformer.model.losses import mtos_loss
+from macformer.model.macformer import MacFormer, count_parameters
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="macformer train", description="train MacFormer with MTOS")
+    p.add_argument("--data", nargs="+", required=True, help="AV2 dataset folder(s) to train on")
+    p.add_argument("--val", nargs="+", required=True, help="AV2 dataset folder(s) to validate on (focal agents)")
+    p.add_argument("--out", required=True, help="run folder: checkpoints, log.jsonl, config")
+    p.add_argument("--preset", choices=("S", "L"), default="S")
+    p.add_argument("--dim", type=int, default=None, help="override the preset's D (quick experiments and tests)")
+    p.add_argument("--protocol", choices=("av1", "av2"), default="av1")
+    p.add_argument("--targets", choices=("focal", "scored"), default="focal", help="training targets per scenario")
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--batch-size", type=int, default=32, help="global batch (split across DDP ranks)")
+    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (Adam, warm-up then cosine decay)")
+    p.add_argument("--warmup-steps", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
+    p.add_argument("--cache", default=None, help="cache folder (default: <out>/cache)")
+    p.add_argument("--cache-workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--limit", type=int, default=None, help="use only the first N scenarios of each --data folder set")
+    p.add_argument("--drop-frames", type=float, default=0.0, help="augmentation: drop each history frame with this probability")
+    p.add_argument("--position-noise", type=float, default=0.0, help="augmentation: std (m) of history position noise")
+    p.add_argument("--init", default=None, help="start from this checkpoint's weights (fine-tuning)")
+    p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
+    p.add_argument("--val-every", type=int, default=None, help="validate every N steps (default: every epoch)")
+    p.add_argument("--val-limit", type=int, default=None, help="validate on the first N validation samples only")
+    p.add_argument("--log-every", type=int, default=20)
+    p.add_argument("--save-every", type=int, default=200, help="also save last.pt every N steps")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (tests, budgets)")
+    p.add_argument("--no-couple-loss", action="store_true", help="MTOS ablation: without L_couple")
+    p.add_argument("--no-capture-loss", action="store_true", help="MTOS ablation: without L_capture")
+    return p
+
+
+def _distributed() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if torch.cuda.is_available() and os.environ.get("MACFORMER_DEVICE") == "cuda" else "gloo")
+    return (dist.get_rank(), world) if world > 1 else (0, 1)
+
+
+def _to_tensors(batch: dict, device) -> dict:
+    return {name: torch.from_numpy(value).to(device) for name, value in batch.items()}
+
+
+def _forward_loss(model, batch: dict, config) -> dict:
+    g = batch["agent_history"].shape[0]
+    slots = torch.zeros(g, 1, dtype=torch.long, device=batch["agent_history"].device)
+    outputs = model(batch["agent_history"], batch["agent_valid"], batch["lane_points"], batch["lane_valid"], target_slots=slots)
+    mask = torch.ones(g, 1, dtype=torch.bool, device=slots.device)
+    return mtos_loss(outputs, batch["agent_future"], batch["future_valid"], mask, config)
+
+
+@torch.no_grad()
+def validate(model, samples: SampleSet, device, batch_size: int = 64) -> dict:
+    """Focal-agent metrics on the validation samples (packing frame; the target is slot 0)."""
+    model.eval()
+    per_agent = []
+    for start in range(0, len(samples), batch_size):
+        batch = collate([samples.sample(i) for i in range(start, min(start + batch_size, len(samples)))])
+        tensors = _to_tensors(batch, device)
+        g = tensors["agent_history"].shape[0]
+        out = model(tensors["agent_history"], tensors["agent_valid"], tensors["lane_points"], tensors["lane_valid"],
+                    target_slots=torch.zeros(g, 1, dtype=torch.long, device=device))
+        truth, valid = batch["agent_future"][:, 0, :, :2], batch["future_valid"][:, 0]
+        keep = valid[:, -1]
+        per_agent.append(agent_metrics(out["trajectories"][:, 0].double().cpu().numpy()[keep],
+                                       out["probabilities"][:, 0].double().cpu().numpy()[keep], truth[keep], valid[keep]))
+    model.train()
+    merged = {key: np.concatenate([p[key] for p in per_agent]) for key in per_agent[0]}
+    return summarise(merged, model.config.num_modes)
+
+
+class Trainer:
+    def __init__(self, args, train_set: SampleSet, val_set: SampleSet, rank: int, world: int):
+        self.args, self.train_set, self.val_set, self.rank, self.world = args, train_set, val_set, rank, world
+        self.device = torch.device(args.device)
+        self.out = Path(args.out)
+        overrides = {"dim": args.dim} if args.dim else {}
+        self.config = preset(args.preset, protocol=args.protocol, couple_loss=not args.no_couple_loss,
+                             capture_loss=not args.no_capture_loss, **overrides)
+        torch.manual_seed(args.seed)
+        self.model = MacFormer(self.config).to(self.device)
+        if args.init:
+            initial, _ = load_checkpoint(args.init)
+            self.model.load_state_dict(initial.state_dict())
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=args.lr)
+        self.steps_per_epoch = len(train_set) // args.batch_size
+        if self.steps_per_epoch == 0:
+            raise SystemExit(f"--batch-size {args.batch_size} is larger than the {len(train_set)} training samples")
+        self.schedule_steps = self.steps_per_epoch * args.epochs  # the LR schedule spans all epochs
+        self.total_steps = min(self.schedule_steps, args.max_steps) if args.max_steps else self.schedule_steps
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
+        self.step, self.best = 0, math.inf
+        self.augmentation = Augmentation(args.drop_frames, args.position_noise)
+        self.ddp = torch.nn.parallel.DistributedDataParallel(self.model) if world > 1 else None
+        if args.resume:
+            self._resume(self.out / "last.pt")
+
+    def _lr_factor(self, step: int) -> float:
+        warmup = max(1, self.args.warmup_steps)
+        if step < warmup:
+            return (step + 1) / warmup
+        progress = (step - warmup) / max(1, self.schedule_steps - warmup)
+        return 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+    def _batch(self, step: int) -> dict:
+        """This rank's share of global batch `step`, augmented with an RNG derived from (seed, step)."""
+        epoch, position = divmod(step, self.steps_per_epoch)
+        order = np.random.default_rng([self.args.seed, epoch]).permutation(len(self.train_set))
+        indices = order[position * self.args.batch_size : (position + 1) * self.args.batch_size]
+        rng = np.random.default_rng([self.args.seed, 1_000_003, step])
+        samples = [self.augmentation.apply(self.train_set.sample(i), rng) for i in indices]  # the same draws on every rank
+        local = np.array_split(np.arange(len(samples)), self.world)[self.rank]
+        return collate([samples[j] for j in local])
+
+    def train(self) -> dict:
+        self.out.mkdir(parents=True, exist_ok=True)
+        log = open(self.out / "log.jsonl", "a") if self.rank == 0 else None
+        if self.rank == 0 and self.step == 0:
+            (self.out / "config.json").write_text(json.dumps({"model": self.config.to_dict(), "args": vars(self.args),
+                                                              "parameters": count_parameters(self.model),
+                                                              "train_samples": len(self.train_set),
+                                                              "val_samples": len(self.val_set)}, indent=2) + "\n")
+        network = self.ddp or self.model
+        bar = tqdm(total=self.total_steps, initial=self.step, desc="train", unit="step", disable=self.rank != 0)
+        started, last = time.perf_counter(), {}
+        while self.step < self.total_steps:
+            batch = _to_tensors(self._batch(self.step), self.device)
+            terms = _forward_loss(network, batch, self.config)
+            self.optimizer.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), 5.0)
+            self.optimizer.step()
+            self.scheduler.step()
+            self.step += 1
+            last = self._global_mean({k: v.detach() for k, v in terms.items()})
+            bar.update(1)
+            bar.set_postfix(loss=f"{last['total']:.3f}")
+            if log and (self.step % self.args.log_every == 0 or self.step == 1):
+                log.write(json.dumps({"step": self.step, "epoch": self.step / self.steps_per_epoch, "lr": self.scheduler.get_last_lr()[0],
+                                      "seconds": time.perf_counter() - started, **last}) + "\n")
+                log.flush()
+            end_of_epoch = self.step % self.steps_per_epoch == 0 or self.step == self.total_steps
+            validation_due = self.step % self.args.val_every == 0 if self.args.val_every else end_of_epoch
+            if self.rank == 0 and (validation_due or self.step == self.total_steps):
+                metrics = validate(self.model, self.val_set, self.device)
+                improved = metrics[f"minFDE{self.config.num_modes}"] < self.best
+                self.best = min(self.best, metrics[f"minFDE{self.config.num_modes}"])
+                log.write(json.dumps({"step": self.step, "epoch": self.step / self.steps_per_epoch, "validation": metrics,
+                                      "seconds": time.perf_counter() - started}) + "\n")
+                log.flush()
+                tqdm.write(f"epoch {self.step / self.steps_per_epoch:.2f}: " + ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()))
+                if improved:
+                    self._save(self.out / "best.pt")
+            if self.rank == 0 and (end_of_epoch or self.step % self.args.save_every == 0):
+                self._save(self.out / "last.pt")
+        bar.close()
+        if log:
+            log.close()
+        return last
+
+    def _global_mean(self, terms: dict) -> dict[str, float]:
+        """Loss terms averaged over ranks: the loss of the whole global batch."""
+        values = torch.stack([terms[k] for k in sorted(terms)]).float()
+        if self.world > 1:
+            dist.all_reduce(values)
+            values /= self.world
+        return {k: float(v) for k, v in zip(sorted(terms), values)}
+
+    def _save(self, path: Path) -> None:
+        save_checkpoint(path, self.model, optimizer=self.optimizer.state_dict(), scheduler=self.scheduler.state_dict(),
+                        step=self.step, best=self.best, args=vars(self.args), torch_rng=torch.get_rng_state())
+
+    def _resume(self, path: Path) -> None:
+        model, checkpoint = load_checkpoint(path, map_location=str(self.device))
+        self.model.load_state_dict(model.state_dict())
+        self.optimizer.load_state_dict(checkpoint["optimizer"])
+        self.scheduler.load_state_dict(checkpoint["scheduler"])
+        self.step, self.best = checkpoint["step"], checkpoint["best"]
+        torch.set_rng_state(checkpoint["torch_rng"])
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    os.environ["MACFORMER_DEVICE"] = args.device
+    rank, world = _distributed()
+    if args.device == "cuda" and world > 1:
+        args.device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
+    cache = Path(args.cache or Path(args.out) / "cache")
+    if rank == 0:  # one process builds the caches; the others wait
+        build_cache(args.data, cache / "train", args.protocol, args.targets, args.cache_workers, args.limit)
+        build_cache(args.val, cache / "val", args.protocol, "focal", args.cache_workers)
+    if world > 1:
+        dist.barrier()
+    val_set = SampleSet.load(cache / "val")
+    if args.val_limit:
+        val_set = val_set.head(args.val_limit)
+    trainer = Trainer(args, SampleSet.load(cache / "train"), val_set, rank, world)
+    final = trainer.train()
+    if rank == 0:
+        print(json.dumps({"step": trainer.step, "final_loss": final, "best_val_minFDE": trainer.best}))
+    if world > 1:
+        dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,104 @@
+"""Training: the cache, loss going down, exact resume, and DDP equal to one process."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import NGSIM_TRAIN, NGSIM_VAL
+from macformer.model.dataset import Augmentation, SampleSet, build_cache, collate, samples_of_scenario
+from macformer.model.train import main as train_main
+
+COMMON = ["--data", str(NGSIM_TRAIN), "--val", str(NGSIM_VAL), "--targets", "scored", "--limit", "2", "--dim", "16",
+          "--batch-size", "4", "--log-every", "1", "--cache-workers", "1", "--warmup-steps", "1",
+          "--val-every", "1000", "--val-limit", "4"]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cache")
+    build_cache([NGSIM_TRAIN], root / "train", "av1", "scored", workers=1, limit=2)
+    build_cache([NGSIM_VAL], root / "val", "av1", "focal", workers=1)
+    return root
+
+
+def _log(run):
+    return [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+
+
+def test_cache_round_trip(cache):
+    samples = SampleSet.load(cache / "train")
+    first_scenario = sorted(NGSIM_TRAIN.iterdir())[0]
+    direct = samples_of_scenario(first_scenario, "av1", "scored")
+    assert len(samples) >= len(direct) > 1
+    for i, expected in enumerate(direct):
+        for name, value in expected.items():
+            np.testing.assert_array_equal(samples.sample(i)[name], value, err_msg=name)
+    assert samples.sample(0)["agent_valid"][0].any()  # slot 0 is the target
+    assert len(SampleSet.load(cache / "val")) == 36
+    # A second build with the same settings reuses the cache; other settings are refused.
+    assert build_cache([NGSIM_TRAIN], cache / "train", "av1", "scored", workers=1, limit=2)["samples"] == len(samples)
+    with pytest.raises(ValueError, match="other settings"):
+        build_cache([NGSIM_TRAIN], cache / "train", "av1", "focal", workers=1, limit=2)
+
+
+def test_collate_pads_and_augmentation_keeps_targets_observed(cache):
+    samples = SampleSet.load(cache / "train")
+    batch = collate([samples.sample(0), samples.sample(1)])
+    assert batch["agent_history"].shape[0] == 2 and batch["lane_points"].shape[2:] == (31, 15)
+    heavy = Augmentation(drop_frames=0.95, position_noise_m=0.5)
+    rng = np.random.default_rng(0)
+    for i in range(10):
+        augmented = heavy.apply(samples.sample(i), rng)
+        original = samples.sample(i)
+        assert (augmented["agent_valid"].any(1) == original["agent_valid"].any(1)).all()  # no agent vanishes
+        assert augmented["agent_valid"].sum() < original["agent_valid"].sum()
+        assert (augmented["agent_history"][~augmented["agent_valid"]] == 0).all()
+
+
+def test_a_few_steps_reduce_the_loss(tmp_path):
+    """Four focal samples, batch 4: every step sees the same batch, so the loss must fall."""
+    run = tmp_path / "run"
+    args = [a if a != "scored" else "focal" for a in COMMON]
+    args[args.index("--limit") + 1] = "4"
+    train_main(args + ["--out", str(run), "--epochs", "30", "--lr", "3e-3", "--cache", str(tmp_path / "cache")])
+    losses = [row["total"] for row in _log(run) if "total" in row]
+    assert len(losses) == 30 and losses[-1] < 0.5 * losses[0], losses
+    assert (run / "best.pt").exists() and (run / "last.pt").exists()
+
+
+def test_resume_restores_the_exact_state(cache, tmp_path):
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    args = COMMON + ["--cache", str(cache), "--epochs", "20", "--drop-frames", "0.2", "--position-noise", "0.1"]
+    train_main(args + ["--out", str(straight), "--max-steps", "6"])
+    train_main(args + ["--out", str(resumed), "--max-steps", "3", "--save-every", "3"])
+    train_main(args + ["--out", str(resumed), "--max-steps", "6", "--resume"])
+    a = torch.load(straight / "last.pt", weights_only=True)
+    b = torch.load(resumed / "last.pt", weights_only=True)
+    assert a["step"] == b["step"] == 6
+    for key, value in a["state_dict"].items():
+        torch.testing.assert_close(b["state_dict"][key], value, rtol=0, atol=0, msg=key)
+    assert [r["total"] for r in _log(straight) if "total" in r][3:] == [r["total"] for r in _log(resumed) if "total" in r][3:]
+
+
+def test_ddp_with_two_processes_matches_one_process(cache, tmp_path):
+    args = COMMON + ["--cache", str(cache), "--epochs", "5", "--max-steps", "2", "--save-every", "1", "--threads", "1"]
+    train_main(args + ["--out", str(tmp_path / "single")])
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    result = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533",
+         "-m", "macformer.model.train", *args, "--out", str(tmp_path / "ddp")],
+        capture_output=True, text=True, timeout=600, env=env,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    single = [r["total"] for r in _log(tmp_path / "single") if "total" in r]
+    ddp = [r["total"] for r in _log(tmp_path / "ddp") if "total" in r]
+    np.testing.assert_allclose(ddp, single, rtol=1e-4)
+    a = torch.load(tmp_path / "single" / "last.pt", weights_only=True)["state_dict"]
+    b = torch.load(tmp_path / "ddp" / "last.pt", weights_only=True)["state_dict"]
+    for key in a:
+        torch.testing.assert_close(b[key], a[key], rtol=1e-3, atol=1e-5, msg=key)
