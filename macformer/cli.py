@@ -124,6 +124,119 @@ def cmd_train(args) -> None:
     train_main(args.arguments)
 
 
+def cmd_export(args) -> None:
+    try:
+        from macformer.export.onnx_export import OPSET, export, format_report
+    except ImportError:
+        raise SystemExit("export needs torch, onnx and onnxscript: pip install 'macformer[train]'") from None
+
+    validate_on = args.validate_on
+    if validate_on is None:  # the real scenarios beside the repository, when present
+        shared = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+        validate_on = [p for p in (shared / "av2").glob("*")] + sorted((shared / "ngsim" / "val").glob("*"))[:3]
+    report = export(args.checkpoint, args.out, opset=args.opset or OPSET, validate_on=validate_on, fmt=args.format, name=args.name)
+    print(format_report(report))
+    if not report.passed:
+        raise SystemExit(1)
+    print(f"next: macformer predict SCENARIO --model {report.path}   |   macformer bench --model {report.path}")
+
+
+def _load_predictor(args):
+    from macformer.runtime.predictor import ModelError, Predictor
+
+    try:
+        return Predictor(args.model, provider=args.provider, threads=args.threads)
+    except ModelError as error:
+        raise ScenarioError("--model", str(error)) from None
+
+
+def cmd_predict(args) -> None:
+    from macformer.data import load_scenario
+
+    predictor = _load_predictor(args)
+    scenario = load_scenario(args.scenario)
+    result = predictor.predict(scenario, args.targets or None, args.current_step)
+    document = {
+        "model": predictor.metadata.get("macformer.model_version", predictor.name),
+        "scenario_id": scenario.scenario_id,
+        "protocol": predictor.protocol.name,
+        "future_times_s": result.future_times_s.round(3).tolist(),
+        "timings_ms": {k: round(v, 3) for k, v in result.timings_ms.items()},
+        "predictions": [
+            {"track_id": track_id, "probabilities": p.probabilities.round(6).tolist(), "trajectories": p.trajectories.round(3).tolist()}
+            for track_id, p in result.predictions.items()
+        ],
+    }
+    text = json.dumps(document)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+        print(f"wrote predictions of {len(result.predictions)} agent(s) to {args.out}", file=sys.stderr)
+    else:
+        print(text)
+    if args.plot:
+        from macformer.data import cut_window
+        from macformer.plot import plot_scenario
+
+        window = cut_window(scenario, predictor.protocol, args.current_step)
+        plot_scenario(window, args.plot, predictions=result.predictions)
+        print(f"wrote {args.plot}", file=sys.stderr)
+
+
+def _bench_windows(protocol) -> list:
+    from macformer.data import cut_window, iter_scenario_dirs, read_scenario
+
+    shared = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+    folders = list(iter_scenario_dirs(shared / "ngsim" / "val")) + list(iter_scenario_dirs(shared / "av2"))
+    if not folders:
+        raise ScenarioError(str(shared), "the benchmark reads the real scenarios in ../shared/data, which are missing")
+    return [cut_window(read_scenario(f), protocol) for f in folders]
+
+
+def cmd_bench(args) -> None:
+    import platform
+
+    from macformer.runtime.latency import measure
+
+    predictor = _load_predictor(args)
+    windows = _bench_windows(predictor.protocol)
+    report = {"model": str(predictor.path), "provider": predictor.providers[0], "fallback": predictor.fallback,
+              "threads": args.threads, "runs": args.runs, "scenarios": len(windows),
+              "machine": f"{platform.machine()}, {os.cpu_count()} cores", "onnxruntime": measure(predictor.run, windows, args.runs)}
+    rows = [("onnxruntime", report["onnxruntime"])]
+    if args.vs == "torch":
+        import torch
+
+        from macformer.export.onnx_export import GraphModule
+        from macformer.model.checkpoint import load_checkpoint
+
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        if not args.checkpoint:
+            raise ScenarioError("--checkpoint", "--vs torch needs the PyTorch checkpoint the ONNX file was exported from")
+        graph = GraphModule(load_checkpoint(args.checkpoint)[0]).eval()
+
+        def torch_run(batch):
+            with torch.no_grad():
+                return graph(*(torch.from_numpy(x) for x in batch.graph_inputs().values()))
+
+        report["torch"] = measure(torch_run, windows, args.runs)
+        report["inference_p50_ratio_onnxruntime_over_torch"] = report["onnxruntime"]["inference"]["p50_ms"] / report["torch"]["inference"]["p50_ms"]
+        rows.append(("torch eager", report["torch"]))
+    print("| engine | stage | p50 ms | p90 ms | p95 ms | p99 ms |")
+    print("|---|---|---|---|---|---|")
+    for engine, result in rows:
+        for stage in ("preprocess", "inference", "postprocess", "total"):
+            r = result[stage]
+            print(f"| {engine} | {stage} | {r['p50_ms']:.1f} | {r['p90_ms']:.1f} | {r['p95_ms']:.1f} | {r['p99_ms']:.1f} |")
+    for engine, result in rows:
+        print(f"{engine}: {result['throughput_agents_per_s']:.1f} agents/s (32-agent calls)")
+    if "inference_p50_ratio_onnxruntime_over_torch" in report:
+        print(f"onnxruntime / torch inference p50: {report['inference_p50_ratio_onnxruntime_over_torch']:.2f}")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+
+
 def cmd_info(args) -> None:
     try:
         from macformer.model.config import PAPER_PARAMETERS, preset
@@ -189,6 +302,37 @@ def build_parser() -> argparse.ArgumentParser:
     generate.set_defaults(run=cmd_generate)
 
     commands.add_parser("train", help="train MacFormer (see macformer train --help)", add_help=False)
+
+    export = commands.add_parser("export", help="export a checkpoint to ONNX (fixed 32-agent batch) and validate it")
+    export.add_argument("--checkpoint", required=True, help="a .pt checkpoint from macformer train")
+    export.add_argument("--out", required=True, help="the .onnx file (or, with --format triton, the model repository folder)")
+    export.add_argument("--format", choices=("onnx", "triton"), default="onnx")
+    export.add_argument("--opset", type=int, default=None, help="ONNX opset (default 18)")
+    export.add_argument("--name", default="macformer", help="model name in a Triton repository")
+    export.add_argument("--validate-on", nargs="*", default=None, help="scenarios to compare PyTorch and ONNX on")
+    export.set_defaults(run=cmd_export)
+
+    def runtime_options(command):
+        command.add_argument("--model", default=None, help="an exported .onnx file (default: the bundled model)")
+        command.add_argument("--provider", choices=("cpu", "cuda", "tensorrt"), default="cpu")
+        command.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+
+    predict = commands.add_parser("predict", help="predict a scenario with an exported model")
+    predict.add_argument("scenario", help="AV2 scenario folder or .json scenario")
+    runtime_options(predict)
+    predict.add_argument("--targets", nargs="*", help="track ids to predict (default: focal + scored, or all observed)")
+    predict.add_argument("--current-step", type=int, default=None, help="prediction time (default: last observed step)")
+    predict.add_argument("--out", help="write the JSON predictions here instead of stdout")
+    predict.add_argument("--plot", help="also draw the predictions to this PNG")
+    predict.set_defaults(run=cmd_predict)
+
+    bench = commands.add_parser("bench", help="latency of the runtime on real scenarios (p50/p90/p95/p99)")
+    runtime_options(bench)
+    bench.add_argument("--runs", type=int, default=20)
+    bench.add_argument("--vs", choices=("torch",), help="also time PyTorch eager on the same inputs")
+    bench.add_argument("--checkpoint", help="the PyTorch checkpoint for --vs torch")
+    bench.add_argument("--json", help="write the report to this JSON file")
+    bench.set_defaults(run=cmd_bench)
 
     info = commands.add_parser("info", help="parameter counts of the presets next to the paper's")
     info.add_argument("--protocol", choices=("av1", "av2"), default="av1")

@@ -29,8 +29,8 @@ def agent_frames(agent_history: Tensor, agent_valid: Tensor) -> tuple[Tensor, Te
     present = last >= 0
     index = last.clamp(min=0)[..., None, None].expand(-1, -1, 1, agent_history.shape[-1])
     state = torch.gather(agent_history, 2, index)[:, :, 0]  # [G, B, 5]
-    origin = torch.where(present[..., None], state[..., :2], torch.zeros_like(state[..., :2]))
-    heading = torch.where(present, state[..., 2], torch.zeros_like(state[..., 2]))
+    origin = state[..., :2].masked_fill(~present[..., None], 0.0)
+    heading = state[..., 2].masked_fill(~present, 0.0)
     return origin, heading, present
 
 
@@ -62,7 +62,7 @@ def agent_motion(agent_history: Tensor, agent_valid: Tensor, origin: Tensor, hea
         [xy, torch.cos(relative_heading)[..., None], torch.sin(relative_heading)[..., None], speed[..., None]], dim=-1
     )
     mask = agent_valid[:, None, :, :, None] & present[:, :, None, None, None]
-    return torch.where(mask, motion, torch.zeros_like(motion))
+    return motion.masked_fill(~mask, 0.0)
 
 
 def select_segments(
@@ -73,8 +73,7 @@ def select_segments(
     lane_points [G, S, P, 15], lane_valid [G, S, P], origin [G, B, 2], present [G, B].
     """
     diff = lane_points[:, None, :, :, :2] - origin[:, :, None, None, :]  # [G, B, S, P, 2]
-    distance = torch.linalg.vector_norm(diff, dim=-1)
-    distance = torch.where(lane_valid[:, None], distance, torch.full_like(distance, float("inf"))).amin(dim=-1)  # [G, B, S]
+    distance = torch.linalg.vector_norm(diff, dim=-1).masked_fill(~lane_valid[:, None], float("inf")).amin(dim=-1)  # [G, B, S]
     k = min(k, distance.shape[-1])  # a trimmed pool (training batches) may hold fewer than k slots
     nearest, index = torch.topk(distance, k, dim=-1, largest=False, sorted=True)  # [G, B, k]
     return index, (nearest <= radius) & present[..., None]
@@ -102,7 +101,7 @@ def map_features(
         ],
         dim=-1,
     )
-    return torch.where(valid[..., None], local, torch.zeros_like(local)), valid, xy
+    return local.masked_fill(~valid[..., None], 0.0), valid, xy
 
 
 def relative_motions(positions: Tensor, valid: Tensor, segment_xy: Tensor, segment_valid: Tensor, heading: Tensor) -> tuple[Tensor, Tensor]:
@@ -112,8 +111,7 @@ def relative_motions(positions: Tensor, valid: Tensor, segment_xy: Tensor, segme
     each segment's closest point to the agent is expressed in the agent's frame.
     """
     diff = positions[:, :, None, :, None, :] - segment_xy[:, :, :, None, :, :]  # [G, B, k, T, P, 2]
-    distance = torch.linalg.vector_norm(diff, dim=-1)  # [G, B, k, T, P]
-    distance = torch.where(segment_valid[:, :, :, None, :], distance, torch.full_like(distance, float("inf")))
+    distance = torch.linalg.vector_norm(diff, dim=-1).masked_fill(~segment_valid[:, :, :, None, :], float("inf"))  # [G, B, k, T, P]
     closest = distance.argmin(dim=-1)  # [G, B, k, T]
     vector = torch.gather(diff, 4, closest[..., None, None].expand(-1, -1, -1, -1, 1, 2))[..., 0, :]  # [G, B, k, T, 2]
     vector = rotate_into(vector, heading)
@@ -122,4 +120,4 @@ def relative_motions(positions: Tensor, valid: Tensor, segment_xy: Tensor, segme
     direction = torch.where(length[..., None] > 1e-9, vector / length.clamp(min=1e-9)[..., None], unit_x)
     mask = valid[:, :, None, :] & segment_valid.any(dim=-1)[..., None]
     out = torch.cat([length[..., None], direction], dim=-1)
-    return torch.where(mask[..., None], out, torch.zeros_like(out)), mask
+    return out.masked_fill(~mask[..., None], 0.0), mask

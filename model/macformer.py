@@ -28,7 +28,7 @@ from macformer.model.layers import MLP, BilateralQuery, MultiScaleNode, StackAtt
 def masked_max(x: Tensor, mask: Tensor, dim: int) -> Tensor:
     """Max over `dim` of x [..., L, ..., D] where mask (x's shape without D) is True; 0 if none."""
     filled = x.masked_fill(~mask[..., None], float("-inf")).amax(dim=dim)
-    return torch.where(torch.isfinite(filled), filled, torch.zeros_like(filled))
+    return filled.masked_fill(torch.isinf(filled), 0.0)
 
 
 class MacFormer(nn.Module):

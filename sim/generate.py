@@ -8,6 +8,7 @@ depend on the number of workers or on which worker finishes first.
 from __future__ import annotations
 
 import math
+import resource
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -42,8 +43,13 @@ def simulation_seconds(protocol: Protocol) -> float:
     return WARMUP_S + max(150.0, 12 * protocol.num_timesteps * 0.1)
 
 
+def _children_cpu_seconds() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)  # SUMO's processes, once waited for
+    return usage.ru_utime + usage.ru_stime
+
+
 def run_simulation(index: int, seed: int, quota: int, protocol: Protocol, out: Path) -> SimulationResult:
-    start = time.process_time()
+    start, children_start = time.process_time(), _children_cpu_seconds()
     rng = np.random.default_rng([seed, index])
     with tempfile.TemporaryDirectory(prefix=f"macformer-sim{index}-") as tmp:
         workdir = Path(tmp)
@@ -61,11 +67,7 @@ def run_simulation(index: int, seed: int, quota: int, protocol: Protocol, out: P
         scenario = window_scenario(tracks, lane_map, boxes, window, protocol, scenario_id, f"sumo-{spec.kind}", index)
         write_scenario(scenario, out)
         agents += scenario.tracks.num_tracks
-    # Child processes' CPU time (SUMO) is counted when they have been waited for.
-    import resource
-
-    children = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = time.process_time() - start + children.ru_utime + children.ru_stime
+    cpu = time.process_time() - start + _children_cpu_seconds() - children_start  # a worker runs many simulations
     return SimulationResult(index, len(windows), agents, sum(w.turning for w in windows), cpu, spec.kind)
 
 

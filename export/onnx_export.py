@@ -1,0 +1,183 @@
+"""Export a trained checkpoint to ONNX with the contract's fixed 32-agent batch.
+
+The graph takes the contract's four arrays (runtime/contract.py) and returns trajectories
+in the packing frame and probabilities: the agent-centric transforms, the per-agent
+selection of the 128 nearest segments, the relative motions and the back-transform are
+all inside, so a service in any language only packs arrays.
+
+Validation follows Hugging Face Optimum: output names match, shapes match, values within
+atol of PyTorch on real scenarios; plus `onnx.checker.check_model(full_check=True)`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+from torch import Tensor, nn
+
+from macformer import __version__
+from macformer.data import cut_window, load_scenario
+from macformer.model.checkpoint import load_checkpoint
+from macformer.model.macformer import MacFormer
+from macformer.runtime.batching import PackedBatch, pack_batches
+from macformer.runtime.contract import AGENT_STATE, POINT_ATTRIBUTES, input_specs, output_specs
+
+OPSET = 18  # dynamo writes 18 even when asked for 17; 23 emits an Attention op onnxruntime 1.32 rejects
+ATOL = 1e-4
+
+
+class GraphModule(nn.Module):
+    """The exported graph: one 32-agent scene in, joint predictions for all 32 slots out."""
+
+    def __init__(self, model: MacFormer):
+        super().__init__()
+        self.model = model
+
+    def forward(self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor) -> tuple[Tensor, Tensor]:
+        out = self.model(agent_history[None], agent_valid[None], lane_points[None], lane_valid[None])
+        return out["trajectories"][0], out["probabilities"][0]
+
+
+def weights_sha256(model: onnx.ModelProto) -> str:
+    """sha256 over the graph's initializers (name and raw bytes, sorted by name)."""
+    digest = hashlib.sha256()
+    for tensor in sorted(model.graph.initializer, key=lambda t: t.name):
+        digest.update(tensor.name.encode())
+        digest.update(onnx.numpy_helper.to_array(tensor).tobytes())
+    return digest.hexdigest()
+
+
+def metadata(model: MacFormer, checkpoint: Path, sha256: str) -> dict[str, str]:
+    config = model.config
+    protocol = config.proto
+    return {
+        "macformer.format": "macformer-onnx/1",
+        "macformer.model_version": f"{checkpoint.stem}@{__version__}",
+        "macformer.protocol": protocol.name,
+        "macformer.history": str(protocol.history),
+        "macformer.future": str(protocol.future),
+        "macformer.num_modes": str(config.num_modes),
+        "macformer.dim": str(config.dim),
+        "macformer.agent_state": json.dumps(list(AGENT_STATE)),
+        "macformer.point_attributes": json.dumps(list(POINT_ATTRIBUTES)),
+        "macformer.config": json.dumps(config.to_dict()),
+        "macformer.weights_sha256": sha256,
+    }
+
+
+def example_batch(protocol) -> PackedBatch:
+    """A small real-shaped scene for tracing: three agents on a two-lane road."""
+    from macformer.data.scenario import LaneMap, LaneSegment, Scenario, Tracks
+
+    t = protocol.num_timesteps
+    steps = np.arange(t) * 0.1
+    position = np.stack([np.stack([10 * steps + 5 * i, np.full(t, 3.5 * (i % 2))], -1) for i in range(3)])
+    velocity = np.broadcast_to(np.array([10.0, 0.0]), position.shape).copy()
+    tracks = Tracks([f"a{i}" for i in range(3)], ["vehicle"] * 3, np.array([3, 2, 2]), position, np.zeros((3, t)), velocity,
+                    np.ones((3, t), bool))
+    lanes = {i: LaneSegment(i, np.array([[-50.0, 3.5 * (i - 1), 0], [150.0, 3.5 * (i - 1), 0]]), np.zeros((0, 3)), np.zeros((0, 3)))
+             for i in (1, 2)}
+    scenario = Scenario("example", tracks, protocol.history, LaneMap(lanes), "a0")
+    return pack_batches(scenario)[0]
+
+
+@dataclass
+class ExportReport:
+    path: Path
+    seconds: float
+    size_bytes: int
+    sha256: str
+    checks: list[str] = field(default_factory=list)
+    max_difference: dict[str, float] = field(default_factory=dict)
+    passed: bool = True
+
+
+def export(checkpoint: str | Path, out: str | Path, opset: int = OPSET, validate_on: list[str | Path] = (), fmt: str = "onnx",
+           name: str = "macformer") -> ExportReport:
+    """Export, embed metadata, validate. fmt "triton" writes <out>/<name>/config.pbtxt + <out>/<name>/1/model.onnx."""
+    checkpoint = Path(checkpoint)
+    model, _ = load_checkpoint(checkpoint)
+    graph = GraphModule(model).eval()
+    protocol = model.config.proto
+    out = Path(out)
+    onnx_path = out / name / "1" / "model.onnx" if fmt == "triton" else out
+    onnx_path.parent.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    example = example_batch(protocol)
+    inputs = tuple(torch.from_numpy(x) for x in example.graph_inputs().values())
+    names = [spec.name for spec in input_specs(protocol)]
+    outputs = [spec.name for spec in output_specs(protocol, model.config.num_modes)]
+    torch.onnx.export(graph, inputs, str(onnx_path), input_names=names, output_names=outputs, opset_version=opset, dynamo=True,
+                      external_data=False, verbose=False)
+    proto = onnx.load(str(onnx_path))
+    sha256 = weights_sha256(proto)
+    for key, value in metadata(model, checkpoint, sha256).items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+    onnx.save(proto, str(onnx_path))  # one file: onnxruntime's quantisation tools need it
+    report = ExportReport(onnx_path, time.perf_counter() - started, onnx_path.stat().st_size, sha256)
+    onnx.checker.check_model(str(onnx_path), full_check=True)
+    report.checks.append("[✓] onnx.checker.check_model(full_check=True)")
+    batches = [example] + [b for path in validate_on for b in pack_batches(cut_window(load_scenario(path), protocol))[:1]]
+    _validate(graph, onnx_path, batches, report)
+    if fmt == "triton":
+        (out / name / "config.pbtxt").write_text(triton_config(name, protocol, model.config.num_modes))
+    return report
+
+
+def _validate(graph: GraphModule, onnx_path: Path, batches: list[PackedBatch], report: ExportReport) -> None:
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    expected = [o.name for o in session.get_outputs()]
+    reference_names = ["trajectories", "probabilities"]
+    ok = expected == reference_names
+    report.checks.append(f"[{'✓' if ok else 'x'}] ONNX model output names match reference model ({', '.join(expected)})")
+    report.passed &= ok
+    worst = {name: 0.0 for name in reference_names}
+    shapes_ok = True
+    for batch in batches:
+        with torch.no_grad():
+            reference = [t.numpy() for t in graph(*(torch.from_numpy(x) for x in batch.graph_inputs().values()))]
+        produced = session.run(None, batch.graph_inputs())
+        for name, ref, got in zip(reference_names, reference, produced):
+            shapes_ok &= ref.shape == got.shape
+            worst[name] = max(worst[name], float(np.abs(ref - got).max()))
+    report.checks.append(f"[{'✓' if shapes_ok else 'x'}] output shapes match on {len(batches)} scene(s)")
+    report.passed &= shapes_ok
+    for name, difference in worst.items():
+        close = difference <= ATOL
+        report.checks.append(f"[{'✓' if close else 'x'}] \"{name}\" values close (atol {ATOL}): max difference {difference:.2e}")
+        report.passed &= close
+    report.max_difference = worst
+
+
+_TRITON_TYPES = {"float32": "TYPE_FP32", "bool": "TYPE_BOOL"}
+
+
+def triton_config(name: str, protocol, num_modes: int) -> str:
+    """config.pbtxt for Triton's onnxruntime backend: no batching dimension, the contract's fixed dims."""
+
+    def block(specs) -> str:
+        entries = [
+            f'  {{\n    name: "{s.name}"\n    data_type: {_TRITON_TYPES[s.dtype]}\n    dims: [ {", ".join(map(str, s.shape))} ]\n  }}'
+            for s in specs
+        ]
+        return ",\n".join(entries)
+
+    return (f'name: "{name}"\nplatform: "onnxruntime_onnx"\nmax_batch_size: 0\n'
+            f"input [\n{block(input_specs(protocol))}\n]\noutput [\n{block(output_specs(protocol, num_modes))}\n]\n")
+
+
+def format_report(report: ExportReport) -> str:
+    lines = [f"Validating ONNX model {report.path}..."] + [f"\t-{check}" for check in report.checks]
+    status = "✅ export succeeded" if report.passed else "❌ validation failed"
+    lines.append(f"{status}: {report.path} ({report.size_bytes / 1e6:.1f} MB, {report.seconds:.1f} s, weights sha256 {report.sha256[:12]}...)")
+    return "\n".join(lines)

@@ -1,0 +1,155 @@
+"""The torch-free predictor: an exported MacFormer ONNX file on onnxruntime.
+
+    predictor = Predictor("model.onnx", provider="cpu", threads=2)
+    result = predictor.predict(scenario)            # every observed agent, or targets=[...]
+    result.predictions["138951"].trajectories       # [K, f, 2] world frame
+
+Loading checks the file's metadata (format, protocol, modes) and the sha256 of its
+weights, and that its inputs and outputs are the contract's. Providers: "cpu", "cuda",
+"tensorrt"; when the requested one is not in this onnxruntime build, the predictor falls
+back to the next one and says so (`predictor.fallback`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from macformer.data.prediction import Prediction
+from macformer.data.protocol import cut_window, get_protocol
+from macformer.data.scenario import TIMESTEP_S, Scenario
+from macformer.runtime.batching import PackedBatch, pack_batches
+from macformer.runtime.contract import input_specs, output_specs
+from macformer.runtime.lanes import LaneSegments
+
+PROVIDERS = {
+    "cpu": ["CPUExecutionProvider"],
+    "cuda": ["CUDAExecutionProvider", "CPUExecutionProvider"],
+    "tensorrt": ["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"],
+}
+REQUIRED_METADATA = ("macformer.format", "macformer.protocol", "macformer.num_modes", "macformer.weights_sha256")
+BUNDLED_MODEL = Path(__file__).resolve().parent / "models" / "macformer-s-av1.onnx"
+
+
+class ModelError(ValueError):
+    """A model file that is not a usable MacFormer export."""
+
+
+def bundled_model() -> Path | None:
+    return BUNDLED_MODEL if BUNDLED_MODEL.is_file() else None
+
+
+def weights_sha256(path: Path) -> str:
+    """sha256 over the initializers, as written at export (needs the onnx package)."""
+    import onnx
+
+    model = onnx.load(str(path))
+    digest = hashlib.sha256()
+    for tensor in sorted(model.graph.initializer, key=lambda t: t.name):
+        digest.update(tensor.name.encode())
+        digest.update(onnx.numpy_helper.to_array(tensor).tobytes())
+    return digest.hexdigest()
+
+
+@dataclass
+class PredictionResult:
+    predictions: dict[str, Prediction]  # track id -> K trajectories (world frame) and probabilities
+    future_times_s: np.ndarray  # [f] seconds after the prediction time
+    timings_ms: dict[str, float]  # preprocess, inference, postprocess, total
+    batches: int
+
+
+class Predictor:
+    def __init__(self, model: str | Path | None = None, provider: str = "cpu", threads: int | None = None,
+                 warmup: int = 1, verify: bool = True):
+        path = Path(model) if model else bundled_model()
+        if path is None:
+            raise ModelError("no model given and no trained model is bundled with this installation")
+        if not path.is_file():
+            raise ModelError(f"{path}: no such model file")
+        if provider not in PROVIDERS:
+            raise ModelError(f"unknown provider {provider!r}; expected one of {sorted(PROVIDERS)}")
+        self.path = path
+        available = ort.get_available_providers()
+        wanted = [p for p in PROVIDERS[provider] if p in available]
+        self.fallback = None
+        if wanted[0] != PROVIDERS[provider][0]:
+            self.fallback = (f"{PROVIDERS[provider][0]} is not available in this onnxruntime build "
+                             f"(available: {', '.join(available)}); running on {wanted[0]}")
+            warnings.warn(self.fallback, RuntimeWarning, stacklevel=2)
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if threads:
+            options.intra_op_num_threads = threads
+            options.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(path), options, providers=wanted)
+        except Exception as error:  # onnxruntime raises its own exception types for unreadable files
+            raise ModelError(f"{path}: onnxruntime cannot load it ({type(error).__name__}: {error})") from None
+        self.providers = self.session.get_providers()
+        self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
+        missing = [key for key in REQUIRED_METADATA if key not in self.metadata]
+        if missing:
+            raise ModelError(f"{path}: not a MacFormer export (metadata {missing} missing)")
+        self.protocol = get_protocol(self.metadata["macformer.protocol"])
+        self.num_modes = int(self.metadata["macformer.num_modes"])
+        self.name = f"onnx:{path.name}"
+        if verify and weights_sha256(path) != self.metadata["macformer.weights_sha256"]:
+            raise ModelError(f"{path}: the weights do not match the sha256 recorded at export (corrupted or altered file)")
+        self._check_contract()
+        for _ in range(warmup):
+            self.session.run(None, self._empty_inputs())
+
+    def _check_contract(self) -> None:
+        types = {"tensor(float)": "float32", "tensor(bool)": "bool"}
+        graph = {i.name: (tuple(i.shape), types.get(i.type)) for i in self.session.get_inputs()}
+        graph_out = {o.name: (tuple(o.shape), types.get(o.type)) for o in self.session.get_outputs()}
+        for specs, found in ((input_specs(self.protocol), graph), (output_specs(self.protocol, self.num_modes), graph_out)):
+            for spec in specs:
+                if found.get(spec.name) != (spec.shape, spec.dtype):
+                    raise ModelError(f"{self.path}: tensor {spec.name!r} is {found.get(spec.name)}, the contract says {(spec.shape, spec.dtype)}")
+
+    def _empty_inputs(self) -> dict[str, np.ndarray]:
+        return {spec.name: np.zeros(spec.shape, spec.dtype) for spec in input_specs(self.protocol)}
+
+    def run(self, batch: PackedBatch) -> tuple[np.ndarray, np.ndarray]:
+        """One graph call: world-frame trajectories [32, K, f, 2] (float64) and probabilities [32, K]."""
+        trajectories, probabilities = self.session.run(None, batch.graph_inputs())
+        return trajectories.astype(np.float64) + batch.origin, probabilities.astype(np.float64)
+
+    def predict(self, scenario: Scenario, targets: list[str] | None = None, current_step: int | None = None,
+                segments: LaneSegments | None = None) -> PredictionResult:
+        """Predict `targets` (default: focal + scored, or every observed agent) at `current_step`.
+
+        A window is cut with the model's protocol; more than 32 targets run as several
+        32-agent graph calls. `segments` (the map's `segment_lanes`) can be passed in when
+        the same map serves many requests.
+        """
+        start = time.perf_counter()
+        window = scenario if scenario.num_observed == self.protocol.history and scenario.num_timesteps == self.protocol.num_timesteps \
+            and current_step is None else cut_window(scenario, self.protocol, current_step)
+        batches = pack_batches(window, targets, segments)
+        packed = time.perf_counter()
+        outputs = [self.session.run(None, batch.graph_inputs()) for batch in batches]
+        inferred = time.perf_counter()
+        predictions = {}
+        for batch, (trajectories, probabilities) in zip(batches, outputs):
+            world = trajectories.astype(np.float64) + batch.origin  # [32, K, f, 2]
+            for slot in np.flatnonzero(batch.is_target):
+                predictions[window.tracks.ids[batch.track_index[slot]]] = Prediction(world[slot], probabilities[slot].astype(np.float64))
+        done = time.perf_counter()
+        timings = {"preprocess": packed - start, "inference": inferred - packed, "postprocess": done - inferred, "total": done - start}
+        return PredictionResult(predictions, np.arange(1, self.protocol.future + 1) * TIMESTEP_S,
+                                {k: v * 1e3 for k, v in timings.items()}, len(batches))
+
+    def describe(self) -> dict:
+        return {"path": str(self.path), "providers": self.providers, "fallback": self.fallback,
+                "protocol": self.protocol.name, "num_modes": self.num_modes,
+                "metadata": {k: (json.loads(v) if k == "macformer.config" else v) for k, v in self.metadata.items()}}

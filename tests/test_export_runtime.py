@@ -1,0 +1,195 @@
+"""ONNX export (validated like Optimum), the Triton layout, and the torch-free runtime."""
+
+import re
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import AV2_FIXTURE, NGSIM_VAL
+from macformer.data import AV1, cut_window, read_scenario
+from macformer.runtime.array_io import read_arrays, write_arrays
+from macformer.runtime.batching import pack_batches
+from macformer.runtime.contract import input_specs, output_specs
+from test_packaging import BLOCK_TORCH
+
+torch = pytest.importorskip("torch")
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    from macformer.export.onnx_export import export
+    from macformer.model.checkpoint import save_checkpoint
+    from macformer.model.config import MacFormerConfig
+    from macformer.model.macformer import MacFormer
+
+    root = tmp_path_factory.mktemp("export")
+    torch.manual_seed(0)
+    save_checkpoint(root / "tiny.pt", MacFormer(MacFormerConfig(dim=16, attention_dim=16, ffn_multiplier=2)))
+    report = export(root / "tiny.pt", root / "repo", validate_on=[AV2_FIXTURE, sorted(NGSIM_VAL.iterdir())[0]], fmt="triton",
+                    name="macformer")
+    return root, report
+
+
+def test_export_passes_validation(exported):
+    _, report = exported
+    assert report.passed, report.checks
+    assert any("check_model(full_check=True)" in c for c in report.checks)
+    assert report.max_difference["trajectories"] <= 1e-4 and report.max_difference["probabilities"] <= 1e-4
+    assert len(report.sha256) == 64
+
+
+def test_metadata_is_embedded(exported):
+    import onnx
+
+    _, report = exported
+    meta = {p.key: p.value for p in onnx.load(str(report.path)).metadata_props}
+    assert meta["macformer.protocol"] == "av1" and meta["macformer.history"] == "20" and meta["macformer.future"] == "30"
+    assert meta["macformer.num_modes"] == "6" and meta["macformer.dim"] == "16"
+    assert '"dir_cos"' in meta["macformer.point_attributes"] and meta["macformer.weights_sha256"] == report.sha256
+
+
+def test_triton_config_matches_the_graph(exported):
+    import onnxruntime as ort
+
+    root, report = exported
+    config = (root / "repo" / "macformer" / "config.pbtxt").read_text()
+    assert "max_batch_size: 0" in config and 'platform: "onnxruntime_onnx"' in config
+    declared = {name: [int(d) for d in dims.split(",")] for name, dims in re.findall(r'name: "(\w+)"\s+data_type: \w+\s+dims: \[ ([\d, ]+) \]', config)}
+    session = ort.InferenceSession(str(report.path))
+    graph = {t.name: list(t.shape) for t in (*session.get_inputs(), *session.get_outputs())}
+    assert declared == graph
+    assert report.path == root / "repo" / "macformer" / "1" / "model.onnx"
+
+
+def test_predictor_predicts_without_torch(exported, tmp_path):
+    _, report = exported
+    code = BLOCK_TORCH + (
+        "from macformer.runtime.predictor import Predictor\n"
+        "from macformer.data import read_scenario\n"
+        f"p = Predictor({str(report.path)!r}, threads=1)\n"
+        f"r = p.predict(read_scenario({str(AV2_FIXTURE)!r}))\n"
+        "assert 'torch' not in sys.modules\n"
+        "pred = r.predictions['138951']\n"
+        "assert pred.trajectories.shape == (6, 30, 2) and abs(pred.probabilities.sum() - 1) < 1e-5\n"
+        "print(sorted(r.timings_ms))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "inference" in result.stdout
+
+
+def test_predictor_matches_pytorch_in_world_frame(exported):
+    from macformer.export.onnx_export import GraphModule
+    from macformer.model.checkpoint import load_checkpoint
+    from macformer.runtime.predictor import Predictor
+
+    root, report = exported
+    predictor = Predictor(report.path)
+    scenario = read_scenario(AV2_FIXTURE)
+    result = predictor.predict(scenario, targets=["138951"])
+    (batch,) = pack_batches(cut_window(scenario, AV1), targets=["138951"])
+    graph = GraphModule(load_checkpoint(root / "tiny.pt")[0])
+    with torch.no_grad():
+        trajectories, _ = graph(*(torch.from_numpy(x) for x in batch.graph_inputs().values()))
+    np.testing.assert_allclose(result.predictions["138951"].trajectories, trajectories[0].double().numpy() + batch.origin, atol=1e-3)
+
+
+def test_more_than_32_targets(exported):
+    from macformer.runtime.predictor import Predictor
+
+    _, report = exported
+    scenario = read_scenario(sorted(NGSIM_VAL.iterdir())[0])
+    window = cut_window(scenario, AV1)
+    observed = [t for i, t in enumerate(window.tracks.ids) if window.tracks.valid[i, :20].any()]
+    assert len(observed) > 32
+    result = Predictor(report.path).predict(scenario, targets=observed)
+    assert result.batches == -(-len(observed) // 32)
+    assert set(result.predictions) == set(observed)
+
+
+def test_bad_model_files_are_refused(exported, tmp_path):
+    import onnx
+
+    from macformer.runtime.predictor import ModelError, Predictor
+
+    _, report = exported
+    (tmp_path / "junk.onnx").write_bytes(b"\x00not onnx")
+    with pytest.raises(ModelError, match="cannot load"):
+        Predictor(tmp_path / "junk.onnx")
+    model = onnx.load(str(report.path))
+    weights = max(model.graph.initializer, key=lambda t: len(t.raw_data))
+    raw = bytearray(weights.raw_data)
+    raw[0] ^= 0xFF
+    weights.raw_data = bytes(raw)
+    onnx.save(model, str(tmp_path / "tampered.onnx"))
+    with pytest.raises(ModelError, match="sha256"):
+        Predictor(tmp_path / "tampered.onnx")
+    del model.metadata_props[:]
+    onnx.save(model, str(tmp_path / "plain.onnx"))
+    with pytest.raises(ModelError, match="not a MacFormer export"):
+        Predictor(tmp_path / "plain.onnx")
+
+
+def test_unavailable_provider_falls_back_with_a_message(exported):
+    from macformer.runtime.predictor import Predictor
+
+    _, report = exported
+    with pytest.warns(RuntimeWarning, match="CUDAExecutionProvider is not available"):
+        predictor = Predictor(report.path, provider="cuda")
+    assert predictor.providers[0] == "CPUExecutionProvider" and "running on CPUExecutionProvider" in predictor.fallback
+
+
+def test_predict_and_bench_commands(exported, tmp_path):
+    _, report = exported
+    out, plot = tmp_path / "p.json", tmp_path / "p.png"
+    result = subprocess.run([sys.executable, "-m", "macformer", "predict", str(AV2_FIXTURE), "--model", str(report.path), "--out", str(out),
+                             "--plot", str(plot)], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    import json
+
+    document = json.loads(out.read_text())
+    assert document["future_times_s"][-1] == 3.0 and len(document["predictions"]) == 2
+    assert np.array(document["predictions"][0]["trajectories"]).shape == (6, 30, 2) and plot.stat().st_size > 10_000
+    bench = subprocess.run([sys.executable, "-m", "macformer", "bench", "--model", str(report.path), "--runs", "3", "--threads", "1",
+                            "--json", str(tmp_path / "b.json")], capture_output=True, text=True, timeout=600)
+    assert bench.returncode == 0, bench.stderr
+    measured = json.loads((tmp_path / "b.json").read_text())["onnxruntime"]
+    assert measured["inference"]["runs"] == 3 and measured["inference"]["p50_ms"] > 0
+
+
+def test_array_files_round_trip(tmp_path):
+    (batch,) = pack_batches(cut_window(read_scenario(AV2_FIXTURE), AV1))
+    write_arrays(tmp_path, batch.graph_inputs())
+    back = read_arrays(tmp_path)
+    for spec in input_specs(AV1):
+        spec.check(back[spec.name])
+        np.testing.assert_array_equal(back[spec.name], batch.graph_inputs()[spec.name])
+
+
+def test_node_example_matches_python(exported, tmp_path):
+    import onnxruntime as ort
+
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if not node or not npm:
+        pytest.skip("Node.js or npm is not installed: the Node example cannot run here")
+    from conftest import REPO
+
+    example = REPO / "examples" / "node"
+    if not (example / "node_modules" / "onnxruntime-node").is_dir():
+        install = subprocess.run([npm, "install", "--ignore-scripts", "--no-audit", "--no-fund"], cwd=example, capture_output=True,
+                                 text=True, timeout=600)
+        assert install.returncode == 0, install.stderr[-2000:]
+    _, report = exported
+    (batch,) = pack_batches(cut_window(read_scenario(AV2_FIXTURE), AV1))
+    write_arrays(tmp_path / "in", batch.graph_inputs())
+    run = subprocess.run([node, str(example / "predict.mjs"), str(report.path), str(tmp_path / "in"), str(tmp_path / "out")],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    from_node = read_arrays(tmp_path / "out")
+    from_python = ort.InferenceSession(str(report.path)).run(None, batch.graph_inputs())
+    for spec, python_values in zip(output_specs(AV1, 6), from_python):
+        assert from_node[spec.name].shape == spec.shape
+        np.testing.assert_allclose(from_node[spec.name], python_values, atol=1e-4)
