@@ -76,9 +76,12 @@ def cmd_eval(args) -> None:
     from macformer.evaluation.baselines import BASELINES
     from macformer.evaluation.runner import evaluate, format_table, load_predictor, scenario_paths, write_submission
 
-    models = [load_predictor(spec) for spec in args.model]
+    from macformer.evaluation.runner import default_model
+
+    specs = args.model or ([str(default_model())] if default_model() else [])
+    models = [load_predictor(spec) for spec in specs]
     if not models:
-        print("note: no --model given and no trained model is bundled yet; evaluating the baselines", file=sys.stderr)
+        print("note: no --model given and no trained model is bundled; evaluating the baselines", file=sys.stderr)
     baselines = [] if args.no_baselines else [cls() for name, cls in BASELINES.items() if name not in args.model]
     predictors = models + baselines
     if not predictors:
@@ -138,6 +141,13 @@ def cmd_export(args) -> None:
     print(format_report(report))
     if not report.passed:
         raise SystemExit(1)
+    if args.variants:
+        from macformer.export.variants import convert_fp16, quantize_int8
+
+        for variant in args.variants:
+            target = report.path.with_suffix(f".{variant}.onnx")
+            (quantize_int8 if variant == "int8" else convert_fp16)(report.path, target)
+            print(f"wrote the {variant} variant: {target} ({target.stat().st_size / 1e6:.1f} MB)")
     print(f"next: macformer predict SCENARIO --model {report.path}   |   macformer bench --model {report.path}")
 
 
@@ -310,6 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--opset", type=int, default=None, help="ONNX opset (default 18)")
     export.add_argument("--name", default="macformer", help="model name in a Triton repository")
     export.add_argument("--validate-on", nargs="*", default=None, help="scenarios to compare PyTorch and ONNX on")
+    export.add_argument("--variants", nargs="*", choices=("int8", "fp16"), default=[],
+                        help="also write int8 (dynamic quantisation, CPU) and/or fp16 (GPU) variants beside the model")
     export.set_defaults(run=cmd_export)
 
     def runtime_options(command):

@@ -39,7 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dim", type=int, default=None, help="override the preset's D (quick experiments and tests)")
     p.add_argument("--protocol", choices=("av1", "av2"), default="av1")
     p.add_argument("--targets", choices=("focal", "scored"), default="focal", help="training targets per scenario")
-    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--epochs", type=float, default=10, help="may be fractional: the LR schedule spans exactly this much data")
     p.add_argument("--batch-size", type=int, default=32, help="global batch (split across DDP ranks)")
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (Adam, warm-up then cosine decay)")
     p.add_argument("--warmup-steps", type=int, default=200)
@@ -119,7 +119,7 @@ class Trainer:
         self.steps_per_epoch = len(train_set) // args.batch_size
         if self.steps_per_epoch == 0:
             raise SystemExit(f"--batch-size {args.batch_size} is larger than the {len(train_set)} training samples")
-        self.schedule_steps = self.steps_per_epoch * args.epochs  # the LR schedule spans all epochs
+        self.schedule_steps = max(1, int(self.steps_per_epoch * args.epochs))  # the LR schedule spans all epochs
         self.total_steps = min(self.schedule_steps, args.max_steps) if args.max_steps else self.schedule_steps
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
         self.step, self.best = 0, math.inf

@@ -193,3 +193,18 @@ def test_node_example_matches_python(exported, tmp_path):
     for spec, python_values in zip(output_specs(AV1, 6), from_python):
         assert from_node[spec.name].shape == spec.shape
         np.testing.assert_allclose(from_node[spec.name], python_values, atol=1e-4)
+
+
+def test_int8_and_fp16_variants_keep_the_contract(exported, tmp_path):
+    from macformer.export.variants import convert_fp16, quantize_int8
+    from macformer.runtime.predictor import Predictor
+
+    _, report = exported
+    scenario = read_scenario(AV2_FIXTURE)
+    reference = Predictor(report.path).predict(scenario).predictions["138951"].trajectories
+    for make, variant in ((quantize_int8, "int8-dynamic"), (convert_fp16, "fp16")):
+        path = make(report.path, tmp_path / f"{variant}.onnx")
+        predictor = Predictor(path)  # checks the contract and the recomputed sha256
+        assert predictor.metadata["macformer.variant"] == variant
+        trajectories = predictor.predict(scenario).predictions["138951"].trajectories
+        assert trajectories.shape == reference.shape and np.abs(trajectories - reference).max() < 0.5

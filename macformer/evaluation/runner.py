@@ -30,7 +30,7 @@ def load_predictor(spec: str):
     if not path.is_file():
         raise ScenarioError("--model", f"{spec} is not a file (nor baseline:cv, baseline:cv6, baseline:lane)")
     if path.suffix == ".onnx":
-        raise ScenarioError("--model", "evaluating an ONNX file needs the ONNX runtime predictor, which is not built yet")
+        return OnnxPredictor(path)
     try:
         from macformer.model.predictor import TorchPredictor
     except ImportError:
@@ -39,6 +39,29 @@ def load_predictor(spec: str):
         return TorchPredictor(path)
     except (ValueError, FileNotFoundError) as error:
         raise ScenarioError("--model", str(error)) from None
+
+
+class OnnxPredictor:
+    """An exported model on the torch-free runtime, with the evaluation interface."""
+
+    def __init__(self, path: Path):
+        from macformer.runtime.predictor import ModelError, Predictor
+
+        try:
+            self.runtime = Predictor(path)
+        except ModelError as error:
+            raise ScenarioError("--model", str(error)) from None
+        self.name, self.num_modes, self.protocol = self.runtime.name, self.runtime.num_modes, self.runtime.protocol
+
+    def predict(self, window, targets: list[str]) -> dict:
+        return self.runtime.predict(window, targets).predictions
+
+
+def default_model() -> Path | None:
+    """The bundled trained model, if this installation has one."""
+    from macformer.runtime.predictor import bundled_model
+
+    return bundled_model()
 
 
 def evaluation_targets(window, agents: str) -> list[str]:
