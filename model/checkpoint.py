@@ -30,3 +30,9 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[MacFor
     model = MacFormer(MacFormerConfig.from_dict(checkpoint["config"]))
     model.load_state_dict(checkpoint["state_dict"])
     return model.eval(), checkpoint
+
+
+def release_checkpoint(source: str | Path, target: str | Path, **extra) -> None:
+    """Copy only the config and weights of a training checkpoint (no optimizer state), plus `extra`."""
+    model, checkpoint = load_checkpoint(source)
+    save_checkpoint(target, model, step=checkpoint.get("step"), best_validation_minFDE=checkpoint.get("best"), **extra)

@@ -119,10 +119,14 @@ class Predictor:
     def _empty_inputs(self) -> dict[str, np.ndarray]:
         return {spec.name: np.zeros(spec.shape, spec.dtype) for spec in input_specs(self.protocol)}
 
+    @staticmethod
+    def _to_world(batch: PackedBatch, outputs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        trajectories, probabilities = outputs
+        return trajectories.astype(np.float64) + batch.origin, probabilities.astype(np.float64)
+
     def run(self, batch: PackedBatch) -> tuple[np.ndarray, np.ndarray]:
         """One graph call: world-frame trajectories [32, K, f, 2] (float64) and probabilities [32, K]."""
-        trajectories, probabilities = self.session.run(None, batch.graph_inputs())
-        return trajectories.astype(np.float64) + batch.origin, probabilities.astype(np.float64)
+        return self._to_world(batch, self.session.run(None, batch.graph_inputs()))
 
     def predict(self, scenario: Scenario, targets: list[str] | None = None, current_step: int | None = None,
                 segments: LaneSegments | None = None) -> PredictionResult:
@@ -133,17 +137,16 @@ class Predictor:
         the same map serves many requests.
         """
         start = time.perf_counter()
-        window = scenario if scenario.num_observed == self.protocol.history and scenario.num_timesteps == self.protocol.num_timesteps \
-            and current_step is None else cut_window(scenario, self.protocol, current_step)
+        window = cut_window(scenario, self.protocol, current_step)
         batches = pack_batches(window, targets, segments)
         packed = time.perf_counter()
         outputs = [self.session.run(None, batch.graph_inputs()) for batch in batches]
         inferred = time.perf_counter()
         predictions = {}
-        for batch, (trajectories, probabilities) in zip(batches, outputs):
-            world = trajectories.astype(np.float64) + batch.origin  # [32, K, f, 2]
+        for batch, output in zip(batches, outputs):
+            trajectories, probabilities = self._to_world(batch, output)  # [32, K, f, 2], [32, K]
             for slot in np.flatnonzero(batch.is_target):
-                predictions[window.tracks.ids[batch.track_index[slot]]] = Prediction(world[slot], probabilities[slot].astype(np.float64))
+                predictions[window.tracks.ids[batch.track_index[slot]]] = Prediction(trajectories[slot], probabilities[slot])
         done = time.perf_counter()
         timings = {"preprocess": packed - start, "inference": inferred - packed, "postprocess": done - inferred, "total": done - start}
         return PredictionResult(predictions, np.arange(1, self.protocol.future + 1) * TIMESTEP_S,

@@ -58,10 +58,18 @@ class OnnxPredictor:
 
 
 def default_model() -> Path | None:
-    """The bundled trained model, if this installation has one."""
+    """The shipped trained model: its PyTorch checkpoint where torch is installed (single-target
+    evaluation is ~30x cheaper than the fixed 32-agent graph on a CPU), else its ONNX file."""
     from macformer.runtime.predictor import bundled_model
 
-    return bundled_model()
+    from importlib.resources import files
+
+    checkpoint = Path(str(files("macformer.model") / "checkpoints" / "macformer-s-av1.pt"))
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        return bundled_model()
+    return checkpoint if checkpoint.is_file() else bundled_model()
 
 
 def evaluation_targets(window, agents: str) -> list[str]:

@@ -1,0 +1,46 @@
+"""Accuracy benchmark: the model next to every baseline on real (NGSIM) and simulated validation data.
+
+    python -m macformer.benchmarks.accuracy --model MODEL.onnx|CKPT.pt --sumo-val data/sumo-av1-val
+
+Writes benchmarks/results/accuracy.json and prints one table per data set (focal agents,
+Argoverse-1 protocol, metrics as in `macformer eval`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from macformer.data import AV1
+from macformer.evaluation.baselines import BASELINES
+from macformer.evaluation.runner import evaluate, format_table, load_predictor, scenario_paths
+
+RESULTS = Path(__file__).resolve().parent / "results"
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", required=True)
+    parser.add_argument("--sumo-val", help="a SUMO validation set from unseen seeds (macformer generate --seed 2)")
+    parser.add_argument("--sumo-limit", type=int, default=None)
+    parser.add_argument("--json", default=str(RESULTS / "accuracy.json"))
+    args = parser.parse_args()
+    predictors = [load_predictor(args.model)] + [cls() for cls in BASELINES.values()]
+    sets = {"NGSIM Lankershim val (real)": [SHARED / "ngsim" / "val"]}
+    if args.sumo_val:
+        sets["SUMO val (unseen seeds)"] = [Path(args.sumo_val)]
+    report = {"model": args.model, "protocol": AV1.name, "sets": {}}
+    for title, roots in sets.items():
+        limit = args.sumo_limit if "SUMO" in title else None
+        result = evaluate(predictors, scenario_paths(roots, limit), AV1)
+        result.pop("_predictions")
+        report["sets"][title] = result
+        print(f"\n{title}: {result['scenarios']} scenarios\n{format_table(result)}")
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,65 @@
+"""The shipped MacFormer-S (Argoverse-1 protocol): bundled files, export validation, default use."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import AV2_FIXTURE, NGSIM_VAL, REPO
+from macformer.runtime.predictor import BUNDLED_MODEL, Predictor
+
+CHECKPOINT = REPO / "model" / "checkpoints" / "macformer-s-av1.pt"
+
+
+def test_bundled_files_are_there_and_small():
+    assert BUNDLED_MODEL.is_file() and CHECKPOINT.is_file()
+    assert BUNDLED_MODEL.stat().st_size < 20e6 and CHECKPOINT.stat().st_size < 10e6
+
+
+def test_bundled_onnx_loads_and_predicts():
+    predictor = Predictor()  # the default is the bundled file; its sha256 and contract are checked
+    assert predictor.path == BUNDLED_MODEL and predictor.protocol.name == "av1" and predictor.num_modes == 6
+    assert predictor.metadata["macformer.dim"] == "64"
+    from macformer.data import read_scenario
+
+    result = predictor.predict(read_scenario(AV2_FIXTURE), targets=["138951"])
+    prediction = result.predictions["138951"]
+    assert prediction.trajectories.shape == (6, 30, 2) and np.isfinite(prediction.trajectories).all()
+    assert prediction.probabilities.sum() == pytest.approx(1.0, abs=1e-5)
+
+
+def test_bundled_onnx_is_the_export_of_the_bundled_checkpoint():
+    import onnx
+    import torch
+
+    from macformer.export.onnx_export import weights_sha256
+    from macformer.model.checkpoint import load_checkpoint
+
+    model, _ = load_checkpoint(CHECKPOINT)
+    names = {t.name: onnx.numpy_helper.to_array(t) for t in onnx.load(str(BUNDLED_MODEL)).graph.initializer}
+    state = model.state_dict()
+    shared = [k for k in state if k in names]
+    assert len(shared) > 10  # weights keep their parameter names in the dynamo export
+    for key in shared:
+        np.testing.assert_array_equal(names[key], state[key].numpy(), err_msg=key)
+    assert weights_sha256(onnx.load(str(BUNDLED_MODEL))) == Predictor().metadata["macformer.weights_sha256"]
+    del torch
+
+
+def test_export_of_the_shipped_checkpoint_passes_validation(tmp_path):
+    from macformer.export.onnx_export import export
+
+    report = export(CHECKPOINT, tmp_path / "shipped.onnx", validate_on=[AV2_FIXTURE, sorted(NGSIM_VAL.iterdir())[0]])
+    assert report.passed, report.checks
+
+
+def test_eval_without_model_uses_the_shipped_model(tmp_path):
+    out = tmp_path / "eval.json"
+    result = subprocess.run([sys.executable, "-m", "macformer", "eval", str(NGSIM_VAL), "--json", str(out)],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    results = json.loads(out.read_text())["results"]
+    assert "macformer:macformer-s-av1.pt" in results and results["macformer:macformer-s-av1.pt"]["agents"] == 36
+    assert {"baseline:cv", "baseline:cv6", "baseline:lane"} <= set(results)
