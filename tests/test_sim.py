@@ -151,3 +151,15 @@ def test_generate_command(tmp_path):
     summary = json.loads(summary_file.read_text())
     assert summary["scenarios"] == 3 and summary["scenarios_per_cpu_minute"] > 0
     assert len(list(iter_scenario_dirs(tmp_path / "d"))) == 3
+
+
+def test_generated_scenarios_load_with_the_official_av2_devkit(dataset):
+    serialization = pytest.importorskip("av2.datasets.motion_forecasting.scenario_serialization", reason="av2 devkit not installed")
+    map_api = pytest.importorskip("av2.map.map_api", reason="av2 devkit map API not installed")
+    out, _ = dataset
+    for folder in list(iter_scenario_dirs(out))[:3]:
+        ours = read_scenario(folder)
+        official = serialization.load_argoverse_scenario_parquet(folder / f"scenario_{folder.name}.parquet")
+        assert official.focal_track_id == ours.focal_track_id and len(official.tracks) == ours.tracks.num_tracks
+        static_map = map_api.ArgoverseStaticMap.from_json(folder / f"log_map_archive_{folder.name}.json")
+        assert len(static_map.vector_lane_segments) == len(ours.lane_map.lanes)
