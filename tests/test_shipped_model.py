@@ -32,20 +32,18 @@ def test_bundled_onnx_loads_and_predicts():
 
 def test_bundled_onnx_is_the_export_of_the_bundled_checkpoint():
     import onnx
-    import torch
 
     from macformer.export.onnx_export import weights_sha256
     from macformer.model.checkpoint import load_checkpoint
 
     model, _ = load_checkpoint(CHECKPOINT)
     names = {t.name: onnx.numpy_helper.to_array(t) for t in onnx.load(str(BUNDLED_MODEL)).graph.initializer}
-    state = model.state_dict()
+    state = {f"model.{k}": v for k, v in model.state_dict().items()}  # the export wraps the model as `model`
     shared = [k for k in state if k in names]
     assert len(shared) > 10  # weights keep their parameter names in the dynamo export
     for key in shared:
         np.testing.assert_array_equal(names[key], state[key].numpy(), err_msg=key)
     assert weights_sha256(onnx.load(str(BUNDLED_MODEL))) == Predictor().metadata["macformer.weights_sha256"]
-    del torch
 
 
 def test_export_of_the_shipped_checkpoint_passes_validation(tmp_path):
