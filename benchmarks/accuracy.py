@@ -12,12 +12,13 @@ import argparse
 import json
 from pathlib import Path
 
+from macformer import shared_data_dir
 from macformer.data import AV1
 from macformer.evaluation.baselines import BASELINES
 from macformer.evaluation.runner import evaluate, format_table, load_predictor, scenario_paths
 
 RESULTS = Path(__file__).resolve().parent / "results"
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SHARED = shared_data_dir()
 
 
 def main() -> None:

@@ -11,7 +11,6 @@ atol of PyTorch on real scenarios; plus `onnx.checker.check_model(full_check=Tru
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -28,6 +27,7 @@ from macformer.model.checkpoint import load_checkpoint
 from macformer.model.macformer import MacFormer
 from macformer.runtime.batching import PackedBatch, pack_batches
 from macformer.runtime.contract import AGENT_STATE, POINT_ATTRIBUTES, input_specs, output_specs
+from macformer.runtime.predictor import weights_sha256
 
 OPSET = 18  # dynamo writes 18 even when asked for 17; 23 emits an Attention op onnxruntime 1.32 rejects
 ATOL = 1e-4
@@ -43,15 +43,6 @@ class GraphModule(nn.Module):
     def forward(self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor) -> tuple[Tensor, Tensor]:
         out = self.model(agent_history[None], agent_valid[None], lane_points[None], lane_valid[None])
         return out["trajectories"][0], out["probabilities"][0]
-
-
-def weights_sha256(model: onnx.ModelProto) -> str:
-    """sha256 over the graph's initializers (name and raw bytes, sorted by name)."""
-    digest = hashlib.sha256()
-    for tensor in sorted(model.graph.initializer, key=lambda t: t.name):
-        digest.update(tensor.name.encode())
-        digest.update(onnx.numpy_helper.to_array(tensor).tobytes())
-    return digest.hexdigest()
 
 
 def metadata(model: MacFormer, checkpoint: Path, sha256: str) -> dict[str, str]:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import onnx
 
-from macformer.export.onnx_export import weights_sha256
+from macformer.runtime.predictor import weights_sha256
 
 
 def _copy_metadata(source: onnx.ModelProto, target_path: Path, variant: str) -> None:

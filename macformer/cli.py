@@ -8,6 +8,7 @@ import os
 import sys
 from pathlib import Path
 
+from macformer import shared_data_dir
 from macformer.data.errors import ScenarioError
 
 
@@ -135,7 +136,7 @@ def cmd_export(args) -> None:
 
     validate_on = args.validate_on
     if validate_on is None:  # the real scenarios beside the repository, when present
-        shared = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+        shared = shared_data_dir()
         validate_on = [p for p in (shared / "av2").glob("*")] + sorted((shared / "ngsim" / "val").glob("*"))[:3]
     report = export(args.checkpoint, args.out, opset=args.opset or OPSET, validate_on=validate_on, fmt=args.format, name=args.name)
     print(format_report(report))
@@ -195,7 +196,7 @@ def cmd_predict(args) -> None:
 def _bench_windows(protocol) -> list:
     from macformer.data import cut_window, iter_scenario_dirs, read_scenario
 
-    shared = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+    shared = shared_data_dir()
     folders = list(iter_scenario_dirs(shared / "ngsim" / "val")) + list(iter_scenario_dirs(shared / "av2"))
     if not folders:
         raise ScenarioError(str(shared), "the benchmark reads the real scenarios in ../shared/data, which are missing")

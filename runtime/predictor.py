@@ -46,11 +46,15 @@ def bundled_model() -> Path | None:
     return BUNDLED_MODEL if BUNDLED_MODEL.is_file() else None
 
 
-def weights_sha256(path: Path) -> str:
-    """sha256 over the initializers, as written at export (needs the onnx package)."""
+def weights_sha256(model) -> str:
+    """sha256 over a model's initializers (name and raw bytes, sorted by name), as recorded at export.
+
+    model: an onnx.ModelProto or the path of an .onnx file.
+    """
     import onnx
 
-    model = onnx.load(str(path))
+    if not isinstance(model, onnx.ModelProto):
+        model = onnx.load(str(model))
     digest = hashlib.sha256()
     for tensor in sorted(model.graph.initializer, key=lambda t: t.name):
         digest.update(tensor.name.encode())

@@ -33,7 +33,7 @@ def test_bundled_onnx_loads_and_predicts():
 def test_bundled_onnx_is_the_export_of_the_bundled_checkpoint():
     import onnx
 
-    from macformer.export.onnx_export import weights_sha256
+    from macformer.runtime.predictor import weights_sha256
     from macformer.model.checkpoint import load_checkpoint
 
     model, _ = load_checkpoint(CHECKPOINT)
