@@ -63,10 +63,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _distributed() -> tuple[int, int]:
+def _distributed(device: str) -> tuple[int, int]:
+    """(rank, world size); under torchrun this joins the process group (nccl on CUDA, gloo on CPU)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1 and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if torch.cuda.is_available() and os.environ.get("MACFORMER_DEVICE") == "cuda" else "gloo")
+        dist.init_process_group(backend="nccl" if device.startswith("cuda") else "gloo")
     return (dist.get_rank(), world) if world > 1 else (0, 1)
 
 
@@ -216,8 +217,7 @@ def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    os.environ["MACFORMER_DEVICE"] = args.device
-    rank, world = _distributed()
+    rank, world = _distributed(args.device)
     if args.device == "cuda" and world > 1:
         args.device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
     cache = Path(args.cache or Path(args.out) / "cache")

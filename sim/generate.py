@@ -23,7 +23,7 @@ from macformer.data.protocol import Protocol
 from macformer.sim.convert import lane_map_from_net, tracks_from_fcd
 from macformer.sim.network import build_network, random_spec
 from macformer.sim.traffic import random_traffic, simulate
-from macformer.sim.windows import WARMUP_S, _lane_boxes, choose_windows, window_scenario
+from macformer.sim.windows import WARMUP_S, lane_boxes, choose_windows, window_scenario
 
 WINDOWS_PER_SIMULATION = 200
 
@@ -60,7 +60,7 @@ def run_simulation(index: int, seed: int, quota: int, protocol: Protocol, out: P
         lane_map, _ = lane_map_from_net(net)
         tracks = tracks_from_fcd(vehicles, persons, traffic.lengths)
     windows = choose_windows(tracks, protocol, quota, rng)
-    boxes = _lane_boxes(lane_map)
+    boxes = lane_boxes(lane_map)
     agents = 0
     for number, window in enumerate(windows):
         scenario_id = f"sumo-{seed}-{index:05d}-{number:03d}"

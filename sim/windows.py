@@ -57,7 +57,8 @@ def choose_windows(tracks: SimTracks, protocol: Protocol, quota: int, rng: np.ra
     return [Window(int(rows[i]), int(starts[cols[i]]), bool(turning[i])) for i in chosen]
 
 
-def _lane_boxes(lane_map: LaneMap) -> tuple[np.ndarray, np.ndarray]:
+def lane_boxes(lane_map: LaneMap) -> tuple[np.ndarray, np.ndarray]:
+    """Lane ids [L] and centerline bounding boxes [L, 4] (min x, min y, max x, max y), for fast cropping."""
     ids = np.array(list(lane_map.lanes))
     boxes = np.array([[*lane.centerline[:, :2].min(0), *lane.centerline[:, :2].max(0)] for lane in lane_map.lanes.values()])
     return ids, boxes
