@@ -24,7 +24,7 @@ from tqdm import tqdm
 from macformer.data import cut_window, get_protocol, load_scenario
 from macformer.evaluation.runner import evaluation_targets, scenario_paths
 from macformer.runtime.batching import pack_batches
-from macformer.runtime.geometry import agent_frames, select_segments
+from macformer.runtime.geometry import agent_frames, latest_observed_step, select_segments
 
 ARRAYS = ("agent_history", "agent_valid", "agent_future", "future_valid", "lane_points", "lane_valid")
 AGENT_ARRAYS, LANE_ARRAYS = ARRAYS[:4], ARRAYS[4:]
@@ -146,7 +146,7 @@ class Augmentation:
             valid &= rng.random(valid.shape) >= self.drop_frames
             # An agent that lost every frame keeps its latest one: it stays observed (the target must).
             original = sample["agent_valid"]
-            latest = original.shape[1] - 1 - np.argmax(original[:, ::-1], axis=1)
+            latest = latest_observed_step(original)
             lost = original.any(1) & ~valid.any(1)
             valid[np.flatnonzero(lost), latest[lost]] = True
         if self.position_noise_m:

@@ -22,7 +22,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from macformer.evaluation.metrics import agent_metrics, summarise
+from macformer.evaluation.metrics import agent_metrics, merge, summarise
 from macformer.model.checkpoint import load_checkpoint, save_checkpoint
 from macformer.model.config import preset
 from macformer.model.dataset import Augmentation, SampleSet, build_cache, collate
@@ -75,12 +75,16 @@ def _to_tensors(batch: dict, device) -> dict:
     return {name: torch.from_numpy(value).to(device) for name, value in batch.items()}
 
 
-def _forward_loss(model, batch: dict, config) -> dict:
+def _predict_targets(model, batch: dict) -> dict:
+    """Model outputs for the target of every sample of a collated batch (agent slot 0)."""
     g = batch["agent_history"].shape[0]
     slots = torch.zeros(g, 1, dtype=torch.long, device=batch["agent_history"].device)
-    outputs = model(batch["agent_history"], batch["agent_valid"], batch["lane_points"], batch["lane_valid"], target_slots=slots)
-    mask = torch.ones(g, 1, dtype=torch.bool, device=slots.device)
-    return mtos_loss(outputs, batch["agent_future"], batch["future_valid"], mask, config)
+    return model(batch["agent_history"], batch["agent_valid"], batch["lane_points"], batch["lane_valid"], target_slots=slots)
+
+
+def _forward_loss(model, batch: dict, config) -> dict:
+    mask = torch.ones(batch["agent_history"].shape[0], 1, dtype=torch.bool, device=batch["agent_history"].device)
+    return mtos_loss(_predict_targets(model, batch), batch["agent_future"], batch["future_valid"], mask, config)
 
 
 @torch.no_grad()
@@ -90,17 +94,13 @@ def validate(model, samples: SampleSet, device, batch_size: int = 64) -> dict:
     per_agent = []
     for start in range(0, len(samples), batch_size):
         batch = collate([samples.sample(i) for i in range(start, min(start + batch_size, len(samples)))])
-        tensors = _to_tensors(batch, device)
-        g = tensors["agent_history"].shape[0]
-        out = model(tensors["agent_history"], tensors["agent_valid"], tensors["lane_points"], tensors["lane_valid"],
-                    target_slots=torch.zeros(g, 1, dtype=torch.long, device=device))
+        out = _predict_targets(model, _to_tensors(batch, device))
         truth, valid = batch["agent_future"][:, 0, :, :2], batch["future_valid"][:, 0]
         keep = valid[:, -1]
         per_agent.append(agent_metrics(out["trajectories"][:, 0].double().cpu().numpy()[keep],
                                        out["probabilities"][:, 0].double().cpu().numpy()[keep], truth[keep], valid[keep]))
     model.train()
-    merged = {key: np.concatenate([p[key] for p in per_agent]) for key in per_agent[0]}
-    return summarise(merged, model.config.num_modes)
+    return summarise(merge(per_agent), model.config.num_modes)
 
 
 class Trainer:

@@ -22,6 +22,7 @@ from macformer.runtime.contract import (
     NUM_POINT_ATTRIBUTES,
     POINTS_PER_SEGMENT,
 )
+from macformer.runtime.geometry import latest_observed_step
 from macformer.runtime.lanes import LaneSegments, segment_lanes, select_pool
 
 
@@ -70,7 +71,7 @@ def default_targets(window: Scenario) -> list[str]:
 def last_observed_position(window: Scenario) -> np.ndarray:
     """[N, 2] each track's position at its latest observed history step (0 if none)."""
     valid = window.tracks.valid[:, : window.num_observed]
-    last = window.num_observed - 1 - np.argmax(valid[:, ::-1], axis=1)  # [N]
+    last = latest_observed_step(valid)  # [N]
     position = window.tracks.position[np.arange(len(last)), last]
     return np.where(valid.any(1)[:, None], position, 0.0)
 

@@ -16,13 +16,17 @@ import numpy as np
 from macformer.runtime.contract import FRAME_DEPENDENT_ATTRIBUTES, MAP_RADIUS_M, SEGMENTS_PER_AGENT
 
 
+def latest_observed_step(valid: np.ndarray) -> np.ndarray:
+    """[N] index of each row's last True in valid [N, h] (0 for a row with none)."""
+    return valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)
+
+
 def agent_frames(agent_history: np.ndarray, agent_valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """origin [B, 2] and heading [B] of each agent's frame (zeros for an empty slot).
 
     agent_history: [B, h, 5]; agent_valid: [B, h].
     """
-    h = agent_valid.shape[1]
-    last = h - 1 - np.argmax(agent_valid[:, ::-1], axis=1)  # [B] latest observed step
+    last = latest_observed_step(agent_valid)  # [B]
     state = agent_history[np.arange(len(last)), last]  # [B, 5]
     has_history = agent_valid.any(axis=1)
     return np.where(has_history[:, None], state[:, :2], 0.0), np.where(has_history, state[:, 2], 0.0)

@@ -14,6 +14,7 @@ import numpy as np
 
 from macformer.data.prediction import Prediction
 from macformer.data.scenario import TIMESTEP_S, Scenario
+from macformer.runtime.geometry import latest_observed_step
 from macformer.runtime.lanes import resample_polylines
 
 # Kinematic modes: (acceleration m/s^2, yaw-rate offset rad/s, use the observed yaw rate).
@@ -46,7 +47,7 @@ def target_states(window: Scenario, targets: list[str]) -> TargetState:
     h, f = window.num_observed, window.num_timesteps - window.num_observed
     rows = np.array([tracks.index(t) for t in targets])
     valid = tracks.valid[rows, :h]  # [N, h]
-    last = h - 1 - np.argmax(valid[:, ::-1], axis=1)
+    last = latest_observed_step(valid)
     position = tracks.position[rows, last]
     velocity = tracks.velocity[rows, last]
     heading = tracks.heading[rows, last]

@@ -45,6 +45,12 @@ def agent_metrics(trajectories: np.ndarray, probabilities: np.ndarray, truth: np
     }
 
 
+def merge(chunks: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Per-agent metrics of several batches (from `agent_metrics`) joined into one set."""
+    keys = ("minADE", "minFDE", "MR", "brier-minFDE", "ADE1", "FDE1")
+    return {key: np.concatenate([c[key] for c in chunks]) if chunks else np.zeros(0) for key in keys}
+
+
 def summarise(per_agent: dict[str, np.ndarray], num_modes: int) -> dict[str, float]:
     """Means over agents, named with K (minADE6, ...), plus the agent count."""
     names = {"minADE": f"minADE{num_modes}", "minFDE": f"minFDE{num_modes}", "MR": f"MR{num_modes}",

@@ -15,7 +15,7 @@ from macformer.data.errors import ScenarioError
 from macformer.data.protocol import Protocol
 from macformer.data.scenario import FOCAL_CATEGORY, SCORED_CATEGORY
 from macformer.evaluation.baselines import BASELINES
-from macformer.evaluation.metrics import agent_metrics, summarise
+from macformer.evaluation.metrics import agent_metrics, merge, summarise
 
 TABLE_MODES = 6
 
@@ -60,9 +60,9 @@ class OnnxPredictor:
 def default_model() -> Path | None:
     """The shipped trained model: its PyTorch checkpoint where torch is installed (single-target
     evaluation is ~30x cheaper than the fixed 32-agent graph on a CPU), else its ONNX file."""
-    from macformer.runtime.predictor import bundled_model
-
     from importlib.resources import files
+
+    from macformer.runtime.predictor import bundled_model
 
     checkpoint = Path(str(files("macformer.model") / "checkpoints" / "macformer-s-av1.pt"))
     try:
@@ -115,10 +115,7 @@ def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: st
             per_agent[predictor.name].append(agent_metrics(trajectories, probabilities, truth, valid))
     results = {}
     for predictor in predictors:
-        chunks = per_agent[predictor.name]
-        merged = {key: np.concatenate([c[key] for c in chunks]) if chunks else np.zeros(0) for key in
-                  ("minADE", "minFDE", "MR", "brier-minFDE", "ADE1", "FDE1")}
-        results[predictor.name] = summarise(merged, TABLE_MODES) | {
+        results[predictor.name] = summarise(merge(per_agent[predictor.name]), TABLE_MODES) | {
             "modes": predictor.num_modes, "seconds_per_scenario": seconds[predictor.name] / max(len(paths), 1)}
     return {"protocol": protocol.name, "agents": agents, "scenarios": len(paths), "results": results, "_predictions": predictions}
 
