@@ -65,6 +65,15 @@ def agent_motion(agent_history: Tensor, agent_valid: Tensor, origin: Tensor, hea
     return motion.masked_fill(~mask, 0.0)
 
 
+def context_agents(origin: Tensor, present: Tensor, target_origin: Tensor, radius: float = MAP_RADIUS_M) -> Tensor:
+    """[G, Bt, A] the agents each target attends to: observed and within `radius` of it.
+
+    origin [G, A, 2], present [G, A] of every agent; target_origin [G, Bt, 2].
+    """
+    distance = torch.linalg.vector_norm(origin[:, None, :, :] - target_origin[:, :, None, :], dim=-1)  # [G, Bt, A]
+    return present[:, None, :] & (distance <= radius)
+
+
 def select_segments(
     lane_points: Tensor, lane_valid: Tensor, origin: Tensor, present: Tensor, k: int, radius: float = MAP_RADIUS_M
 ) -> tuple[Tensor, Tensor]:

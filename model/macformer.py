@@ -88,8 +88,8 @@ class MacFormer(nn.Module):
         target_slots [G, Bt]: which agent slots to predict (all 32 for joint prediction).
         """
         h = agent_valid.shape[-1]
-        origin, heading, present = geometry.agent_frames(agent_history, agent_valid)  # [G, A, ...]
-        origin = torch.gather(origin, 1, target_slots[..., None].expand(-1, -1, 2))  # [G, Bt, 2]
+        agent_origin, heading, present = geometry.agent_frames(agent_history, agent_valid)  # [G, A, ...]
+        origin = torch.gather(agent_origin, 1, target_slots[..., None].expand(-1, -1, 2))  # [G, Bt, 2]
         heading = torch.gather(heading, 1, target_slots)  # [G, Bt]
         target_present = torch.gather(present, 1, target_slots)  # [G, Bt]
         target_xy = torch.gather(agent_history[..., :2], 1, target_slots[..., None, None].expand(-1, -1, h, 2))  # [G, Bt, h, 2]
@@ -100,7 +100,7 @@ class MacFormer(nn.Module):
         return {
             "origin": origin,  # [G, Bt, 2]
             "heading": heading,  # [G, Bt]
-            "agent_present": present,  # [G, A]: context agents that exist
+            "context_agents": geometry.context_agents(agent_origin, present, origin),  # [G, Bt, A]
             "segment_index": index,  # [G, Bt, M]: pool slot of each selected segment
             "motion": geometry.agent_motion(agent_history, agent_valid, origin, heading, target_present),  # [G, Bt, A, h, 5]
             "map_points": map_points,  # [G, Bt, M, P, 15]
@@ -188,7 +188,7 @@ class MacFormer(nn.Module):
         geo = self.coupled_inputs(agent_history, agent_valid, lane_points, lane_valid, target_slots)
         m, p = geo["map_valid"].shape[2:]
 
-        agent_mask = geo["agent_present"][:, None, :].expand(g, bt, a).reshape(n, a)  # context agents of each target
+        agent_mask = geo["context_agents"].reshape(n, a)  # the agents each target attends to
         context_valid = agent_valid[:, None].expand(g, bt, a, h).reshape(n, a, h)
         agents = self.encode_agents(geo["motion"].reshape(n, a, h, 5), context_valid, agent_mask)  # [N, T, A, D]
         segments, segment_mask = self.encode_map(
@@ -213,7 +213,7 @@ class MacFormer(nn.Module):
         refs = self.references(segments, segment_mask, target)  # F_psi [N, T, K, D]
         decoder_input = self.decoder_in(torch.cat([refs[:, h:], z_pooled[:, :, None].expand(-1, -1, k, -1)], dim=-1))
         hidden, _ = self.decoder_lstm(decoder_input.transpose(1, 2).reshape(n * k, f, -1))  # over the f steps
-        steps = self.decoder_out(hidden).reshape(g, bt, k, f, 5)
+        steps = self.decoder_out(hidden).float().reshape(g, bt, k, f, 5)  # fp32 even under bf16 autocast: summed below
         # Positions are the running sum of per-step displacements (each point builds on the
         # previous ones, and holding a velocity is the easy case); cos a, sin a, v are direct.
         local_states = torch.cat([torch.cumsum(steps[..., :2], dim=-2), steps[..., 2:]], dim=-1)  # Y in each target's frame

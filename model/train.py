@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="bf16: autocast the network to bfloat16 (about 2x faster on CPUs with AMX and on GPUs; "
+                        "geometry, positions and losses stay fp32)")
     p.add_argument("--cache", default=None, help="cache folder (default: <out>/cache)")
     p.add_argument("--cache-workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--limit", type=int, default=None, help="use only the first N scenarios of each --data folder set")
@@ -159,7 +162,8 @@ class Trainer:
         started, last = time.perf_counter(), {}
         while self.step < self.total_steps:
             batch = _to_tensors(self._batch(self.step), self.device)
-            terms = _forward_loss(network, batch, self.config)
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.args.precision == "bf16"):
+                terms = _forward_loss(network, batch, self.config)
             self.optimizer.zero_grad(set_to_none=True)
             terms["total"].backward()
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), 5.0)

@@ -75,6 +75,17 @@ def agent_motion(agent_history: np.ndarray, agent_valid: np.ndarray, origin: np.
     return np.where(agent_valid[None, :, :, None] & present[:, None, None, None], motion, 0.0)
 
 
+def context_agents(origin: np.ndarray, present: np.ndarray, radius: float = MAP_RADIUS_M) -> np.ndarray:
+    """[B, A] the agents each agent b attends to: observed, and within `radius` of b (latest positions).
+
+    Training samples only ever hold agents within this radius of their target, so joint
+    prediction keeps the same neighbourhood; it also makes scenes that lie farther apart
+    than the radius independent inside one graph call (the server's dynamic batching).
+    """
+    distance = np.linalg.norm(origin[None, :, :] - origin[:, None, :], axis=-1)  # [B, A]
+    return present[None, :] & (distance <= radius)
+
+
 def select_segments(
     lane_points: np.ndarray,
     lane_valid: np.ndarray,
@@ -133,13 +144,15 @@ def relative_motions(
 def agent_centric_features(agent_history: np.ndarray, agent_valid: np.ndarray, lane_points: np.ndarray, lane_valid: np.ndarray) -> dict:
     """Everything the encoder sees, from the four graph inputs (see contract.input_specs)."""
     origin, heading = agent_frames(agent_history, agent_valid)
-    index, selected = select_segments(lane_points, lane_valid, origin, agent_valid.any(axis=1))
+    present = agent_valid.any(axis=1)  # [B]
+    index, selected = select_segments(lane_points, lane_valid, origin, present)
     map_points, map_valid = map_features(lane_points, lane_valid, index, selected, origin, heading)
     segment_xy = lane_points[index][..., :2]  # [B, k, P, 2] packing frame
     relative, relative_valid = relative_motions(agent_history[..., :2], agent_valid, segment_xy, map_valid, heading)
     return {
         "origin": origin,  # [B, 2]
         "heading": heading,  # [B]
+        "context_agents": context_agents(origin, present),  # [B, A]
         "motion": agent_motion(agent_history, agent_valid, origin, heading),  # [B, A, h, 5]
         "segment_index": index,  # [B, k]
         "map_points": map_points,  # [B, k, P, 15]

@@ -99,6 +99,7 @@ def test_torch_geometry_matches_the_numpy_reference(av2_scenario, source):
     inputs = [torch.from_numpy(x)[None] for x in batch.graph_inputs().values()]
     geo = model.coupled_inputs(*inputs, target_slots=torch.arange(32)[None])
     torch.testing.assert_close(geo["motion"][0], torch.as_tensor(reference["motion"]), atol=1e-4, rtol=1e-5)
+    np.testing.assert_array_equal(geo["context_agents"][0].numpy(), reference["context_agents"])
     # Segments tie in distance where lanes share end points, so TopK and a stable sort may
     # order them differently; the model is invariant to that order. Compare by pool slot.
     selected = reference["map_valid"].any(-1)  # [B, k]
@@ -164,6 +165,22 @@ def test_padding_values_do_not_change_predictions(av1_window):
     torch.testing.assert_close(changed["trajectories"][0, real], reference["trajectories"][0, real])
 
 
+def test_agents_beyond_the_context_radius_do_not_change_a_prediction(av1_window):
+    """A target attends only to agents within MAP_RADIUS_M of it (what training samples hold)."""
+    model = MacFormer(TINY).eval()
+    batch, inputs = _inputs(av1_window)
+    origin = torch.from_numpy(agent_centric_features(**batch.graph_inputs())["origin"])  # [32, 2]
+    far = torch.linalg.vector_norm(origin - origin[0], dim=-1) > 50.0  # [32]
+    assert far.any() and not far.all()
+    with torch.no_grad():
+        reference = model(*inputs, target_slots=torch.tensor([[0]]))
+        moved = [x.clone() for x in inputs]
+        away = (origin[far] - origin[0]) / torch.linalg.vector_norm(origin[far] - origin[0], dim=-1, keepdim=True)
+        moved[0][0, far, :, :2] += 7.0 * away[:, None].float()  # far agents move farther away: target 0 must not notice
+        changed = model(*moved, target_slots=torch.tensor([[0]]))
+    torch.testing.assert_close(changed["trajectories"], reference["trajectories"])
+
+
 def test_predictions_move_with_the_scene(av1_window):
     """Agent-centric: moving the whole scene moves the predictions and nothing else."""
     model = MacFormer(TINY).eval()
@@ -225,7 +242,7 @@ def test_encoder_stages_shapes(av1_window):
     slots = torch.tensor([[0, 1, 2]])
     geo = model.coupled_inputs(*inputs, target_slots=slots)
     n, a, h, t, m, d = 3, 32, AV1.history, AV1.num_timesteps, TINY.num_segments, TINY.dim
-    agent_mask = geo["agent_present"][:, None].expand(1, 3, a).reshape(n, a)
+    agent_mask = geo["context_agents"].reshape(n, a)
     with torch.no_grad():
         agents = model.encode_agents(geo["motion"].reshape(n, a, h, 5), inputs[1].expand(n, a, h), agent_mask)
         segments, segment_mask = model.encode_map(
