@@ -163,6 +163,7 @@ def _load_predictor(args):
 
 def cmd_predict(args) -> None:
     from macformer.data import load_scenario
+    from macformer.data.prediction import prediction_entries
 
     predictor = _load_predictor(args)
     scenario = load_scenario(args.scenario)
@@ -173,10 +174,7 @@ def cmd_predict(args) -> None:
         "protocol": predictor.protocol.name,
         "future_times_s": result.future_times_s.round(3).tolist(),
         "timings_ms": {k: round(v, 3) for k, v in result.timings_ms.items()},
-        "predictions": [
-            {"track_id": track_id, "probabilities": p.probabilities.round(6).tolist(), "trajectories": p.trajectories.round(3).tolist()}
-            for track_id, p in result.predictions.items()
-        ],
+        "predictions": prediction_entries(result.predictions),
     }
     text = json.dumps(document)
     if args.out:
@@ -266,6 +264,22 @@ def cmd_info(args) -> None:
             print(f"| {name} | {config.dim} | {fusion} | {count / 1e6:.3f} M | {reference} | {difference} |")
 
 
+def cmd_serve(args) -> None:
+    try:
+        import uvicorn
+
+        from macformer.server.app import create_app
+        from macformer.server.settings import Settings
+    except ImportError as error:
+        raise ScenarioError("macformer serve", f"needs the serve extra ({error.name} is missing): pip install 'macformer[serve]'") from None
+    flags = {"model": args.model, "provider": args.provider, "threads": args.threads, "host": args.host, "port": args.port,
+             "max_batch_wait_ms": args.max_batch_wait_ms, "batching": False if args.no_batching else None}
+    settings = Settings(**{k: v for k, v in flags.items() if v is not None})  # flags, then MACFORMER_* variables, then defaults
+    print(f"serving {settings.model or 'the bundled model'} on http://{settings.host}:{settings.port} "
+          f"(docs: /docs, auth: {'bearer token' if settings.token else 'off'})", file=sys.stderr)
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=args.log_level)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="macformer", description="MacFormer trajectory prediction toolkit")
     from macformer import __version__
@@ -325,9 +339,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also write int8 (dynamic quantisation, CPU) and/or fp16 (GPU) variants beside the model")
     export.set_defaults(run=cmd_export)
 
-    def runtime_options(command):
+    def runtime_options(command, provider_default="cpu"):
         command.add_argument("--model", default=None, help="an exported .onnx file (default: the bundled model)")
-        command.add_argument("--provider", choices=("cpu", "cuda", "tensorrt"), default="cpu")
+        command.add_argument("--provider", choices=("cpu", "cuda", "tensorrt"), default=provider_default)
         command.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
 
     predict = commands.add_parser("predict", help="predict a scenario with an exported model")
@@ -346,6 +360,17 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--checkpoint", help="the PyTorch checkpoint for --vs torch")
     bench.add_argument("--json", help="write the report to this JSON file")
     bench.set_defaults(run=cmd_bench)
+
+    serve = commands.add_parser("serve", help="run the HTTP prediction service (FastAPI + uvicorn)",
+                                description="Settings come from these flags, then MACFORMER_* environment variables "
+                                            "(e.g. MACFORMER_TOKEN for bearer auth, MACFORMER_MAX_QUEUE), then defaults.")
+    runtime_options(serve, provider_default=None)
+    serve.add_argument("--host", default=None, help="default 127.0.0.1 (use 0.0.0.0 in a container)")
+    serve.add_argument("--port", type=int, default=None, help="default 8000")
+    serve.add_argument("--max-batch-wait-ms", type=float, default=None, help="dynamic batching window (default 5 ms)")
+    serve.add_argument("--no-batching", action="store_true", help="one graph call per request batch, never shared")
+    serve.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
+    serve.set_defaults(run=cmd_serve)
 
     info = commands.add_parser("info", help="parameter counts of the presets next to the paper's")
     info.add_argument("--protocol", choices=("av1", "av2"), default="av1")

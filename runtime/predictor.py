@@ -70,6 +70,15 @@ class PredictionResult:
     batches: int
 
 
+@dataclass
+class PreparedScene:
+    """A scene packed for the graph: its window and the 32-agent batches it needs."""
+
+    window: Scenario
+    batches: list[PackedBatch]
+    preprocess_ms: float
+
+
 class Predictor:
     def __init__(self, model: str | Path | None = None, provider: str = "cpu", threads: int | None = None,
                  warmup: int = 1, verify: bool = True):
@@ -128,9 +137,30 @@ class Predictor:
         trajectories, probabilities = outputs
         return trajectories.astype(np.float64) + batch.origin, probabilities.astype(np.float64)
 
-    def run(self, batch: PackedBatch) -> tuple[np.ndarray, np.ndarray]:
-        """One graph call: world-frame trajectories [32, K, f, 2] (float64) and probabilities [32, K]."""
-        return self._to_world(batch, self.session.run(None, batch.graph_inputs()))
+    def run_inputs(self, inputs: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """One raw graph call: the contract's inputs -> [trajectories, probabilities] (packing frame)."""
+        return self.session.run(None, inputs)
+
+    def prepare(self, scenario: Scenario, targets: list[str] | None = None, current_step: int | None = None,
+                segments: LaneSegments | None = None) -> PreparedScene:
+        """Cut the model's window at `current_step` and pack it (see `predict`)."""
+        start = time.perf_counter()
+        window = cut_window(scenario, self.protocol, current_step)
+        batches = pack_batches(window, targets, segments)
+        return PreparedScene(window, batches, (time.perf_counter() - start) * 1e3)
+
+    def collect(self, scene: PreparedScene, outputs: list[list[np.ndarray]]) -> dict[str, Prediction]:
+        """Graph outputs of each of the scene's batches -> world-frame predictions of its targets."""
+        predictions = {}
+        for batch, output in zip(scene.batches, outputs):
+            trajectories, probabilities = self._to_world(batch, output)  # [32, K, f, 2], [32, K]
+            for slot in np.flatnonzero(batch.is_target):
+                predictions[scene.window.tracks.ids[batch.track_index[slot]]] = Prediction(trajectories[slot], probabilities[slot])
+        return predictions
+
+    @property
+    def future_times_s(self) -> np.ndarray:
+        return np.arange(1, self.protocol.future + 1) * TIMESTEP_S
 
     def predict(self, scenario: Scenario, targets: list[str] | None = None, current_step: int | None = None,
                 segments: LaneSegments | None = None) -> PredictionResult:
@@ -141,20 +171,14 @@ class Predictor:
         the same map serves many requests.
         """
         start = time.perf_counter()
-        window = cut_window(scenario, self.protocol, current_step)
-        batches = pack_batches(window, targets, segments)
+        scene = self.prepare(scenario, targets, current_step, segments)
         packed = time.perf_counter()
-        outputs = [self.session.run(None, batch.graph_inputs()) for batch in batches]
+        outputs = [self.run_inputs(batch.graph_inputs()) for batch in scene.batches]
         inferred = time.perf_counter()
-        predictions = {}
-        for batch, output in zip(batches, outputs):
-            trajectories, probabilities = self._to_world(batch, output)  # [32, K, f, 2], [32, K]
-            for slot in np.flatnonzero(batch.is_target):
-                predictions[window.tracks.ids[batch.track_index[slot]]] = Prediction(trajectories[slot], probabilities[slot])
+        predictions = self.collect(scene, outputs)
         done = time.perf_counter()
         timings = {"preprocess": packed - start, "inference": inferred - packed, "postprocess": done - inferred, "total": done - start}
-        return PredictionResult(predictions, np.arange(1, self.protocol.future + 1) * TIMESTEP_S,
-                                {k: v * 1e3 for k, v in timings.items()}, len(batches))
+        return PredictionResult(predictions, self.future_times_s, {k: v * 1e3 for k, v in timings.items()}, len(scene.batches))
 
     def describe(self) -> dict:
         return {"path": str(self.path), "providers": self.providers, "fallback": self.fallback,

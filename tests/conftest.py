@@ -26,3 +26,25 @@ def av2_scenario():
 @pytest.fixture(scope="session")
 def ngsim_val_dirs():
     return sorted(p for p in NGSIM_VAL.iterdir() if p.is_dir())
+
+
+@pytest.fixture(scope="session")
+def tiny_onnx(tmp_path_factory):
+    """A small random-weight MacFormer exported to ONNX: for runtime and server mechanics, never accuracy."""
+    torch = pytest.importorskip("torch")
+    from macformer.export.onnx_export import export
+    from macformer.model.checkpoint import save_checkpoint
+    from macformer.model.config import MacFormerConfig
+    from macformer.model.macformer import MacFormer
+
+    root = tmp_path_factory.mktemp("tiny-model")
+    torch.manual_seed(0)
+    save_checkpoint(root / "tiny.pt", MacFormer(MacFormerConfig(dim=16, attention_dim=16, ffn_multiplier=2, num_segments=16)))
+    return export(root / "tiny.pt", root / "macformer-tiny.onnx").path
+
+
+@pytest.fixture(scope="session")
+def tiny_predictor(tiny_onnx):
+    from macformer.runtime.predictor import Predictor
+
+    return Predictor(tiny_onnx, threads=1)

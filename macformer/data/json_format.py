@@ -102,6 +102,36 @@ class CrossingJSON(_Strict):
     edge2: list[Point]
 
 
+def _check_lane_references(lanes: list[LaneJSON]) -> None:
+    lane_ids = {lane.id for lane in lanes}
+    if len(lane_ids) != len(lanes):
+        raise ValueError("lane ids are not unique")
+    for i, lane in enumerate(lanes):
+        refs = {
+            "predecessors": lane.predecessors,
+            "successors": lane.successors,
+            "left_neighbor_id": [] if lane.left_neighbor_id is None else [lane.left_neighbor_id],
+            "right_neighbor_id": [] if lane.right_neighbor_id is None else [lane.right_neighbor_id],
+        }
+        for name, ids in refs.items():
+            missing = [ref for ref in ids if ref not in lane_ids]
+            if missing:
+                raise ValueError(f"lanes[{i}].{name}: lane id(s) {missing} are not in lanes")
+
+
+class LaneMapJSON(_Strict):
+    """A lane map on its own (the service's `PUT /v1/maps/{map_id}`): the map part of a scenario."""
+
+    lanes: list[LaneJSON] = Field(default_factory=list)
+    drivable_areas: list[PolygonJSON] = Field(default_factory=list)
+    pedestrian_crossings: list[CrossingJSON] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "LaneMapJSON":
+        _check_lane_references(self.lanes)
+        return self
+
+
 class ScenarioJSON(_Strict):
     """A scenario: tracks on a 10 Hz grid of `num_timesteps` steps and a lane map."""
 
@@ -131,20 +161,7 @@ class ScenarioJSON(_Strict):
                 raise ValueError(f"tracks[{i}] ({track.id}): timestep {track.timesteps[-1]} >= num_timesteps")
         if self.focal_track_id is not None and self.focal_track_id not in track_ids:
             raise ValueError(f"focal_track_id {self.focal_track_id!r} is not a track id")
-        lane_ids = {lane.id for lane in self.lanes}
-        if len(lane_ids) != len(self.lanes):
-            raise ValueError("lane ids are not unique")
-        for i, lane in enumerate(self.lanes):
-            refs = {
-                "predecessors": lane.predecessors,
-                "successors": lane.successors,
-                "left_neighbor_id": [] if lane.left_neighbor_id is None else [lane.left_neighbor_id],
-                "right_neighbor_id": [] if lane.right_neighbor_id is None else [lane.right_neighbor_id],
-            }
-            for name, ids in refs.items():
-                missing = [ref for ref in ids if ref not in lane_ids]
-                if missing:
-                    raise ValueError(f"lanes[{i}].{name}: lane id(s) {missing} are not in lanes")
+        _check_lane_references(self.lanes)
         return self
 
 
@@ -159,6 +176,32 @@ def json_schema() -> dict:
 def _points3(points: list[list[float]]) -> np.ndarray:
     """[[x, y(, z)], ...] -> [P, 3] float64 (z = 0 where absent)."""
     return np.array([p if len(p) == 3 else [p[0], p[1], 0.0] for p in points], dtype=np.float64).reshape(-1, 3)
+
+
+def lane_map_from_model(doc: ScenarioJSON | LaneMapJSON) -> LaneMap:
+    """The lane map of a scenario document or of a map document."""
+    lanes = {
+        lane.id: LaneSegment(
+            id=lane.id,
+            centerline=_points3(lane.centerline),
+            left_boundary=_points3(lane.left_boundary),
+            right_boundary=_points3(lane.right_boundary),
+            lane_type=lane.lane_type,
+            is_intersection=lane.is_intersection,
+            predecessors=tuple(lane.predecessors),
+            successors=tuple(lane.successors),
+            left_neighbor_id=lane.left_neighbor_id,
+            right_neighbor_id=lane.right_neighbor_id,
+            left_mark_type=lane.left_mark_type,
+            right_mark_type=lane.right_mark_type,
+        )
+        for lane in doc.lanes
+    }
+    return LaneMap(
+        lanes,
+        [Polygon(a.id, _points3(a.points)) for a in doc.drivable_areas],
+        [Crossing(c.id, _points3(c.edge1), _points3(c.edge2)) for c in doc.pedestrian_crossings],
+    )
 
 
 def scenario_from_model(doc: ScenarioJSON) -> Scenario:
@@ -182,28 +225,7 @@ def scenario_from_model(doc: ScenarioJSON) -> Scenario:
         velocity=velocity,
         valid=valid,
     )
-    lanes = {
-        lane.id: LaneSegment(
-            id=lane.id,
-            centerline=_points3(lane.centerline),
-            left_boundary=_points3(lane.left_boundary),
-            right_boundary=_points3(lane.right_boundary),
-            lane_type=lane.lane_type,
-            is_intersection=lane.is_intersection,
-            predecessors=tuple(lane.predecessors),
-            successors=tuple(lane.successors),
-            left_neighbor_id=lane.left_neighbor_id,
-            right_neighbor_id=lane.right_neighbor_id,
-            left_mark_type=lane.left_mark_type,
-            right_mark_type=lane.right_mark_type,
-        )
-        for lane in doc.lanes
-    }
-    lane_map = LaneMap(
-        lanes,
-        [Polygon(a.id, _points3(a.points)) for a in doc.drivable_areas],
-        [Crossing(c.id, _points3(c.edge1), _points3(c.edge2)) for c in doc.pedestrian_crossings],
-    )
+    lane_map = lane_map_from_model(doc)
     return Scenario(
         scenario_id=doc.scenario_id,
         tracks=tracks,

@@ -1,0 +1,150 @@
+"""The FastAPI app: lifespan (load and warm the model), routers, auth, limits, errors, metrics.
+
+    uvicorn --factory macformer.server.app:create_app      # or: macformer serve
+"""
+
+from __future__ import annotations
+
+import hmac
+import time
+from contextlib import asynccontextmanager
+
+from fastapi import Depends, FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.responses import Response
+
+from macformer import __version__
+from macformer.runtime.predictor import Predictor
+from macformer.server import oip, routes
+from macformer.server.batching import Batcher
+from macformer.server.maps import MapCache
+from macformer.server.metrics import Metrics
+from macformer.server.schemas import ErrorResponse
+from macformer.server.service import ApiError, Service
+from macformer.server.settings import Settings
+
+ERRORS = {code: {"model": ErrorResponse} for code in (400, 401, 404, 413, 422, 503, 504)}
+
+
+def _error(status: int, message: str, detail: list[dict] | None = None, headers: dict | None = None) -> JSONResponse:
+    return JSONResponse({"error": message, "detail": detail or []}, status_code=status, headers=headers)
+
+
+class _BodyTooLarge(Exception):
+    pass
+
+
+class BodyLimit:
+    """ASGI middleware: a body over `max_bytes` gets 413 before it is read into memory."""
+
+    def __init__(self, app, max_bytes: int):
+        self.app, self.max_bytes = app, max_bytes
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        declared = dict(scope["headers"]).get(b"content-length")
+        if declared is not None and (not declared.isdigit() or int(declared) > self.max_bytes):
+            return await self._refuse(scope, receive, send)
+        received = 0
+
+        async def counted():
+            nonlocal received
+            message = await receive()
+            received += len(message.get("body", b""))
+            if received > self.max_bytes:
+                raise _BodyTooLarge
+            return message
+
+        try:
+            await self.app(scope, counted, send)
+        except _BodyTooLarge:
+            await self._refuse(scope, receive, send)
+
+    async def _refuse(self, scope, receive, send):
+        response = _error(413, f"the request body is larger than {self.max_bytes} bytes (MACFORMER_MAX_BODY_BYTES)",
+                          [{"loc": "body", "msg": "too large"}])
+        await response(scope, receive, send)
+
+
+def _route_label(request: Request) -> str:
+    route = request.scope.get("route")
+    return getattr(route, "path", "unmatched")  # templates, not raw paths: bounded label values
+
+
+def create_app(settings: Settings | None = None, predictor: Predictor | None = None) -> FastAPI:
+    """The service. `predictor`: an already loaded one (tests); default: load settings.model."""
+    settings = settings or Settings()
+    metrics = Metrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        loaded = predictor or Predictor(settings.model, provider=settings.provider, threads=settings.threads, warmup=2)
+        batcher = Batcher(loaded, metrics, settings.batching, settings.max_batch_wait_ms, settings.max_queue)
+        await batcher.start()
+        app.state.service = Service(settings, loaded, batcher, MapCache(settings.max_maps, settings.max_map_cache_bytes), metrics)
+        try:
+            yield
+        finally:
+            app.state.service = None
+            await batcher.stop()
+
+    def authorise(request: Request) -> None:
+        if settings.token is None:
+            return
+        scheme, _, token = request.headers.get("authorization", "").partition(" ")
+        if scheme.lower() != "bearer" or not hmac.compare_digest(token.encode(), settings.token.encode()):
+            raise ApiError(401, "a valid bearer token is required (Authorization: Bearer <token>)",
+                           [{"loc": "header.authorization", "msg": "missing or wrong token"}], headers={"WWW-Authenticate": "Bearer"})
+
+    app = FastAPI(title="MacFormer trajectory prediction", version=__version__, lifespan=lifespan, responses=ERRORS,
+                  description="MacFormer (map-agent coupled transformer) on onnxruntime: scenario JSON in, "
+                              "K trajectories with probabilities per agent out.")
+    app.state.service = None
+    protected = [Depends(authorise)]
+    app.include_router(routes.router, dependencies=protected)
+    app.include_router(oip.router, dependencies=protected)
+    app.include_router(oip.health)
+
+    @app.get("/metrics", dependencies=protected, tags=["monitoring"], response_class=Response,
+             responses={200: {"content": {CONTENT_TYPE_LATEST: {}}}})
+    async def prometheus_metrics() -> Response:
+        return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+    @app.exception_handler(ApiError)
+    async def api_error(request: Request, error: ApiError):
+        return _error(error.status, error.message, error.detail, error.headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, error: RequestValidationError):
+        detail = [{"loc": ".".join(str(part) for part in e["loc"][1:] if part != "body") if e["loc"][:1] == ("body",)
+                   else ".".join(str(part) for part in e["loc"]), "msg": e["msg"]} for e in error.errors()]
+        first = detail[0] if detail else {"loc": "", "msg": "invalid request"}
+        more = f" (and {len(detail) - 1} more)" if len(detail) > 1 else ""
+        return _error(422, f"{first['loc'] or 'body'}: {first['msg']}{more}", detail)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, error: StarletteHTTPException):
+        return _error(error.status_code, str(error.detail), headers=getattr(error, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, error: Exception):  # a bug, not the client's fault: say so, keep serving
+        return _error(500, f"internal error ({type(error).__name__}); please report it")
+
+    @app.middleware("http")
+    async def count_requests(request: Request, call_next):
+        started = time.perf_counter()
+        response = await call_next(request)
+        metrics.requests.labels(_route_label(request), request.method, str(response.status_code)).inc()
+        metrics.stage_seconds.labels("http").observe(time.perf_counter() - started)
+        return response
+
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"],
+                           allow_headers=["Authorization", "Content-Type"])
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    return app

@@ -1,0 +1,161 @@
+"""Dynamic batching: concurrent requests share 32-agent graph calls, off the event loop.
+
+Each request's scene arrives packed (`PreparedScene`: one or more 32-agent batches). A
+single worker task takes the oldest waiting batch and, if it leaves agent and lane slots
+free, waits up to `max_wait_ms` for other requests' batches that fit beside it
+(`runtime.combine`, exact: scenes in one call cannot see each other). The graph runs in
+one worker thread, so inference never blocks the event loop and calls do not compete for
+cores. The queue is bounded: a request that would overfill it is refused (`QueueFull`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from macformer.runtime.combine import combine, fits, slots_used, split
+from macformer.runtime.contract import NUM_AGENTS
+from macformer.runtime.predictor import PreparedScene, Predictor
+from macformer.server.metrics import Metrics
+
+
+class QueueFull(RuntimeError):
+    pass
+
+
+@dataclass
+class Job:
+    """One request's scene on its way through the batcher."""
+
+    scene: PreparedScene
+    future: asyncio.Future
+    enqueued: float = field(default_factory=time.perf_counter)
+    outputs: list = field(default_factory=list)  # per batch of the scene: [trajectories, probabilities]
+    started: float | None = None  # when its first graph call began
+    inference_s: float = 0.0
+    shared_calls: int = 0
+    abandoned: bool = False  # the request timed out: skip what is left
+
+    def __post_init__(self):
+        self.outputs = [None] * len(self.scene.batches)
+
+
+@dataclass
+class _Unit:
+    job: Job
+    index: int  # which of the job's batches
+
+    @property
+    def batch(self):
+        return self.job.scene.batches[self.index]
+
+
+class Batcher:
+    def __init__(self, predictor: Predictor, metrics: Metrics, batching: bool, max_wait_ms: float, max_queue: int):
+        self.predictor, self.metrics = predictor, metrics
+        self.batching, self.max_wait_s, self.max_queue = batching, max_wait_ms / 1e3, max_queue
+        self._queue: deque[_Unit] = deque()
+        self._arrived: asyncio.Event | None = None
+        self._worker: asyncio.Task | None = None
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="macformer-inference")
+
+    async def start(self) -> None:
+        self._arrived = asyncio.Event()
+        self._worker = asyncio.create_task(self._run(), name="macformer-batcher")
+
+    async def stop(self) -> None:
+        if self._worker:
+            self._worker.cancel()
+            try:
+                await self._worker
+            except asyncio.CancelledError:
+                pass
+        for unit in self._queue:
+            if not unit.job.future.done():
+                unit.job.future.set_exception(RuntimeError("the server is shutting down"))
+        self._queue.clear()
+        self._executor.shutdown(wait=True)
+
+    async def run_raw(self, inputs: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """A raw graph call (OIP v2 infer) on the same inference thread."""
+        return await asyncio.get_running_loop().run_in_executor(self._executor, self.predictor.run_inputs, inputs)
+
+    def submit(self, scene: PreparedScene) -> Job:
+        if len(self._queue) + len(scene.batches) > self.max_queue:
+            self.metrics.rejected.labels("queue_full").inc()
+            raise QueueFull(f"{len(self._queue)} batches are already waiting (limit {self.max_queue})")
+        job = Job(scene, asyncio.get_running_loop().create_future())
+        self._queue.extend(_Unit(job, i) for i in range(len(scene.batches)))
+        self.metrics.queue_depth.set(len(self._queue))
+        self._arrived.set()
+        return job
+
+    def _take_fitting(self, group: list[_Unit]) -> None:
+        """Move queued units that fit beside `group` into it (oldest first)."""
+        for unit in list(self._queue):
+            if unit.job.abandoned:
+                self._queue.remove(unit)
+            elif fits([u.batch for u in group], unit.batch):
+                self._queue.remove(unit)
+                group.append(unit)
+
+    async def _next_group(self) -> list[_Unit]:
+        while not self._queue:
+            self._arrived.clear()
+            await self._arrived.wait()
+        first = self._queue.popleft()
+        group = [first]
+        if not self.batching or first.job.abandoned:
+            return group
+        deadline = time.perf_counter() + self.max_wait_s
+        while True:
+            self._take_fitting(group)
+            left = deadline - time.perf_counter()
+            if sum(slots_used(u.batch)[0] for u in group) >= NUM_AGENTS or left <= 0:
+                return group
+            self._arrived.clear()
+            try:
+                await asyncio.wait_for(self._arrived.wait(), timeout=left)
+            except asyncio.TimeoutError:
+                pass
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            group = [u for u in await self._next_group() if not u.job.abandoned]
+            self.metrics.queue_depth.set(len(self._queue))
+            if not group:
+                continue
+            batches = [u.batch for u in group]
+            if len(group) == 1:
+                inputs, placements = batches[0].graph_inputs(), None
+            else:
+                inputs, placements = combine(batches)
+            started = time.perf_counter()
+            for unit in group:
+                unit.job.started = unit.job.started or started
+            try:
+                outputs = await loop.run_in_executor(self._executor, self.predictor.run_inputs, inputs)
+            except Exception as error:  # a failing graph call fails its requests, not the worker
+                for unit in group:
+                    if not unit.job.future.done():
+                        unit.job.future.set_exception(error)
+                continue
+            elapsed = time.perf_counter() - started
+            self.metrics.graph_calls.inc()
+            self.metrics.batch_fill.observe(sum(slots_used(b)[0] for b in batches) / NUM_AGENTS)
+            sharing = len({id(u.job) for u in group})  # requests in this call
+            self.metrics.batch_requests.observe(sharing)
+            per_scene = [outputs] if placements is None else split(outputs, placements)
+            for unit, scene_outputs in zip(group, per_scene):
+                job = unit.job
+                job.outputs[unit.index] = scene_outputs
+                job.inference_s += elapsed
+                job.shared_calls += sharing > 1
+                if all(o is not None for o in job.outputs) and not job.future.done():
+                    job.future.set_result(job)

@@ -1,0 +1,141 @@
+"""Request and response bodies of the HTTP API (pydantic: they are the OpenAPI schema too)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from macformer.data.json_format import LaneMapJSON, ScenarioJSON
+
+MapId = Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9._-]+$")]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class PredictRequest(_Strict):
+    scenario: ScenarioJSON = Field(description="agents with their history (and the lane map, unless map_id is given)")
+    map_id: MapId | None = Field(None, description="use the map uploaded with PUT /v1/maps/{map_id}; scenario.lanes must then be empty")
+    targets: list[Annotated[str, Field(min_length=1)]] | None = Field(
+        None, description="track ids to predict (default: focal and scored tracks, else every observed track)")
+    current_step: Annotated[int, Field(ge=0)] | None = Field(
+        None, description="prediction time as a step of the scenario (default: its last observed step)")
+
+
+class AgentPrediction(BaseModel):
+    track_id: str
+    probabilities: list[float] = Field(description="[K], sums to 1")
+    trajectories: list[list[list[float]]] = Field(description="[K, f, 2] x, y in metres, world frame")
+
+
+class ModelRef(BaseModel):
+    name: str
+    version: str
+    protocol: str
+
+
+class StageTimings(BaseModel):
+    preprocess: float
+    queue: float = Field(description="waiting for the model (and for other requests to share its call)")
+    inference: float
+    postprocess: float
+    total: float
+
+
+class PredictResponse(BaseModel):
+    model: ModelRef
+    scenario_id: str
+    prediction_step: int = Field(description="the scenario step the predictions start after")
+    future_times_s: list[float] = Field(description="[f] seconds after the prediction time")
+    predictions: list[AgentPrediction]
+    timings_ms: StageTimings
+    graph_calls: int = Field(description="32-agent graph calls this request needed")
+    shared_calls: int = Field(description="of those, calls shared with other requests (dynamic batching)")
+
+
+class MapRequest(LaneMapJSON):
+    """A lane map to keep on the server (the map part of the scenario format)."""
+
+
+class MapInfo(BaseModel):
+    map_id: str
+    lanes: int
+    segments: int = Field(description="lane segments of at most 31 points the runtime cut the lanes into")
+    bytes: int = Field(description="memory the cached map takes")
+
+
+class MapList(BaseModel):
+    maps: list[MapInfo]
+    bytes: int
+    max_bytes: int
+
+
+class ErrorItem(BaseModel):
+    loc: str = Field(description="the field, dotted (scenario.tracks.3.x.7), or empty")
+    msg: str
+
+
+class ErrorResponse(BaseModel):
+    error: str
+    detail: list[ErrorItem] = Field(default_factory=list)
+
+
+# --- Open Inference Protocol v2 ----------------------------------------------------------
+
+Datatype = Literal["BOOL", "UINT8", "UINT16", "UINT32", "UINT64", "INT8", "INT16", "INT32", "INT64", "FP16", "FP32", "FP64", "BYTES"]
+
+
+class TensorMetadata(BaseModel):
+    name: str
+    datatype: str
+    shape: list[int]
+
+
+class ModelMetadata(BaseModel):
+    name: str
+    versions: list[str]
+    platform: str
+    inputs: list[TensorMetadata]
+    outputs: list[TensorMetadata]
+
+
+class ServerMetadata(BaseModel):
+    name: str
+    version: str
+    extensions: list[str]
+
+
+class InferTensor(_Strict):
+    name: str
+    shape: list[Annotated[int, Field(ge=0)]]
+    datatype: Datatype
+    data: list[float | int | bool] = Field(description="row-major, flattened")
+    parameters: dict | None = None
+
+
+class RequestedOutput(_Strict):
+    name: str
+    parameters: dict | None = None
+
+
+class InferRequest(_Strict):
+    id: str | None = None
+    inputs: list[InferTensor]
+    outputs: list[RequestedOutput] | None = None
+    parameters: dict | None = None
+
+
+class InferOutput(BaseModel):
+    name: str
+    shape: list[int]
+    datatype: str
+    data: list[float | int | bool]
+
+
+class InferResponse(BaseModel):
+    model_name: str
+    model_version: str
+    id: str | None = None
+    outputs: list[InferOutput]

@@ -1,0 +1,37 @@
+"""Service settings: defaults, then MACFORMER_* environment variables, then `macformer serve` flags."""
+
+from __future__ import annotations
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="MACFORMER_", extra="ignore")
+
+    model: str | None = Field(None, description="ONNX model file (default: the bundled trained model)")
+    provider: str = Field("cpu", description="onnxruntime execution provider: cpu, cuda or tensorrt")
+    threads: int | None = Field(None, ge=1, description="onnxruntime intra-op threads (default: all cores)")
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=1, le=65535)
+
+    # Dynamic batching: concurrent requests that fit together share one 32-agent graph call.
+    batching: bool = True
+    max_batch_wait_ms: float = Field(5.0, ge=0, description="how long a graph call waits for more requests to join")
+    max_queue: int = Field(64, ge=1, description="requests waiting for the model; more are refused with 503")
+    request_timeout_s: float = Field(30.0, gt=0, description="a request still unanswered after this gets 504")
+
+    # Input limits (checked before any work is done).
+    max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024)
+    max_agents: int = Field(512, ge=1, description="tracks per scenario")
+    max_targets: int = Field(256, ge=1, description="target ids per request")
+    max_lanes: int = Field(8192, ge=1, description="lanes per scenario or uploaded map")
+    max_lane_points: int = Field(2000, ge=2, description="points per lane centerline or boundary")
+    max_timesteps: int = Field(400, ge=1, description="length of a scenario's step grid (history + future)")
+
+    # Map cache for `PUT /v1/maps/{map_id}`: least recently used maps are evicted beyond these.
+    max_maps: int = Field(64, ge=1)
+    max_map_cache_bytes: int = Field(512 * 1024 * 1024, ge=1)
+
+    token: str | None = Field(None, description="if set, every route but health needs 'Authorization: Bearer <token>'")
+    cors_origins: list[str] = Field(default_factory=list, description="origins allowed by CORS (none: CORS off)")

@@ -1,0 +1,218 @@
+"""The HTTP service in-process (TestClient): every endpoint, the map cache, auth, limits, errors, OIP v2."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("fastapi")
+from fastapi.testclient import TestClient  # noqa: E402
+
+from conftest import AV2_FIXTURE  # noqa: E402
+from macformer.data import read_scenario, scenario_to_dict  # noqa: E402
+from macformer.runtime.batching import pack_batches  # noqa: E402
+from macformer.data import AV1, cut_window  # noqa: E402
+from macformer.server.app import create_app  # noqa: E402
+from macformer.server.settings import Settings  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def scenario_doc():
+    return scenario_to_dict(read_scenario(AV2_FIXTURE))
+
+
+def _client(tiny_predictor, **settings):
+    return TestClient(create_app(Settings(**settings), predictor=tiny_predictor))
+
+
+@pytest.fixture(scope="module")
+def client(tiny_predictor):
+    with _client(tiny_predictor) as c:
+        yield c
+
+
+def _assert_error(response, status, loc=None):
+    assert response.status_code == status, response.text
+    body = response.json()
+    assert set(body) == {"error", "detail"} and body["error"]
+    if loc is not None:
+        assert loc in [d["loc"] for d in body["detail"]], body
+    return body
+
+
+def test_health_and_readiness(tiny_predictor):
+    app = create_app(Settings(), predictor=tiny_predictor)
+    outside = TestClient(app)  # lifespan not run: the model is not loaded
+    assert outside.get("/v2/health/live").json() == {"live": True}
+    _assert_error(outside.get("/v2/health/ready"), 503)
+    with TestClient(app) as c:
+        assert c.get("/v2/health/ready").json() == {"ready": True}
+
+
+def test_predict_matches_the_runtime(client, tiny_predictor, scenario_doc):
+    response = client.post("/v1/predict", json={"scenario": scenario_doc})
+    assert response.status_code == 200, response.text
+    body = response.json()
+    expected = tiny_predictor.predict(read_scenario(AV2_FIXTURE))
+    assert [p["track_id"] for p in body["predictions"]] == list(expected.predictions)
+    for entry in body["predictions"]:
+        reference = expected.predictions[entry["track_id"]]
+        np.testing.assert_allclose(entry["trajectories"], reference.trajectories, atol=2e-3)
+        np.testing.assert_allclose(entry["probabilities"], reference.probabilities, atol=2e-6)
+        assert np.isclose(sum(entry["probabilities"]), 1.0, atol=1e-4)
+    assert body["future_times_s"][0] == 0.1 and len(body["future_times_s"]) == 30
+    assert body["model"] == {"name": "macformer-tiny", "version": tiny_predictor.metadata["macformer.model_version"], "protocol": "av1"}
+    assert body["prediction_step"] == scenario_doc["num_observed"] - 1
+    assert set(body["timings_ms"]) == {"preprocess", "queue", "inference", "postprocess", "total"}
+    assert body["timings_ms"]["total"] >= body["timings_ms"]["inference"] > 0
+
+
+def test_more_than_32_targets_and_an_earlier_prediction_time(client, ngsim_val_dirs):
+    doc = scenario_to_dict(read_scenario(ngsim_val_dirs[0]))  # 42 agents
+    step = doc["num_observed"] - 5
+    observed = [t["id"] for t in doc["tracks"] if any(step - 19 <= s <= step for s in t["timesteps"])]
+    assert len(observed) > 32
+    response = client.post("/v1/predict", json={"scenario": doc, "targets": observed, "current_step": step})
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert [p["track_id"] for p in body["predictions"]] == observed
+    assert body["graph_calls"] == 2 and body["prediction_step"] == step
+
+
+def test_poor_input_still_gets_a_prediction(client):
+    one_frame = {"num_timesteps": 1, "num_observed": 1,
+                 "tracks": [{"id": "a", "timesteps": [0], "x": [5.0], "y": [1.0], "heading": [0.3], "vx": [4.0], "vy": [1.0]}]}
+    response = client.post("/v1/predict", json={"scenario": one_frame})  # one frame of history, no map at all
+    assert response.status_code == 200, response.text
+    (prediction,) = response.json()["predictions"]
+    assert np.isfinite(prediction["trajectories"]).all()
+
+
+def test_map_cache_put_get_predict_delete(client, scenario_doc):
+    lanes = scenario_doc["lanes"]
+    created = client.put("/v1/maps/fixture-map", json={"lanes": lanes})
+    assert created.status_code == 201, created.text
+    assert created.json()["lanes"] == len(lanes) and created.json()["segments"] >= len(lanes)
+    assert client.put("/v1/maps/fixture-map", json={"lanes": lanes}).status_code == 200  # replaced
+    assert client.get("/v1/maps/fixture-map").json()["map_id"] == "fixture-map"
+    assert "fixture-map" in [m["map_id"] for m in client.get("/v1/maps").json()["maps"]]
+
+    inline = client.post("/v1/predict", json={"scenario": scenario_doc}).json()
+    agents_only = {**scenario_doc, "lanes": []}
+    by_id = client.post("/v1/predict", json={"scenario": agents_only, "map_id": "fixture-map"})
+    assert by_id.status_code == 200, by_id.text
+    for a, b in zip(inline["predictions"], by_id.json()["predictions"]):
+        np.testing.assert_allclose(a["trajectories"], b["trajectories"], atol=2e-3)
+
+    _assert_error(client.post("/v1/predict", json={"scenario": scenario_doc, "map_id": "fixture-map"}), 422, "scenario.lanes")
+    assert client.delete("/v1/maps/fixture-map").status_code == 204
+    _assert_error(client.get("/v1/maps/fixture-map"), 404, "map_id")
+    _assert_error(client.delete("/v1/maps/fixture-map"), 404)
+    _assert_error(client.post("/v1/predict", json={"scenario": agents_only, "map_id": "fixture-map"}), 404, "map_id")
+    _assert_error(client.put("/v1/maps/bad id!", json={"lanes": []}), 422)
+
+
+def test_map_cache_evicts_the_least_recently_used(tiny_predictor, scenario_doc):
+    lanes = [dict(lane, predecessors=[], successors=[], left_neighbor_id=None, right_neighbor_id=None)
+             for lane in scenario_doc["lanes"][:5]]  # a few lanes, without references to the others
+    with _client(tiny_predictor, max_maps=2) as c:
+        for name in ("a", "b"):
+            assert c.put(f"/v1/maps/{name}", json={"lanes": lanes}).status_code == 201
+        assert c.get("/v1/maps/a").status_code == 200  # a is now the most recently used
+        assert c.put("/v1/maps/c", json={"lanes": lanes}).status_code == 201
+        assert [m["map_id"] for m in c.get("/v1/maps").json()["maps"]] == ["a", "c"]
+    with _client(tiny_predictor, max_map_cache_bytes=1000) as c:
+        _assert_error(c.put("/v1/maps/big", json={"lanes": scenario_doc["lanes"]}), 413)
+
+
+def test_bearer_token(tiny_predictor, scenario_doc):
+    with _client(tiny_predictor, token="s3cret") as c:
+        _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc}), 401, "header.authorization")
+        assert c.get("/v1/model", headers={"Authorization": "Bearer wrong"}).status_code == 401
+        assert c.get("/metrics").status_code == 401
+        assert c.get("/v2/models/macformer-tiny").status_code == 401
+        assert c.get("/v2/health/ready").status_code == 200  # health stays open for probes
+        good = {"Authorization": "Bearer s3cret"}
+        assert c.post("/v1/predict", json={"scenario": scenario_doc}, headers=good).status_code == 200
+
+
+def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):
+    few = {**scenario_doc, "lanes": [dict(lane, predecessors=[], successors=[], left_neighbor_id=None, right_neighbor_id=None)
+                                     for lane in scenario_doc["lanes"][:10]]}
+    body_limit = len(json.dumps({"scenario": few})) + 1000
+    assert len(json.dumps({"scenario": scenario_doc})) > body_limit
+    with _client(tiny_predictor, max_body_bytes=body_limit, max_agents=10, max_lanes=60, max_lane_points=50, max_targets=3,
+                 max_timesteps=150) as c:
+        _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc}), 413, "body")
+        _assert_error(c.post("/v1/predict", json={"scenario": few}), 422, "scenario.tracks")
+        few["tracks"] = scenario_doc["tracks"][:5]
+        _assert_error(c.post("/v1/predict", json={"scenario": few, "targets": [t["id"] for t in few["tracks"]][:4]}), 422, "targets")
+        _assert_error(c.post("/v1/predict", json={"scenario": {**few, "num_timesteps": 151}}), 422, "scenario.num_timesteps")
+        long_lane = {**few["lanes"][0], "centerline": [[float(i), 0.0] for i in range(60)]}
+        _assert_error(c.post("/v1/predict", json={"scenario": {**few, "lanes": [long_lane]}}), 422, "scenario.lanes.0.centerline")
+        many = [dict(few["lanes"][0], id=i) for i in range(61)]
+        _assert_error(c.put("/v1/maps/m", json={"lanes": many}), 422, "lanes")
+    with _client(tiny_predictor) as c:
+        broken = json.loads(json.dumps(scenario_doc))
+        broken["tracks"][3]["x"][2] = float("nan")
+        response = c.post("/v1/predict", content=json.dumps({"scenario": broken}), headers={"Content-Type": "application/json"})
+        _assert_error(response, 422, "scenario.tracks.3.x.2")
+        _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "targets": ["no-such-track"]}), 422)
+        _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "current_step": 10_000}), 422, "current_step")
+        _assert_error(c.post("/v1/predict", content=b"{not json", headers={"Content-Type": "application/json"}), 422)
+        _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "surprise": 1}), 422, "surprise")
+        _assert_error(c.get("/v1/nothing-here"), 404)
+
+
+def test_a_request_that_outlives_its_timeout_gets_504(tiny_predictor, scenario_doc):
+    with _client(tiny_predictor, request_timeout_s=1e-4) as c:
+        _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc}), 504)
+        assert c.get("/v2/health/ready").status_code == 200  # and the server keeps going
+
+
+def test_model_metadata(client, tiny_predictor):
+    body = client.get("/v1/model").json()
+    assert body["name"] == "macformer-tiny" and body["protocol"] == "av1" and body["num_modes"] == 6
+    assert body["path"] == "macformer-tiny.onnx"  # no server folders in answers
+    assert {i["name"]: i["shape"] for i in body["inputs"]}["lane_points"] == [512, 31, 15]
+    assert body["metadata"]["macformer.weights_sha256"] == tiny_predictor.metadata["macformer.weights_sha256"]
+
+
+def test_open_inference_protocol_v2(client, tiny_predictor, av2_scenario):
+    assert client.get("/v2").json()["name"] == "macformer"
+    meta = client.get("/v2/models/macformer-tiny").json()
+    assert meta["platform"] == "onnxruntime_onnx"
+    assert {t["name"]: (t["datatype"], t["shape"]) for t in meta["inputs"]} == {
+        "agent_history": ("FP32", [32, 20, 5]), "agent_valid": ("BOOL", [32, 20]),
+        "lane_points": ("FP32", [512, 31, 15]), "lane_valid": ("BOOL", [512, 31])}
+    assert {t["name"]: t["shape"] for t in meta["outputs"]} == {"trajectories": [32, 6, 30, 2], "probabilities": [32, 6]}
+    assert client.get("/v2/models/macformer-tiny/ready").json()["ready"] is True
+    _assert_error(client.get("/v2/models/other"), 404, "model_name")
+
+    batch = pack_batches(cut_window(av2_scenario, AV1))[0]
+    tensors = [{"name": k, "shape": list(v.shape), "datatype": "BOOL" if v.dtype == bool else "FP32", "data": v.ravel().tolist()}
+               for k, v in batch.graph_inputs().items()]
+    response = client.post("/v2/models/macformer-tiny/infer", json={"id": "r1", "inputs": tensors})
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert body["id"] == "r1" and body["model_name"] == "macformer-tiny"
+    expected = dict(zip(["trajectories", "probabilities"], tiny_predictor.run_inputs(batch.graph_inputs())))
+    for output in body["outputs"]:
+        np.testing.assert_allclose(np.reshape(output["data"], output["shape"]), expected[output["name"]], atol=1e-5)
+    only = client.post("/v2/models/macformer-tiny/infer", json={"inputs": tensors, "outputs": [{"name": "probabilities"}]}).json()
+    assert [o["name"] for o in only["outputs"]] == ["probabilities"]
+
+    wrong_shape = [dict(t, shape=[16, 40, 5]) if t["name"] == "agent_history" else t for t in tensors]
+    _assert_error(client.post("/v2/models/macformer-tiny/infer", json={"inputs": wrong_shape}), 400, "inputs.0.shape")
+    _assert_error(client.post("/v2/models/macformer-tiny/infer", json={"inputs": tensors[:3]}), 400, "inputs")
+    wrong_type = [dict(t, datatype="FP32") if t["name"] == "agent_valid" else t for t in tensors]
+    _assert_error(client.post("/v2/models/macformer-tiny/infer", json={"inputs": wrong_type}), 400, "inputs.1.datatype")
+    _assert_error(client.post("/v2/models/macformer-tiny/infer", json={"inputs": tensors, "outputs": [{"name": "x"}]}), 400)
+
+
+def test_metrics_count_requests_and_batches(client, scenario_doc):
+    client.post("/v1/predict", json={"scenario": scenario_doc})
+    text = client.get("/metrics").text
+    assert 'macformer_http_requests_total{method="POST",route="/v1/predict",status="200"}' in text
+    assert "macformer_graph_calls_total" in text and "macformer_batch_fill_ratio_bucket" in text
+    assert 'macformer_stage_seconds_count{stage="inference"}' in text and "macformer_queue_depth" in text
