@@ -110,7 +110,8 @@ def _put_map(map_id: str, body: MapRequest, service: Service):
 
 
 @router.put("/maps/{map_id}", response_model=MapInfo, status_code=201, tags=["maps"],
-            summary="Upload (or replace) a lane map that predict requests can name by map_id")
+            responses={200: {"model": MapInfo, "description": "an existing map was replaced"}},
+            summary="Upload (201) or replace (200) a lane map that predict requests can name by map_id")
 async def put_map(map_id: MapId, body: MapRequest, service: ServiceDep, response: Response) -> MapInfo:
     cached, replaced = await run_in_threadpool(_put_map, map_id, body, service)
     if replaced:
