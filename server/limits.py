@@ -2,9 +2,25 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from macformer.data.json_format import LaneMapJSON, ScenarioJSON
 from macformer.server.service import ApiError
 from macformer.server.settings import Settings
+
+
+MAX_COORDINATE_M = 1e7  # beyond any map frame in use (UTM northings are < 1e7)
+MAX_SPEED_M_S = 1e3  # far beyond any road user; larger values only overflow float32 features
+
+
+def _out_of_range(loc: str, limit: float, what: str) -> ApiError:
+    return ApiError(422, f"{loc}: {what} must be within ±{limit:g}", [{"loc": loc, "msg": f"{what} must be within ±{limit:g}"}])
+
+
+def _check_range(values: list[float], limit: float, loc: str, what: str) -> None:
+    if values and max(abs(v) for v in values) > limit:
+        index = next(i for i, v in enumerate(values) if abs(v) > limit)
+        raise _out_of_range(f"{loc}.{index}", limit, what)
 
 
 def _too_many(loc: str, count: int, limit: int, what: str) -> ApiError:
@@ -19,6 +35,16 @@ def check_lanes(doc: LaneMapJSON | ScenarioJSON, settings: Settings, prefix: str
             points = getattr(lane, name)
             if len(points) > settings.max_lane_points:
                 raise _too_many(f"{prefix}lanes.{i}.{name}", len(points), settings.max_lane_points, "points")
+            for j, point in enumerate(points):
+                _check_range(point, MAX_COORDINATE_M, f"{prefix}lanes.{i}.{name}.{j}", "coordinates (m)")
+    total_m = 0.0
+    for i, lane in enumerate(doc.lanes):
+        xy = np.array([point[:2] for point in lane.centerline])  # [P, 2]
+        total_m += float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum())
+        if total_m > settings.max_lane_km * 1e3:
+            raise ApiError(422, f"{prefix}lanes.{i}: the lanes up to this one are {total_m / 1e3:.1f} km long in all, "
+                           f"more than the limit of {settings.max_lane_km:g} km",
+                           [{"loc": f"{prefix}lanes.{i}.centerline", "msg": f"total lane length over {settings.max_lane_km:g} km"}])
     for field in ("drivable_areas", "pedestrian_crossings"):
         shapes = getattr(doc, field)
         if len(shapes) > settings.max_lanes:
@@ -36,4 +62,9 @@ def check_scenario(doc: ScenarioJSON, targets: list[str] | None, settings: Setti
         raise _too_many("scenario.tracks", len(doc.tracks), settings.max_agents, "tracks")
     if targets is not None and len(targets) > settings.max_targets:
         raise _too_many("targets", len(targets), settings.max_targets, "targets")
+    for i, track in enumerate(doc.tracks):
+        for name, limit, what in (("x", MAX_COORDINATE_M, "coordinates (m)"), ("y", MAX_COORDINATE_M, "coordinates (m)"),
+                                  ("vx", MAX_SPEED_M_S, "velocities (m/s)"), ("vy", MAX_SPEED_M_S, "velocities (m/s)"),
+                                  ("heading", MAX_COORDINATE_M, "headings (rad)")):
+            _check_range(getattr(track, name), limit, f"scenario.tracks.{i}.{name}", what)
     check_lanes(doc, settings, "scenario.")

@@ -27,6 +27,8 @@ class Settings(BaseSettings):
     max_targets: int = Field(256, ge=1, description="target ids per request")
     max_lanes: int = Field(8192, ge=1, description="lanes per scenario or uploaded map")
     max_lane_points: int = Field(2000, ge=2, description="points per lane centerline or boundary")
+    max_lane_km: float = Field(500.0, gt=0, description="total centerline length of a scenario's or uploaded map's lanes "
+                               "(lanes are resampled every metre: this bounds the work and memory a map costs)")
     max_timesteps: int = Field(400, ge=1, description="length of a scenario's step grid (history + future)")
 
     # Map cache for `PUT /v1/maps/{map_id}`: least recently used maps are evicted beyond these.

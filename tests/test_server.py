@@ -150,6 +150,8 @@ def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):
         _assert_error(c.post("/v1/predict", json={"scenario": {**few, "num_timesteps": 151}}), 422, "scenario.num_timesteps")
         long_lane = {**few["lanes"][0], "centerline": [[float(i), 0.0] for i in range(60)]}
         _assert_error(c.post("/v1/predict", json={"scenario": {**few, "lanes": [long_lane]}}), 422, "scenario.lanes.0.centerline")
+        huge = {**few, "lanes": [dict(few["lanes"][0], centerline=[[0.0, 0.0], [0.0, 6e5]])]}  # 600 km: a million resampled points
+        _assert_error(c.post("/v1/predict", json={"scenario": huge}), 422, "scenario.lanes.0.centerline")
         many = [dict(few["lanes"][0], id=i) for i in range(61)]
         _assert_error(c.put("/v1/maps/m", json={"lanes": many}), 422, "lanes")
     with _client(tiny_predictor) as c:
@@ -157,6 +159,11 @@ def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):
         broken["tracks"][3]["x"][2] = float("nan")
         response = c.post("/v1/predict", content=json.dumps({"scenario": broken}), headers={"Content-Type": "application/json"})
         _assert_error(response, 422, "scenario.tracks.3.x.2")
+        broken["tracks"][3]["x"][2] = 1e300  # finite, but it would overflow float32 features
+        _assert_error(c.post("/v1/predict", json={"scenario": broken}), 422, "scenario.tracks.3.x.2")
+        broken["tracks"][3]["x"][2] = 0.0
+        broken["tracks"][1]["vy"][0] = -5e4
+        _assert_error(c.post("/v1/predict", json={"scenario": broken}), 422, "scenario.tracks.1.vy.0")
         _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "targets": ["no-such-track"]}), 422)
         _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "current_step": 10_000}), 422, "current_step")
         _assert_error(c.post("/v1/predict", content=b"{not json", headers={"Content-Type": "application/json"}), 422)

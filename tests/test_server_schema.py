@@ -29,7 +29,7 @@ CHECKS = [schemathesis.checks.not_a_server_error, schemathesis.checks.status_cod
 @pytest.fixture(scope="module")
 def app(tiny_predictor):
     # Small limits keep generated scenes cheap; the lifespan runs once, for the whole module.
-    app = create_app(Settings(max_agents=8, max_lanes=8, max_lane_points=64, max_timesteps=60, max_targets=8,
+    app = create_app(Settings(max_agents=8, max_lanes=8, max_lane_points=64, max_lane_km=20, max_timesteps=60, max_targets=8,
                               max_body_bytes=256 * 1024), predictor=tiny_predictor)
     with TestClient(app):
         yield app
@@ -37,9 +37,10 @@ def app(tiny_predictor):
 
 @st.composite
 def valid_scenarios(draw):
-    """Scenes the API must answer with 200: 1-4 tracks (gaps, one frame), 0-3 straight lanes."""
+    """Scenes the API must answer with 200: 1-4 tracks (gaps, one frame), 0-3 lanes, anywhere in a UTM-sized frame."""
     steps = draw(st.integers(1, 40))
-    coordinate = st.floats(-5e3, 5e3, allow_nan=False)
+    anchor = draw(st.tuples(st.floats(-1e6, 1e6), st.floats(-1e6, 1e6)))
+    near = st.floats(-300, 300, allow_nan=False)  # the scene's extent around its anchor
     observed = draw(st.integers(1, steps))
     tracks = []
     for i in range(draw(st.integers(1, 4))):
@@ -47,9 +48,10 @@ def valid_scenarios(draw):
         timesteps = sorted(timesteps | {observed - 1} if i == 0 else timesteps)  # someone is seen at the prediction time
         n = len(timesteps)
         column = lambda values: draw(st.lists(values, min_size=n, max_size=n))  # noqa: E731
-        tracks.append({"id": f"t{i}", "timesteps": timesteps, "x": column(coordinate), "y": column(coordinate),
-                       "heading": column(st.floats(-7, 7)), "vx": column(st.floats(-40, 40)), "vy": column(st.floats(-40, 40))})
-    lanes = [{"id": j, "centerline": draw(st.lists(st.tuples(coordinate, coordinate).map(list), min_size=2, max_size=10))}
+        tracks.append({"id": f"t{i}", "timesteps": timesteps, "x": [anchor[0] + v for v in column(near)],
+                       "y": [anchor[1] + v for v in column(near)], "heading": column(st.floats(-7, 7)),
+                       "vx": column(st.floats(-1e3, 1e3)), "vy": column(st.floats(-1e3, 1e3))})
+    lanes = [{"id": j, "centerline": [[anchor[0] + dx, anchor[1] + dy] for dx, dy in draw(st.lists(st.tuples(near, near), min_size=2, max_size=10))]}
              for j in range(draw(st.integers(0, 3)))]
     return {"scenario": {"scenario_id": VALID_SCENE, "num_timesteps": steps, "num_observed": observed, "tracks": tracks, "lanes": lanes}}
 
