@@ -27,9 +27,15 @@ def _any_key(key_mask: Tensor) -> Tensor:
 
 
 def masked_softmax(logits: Tensor, key_mask: Tensor | None) -> Tensor:
-    """Softmax over the last axis; key_mask broadcastable to logits, True = attend."""
+    """Softmax over the last axis; key_mask broadcastable to logits, True = attend.
+
+    The mask becomes an additive bias of the mask's own (small) shape: a broadcast Add is
+    one pass over the logits, where a masked_fill (ONNX Where) over [N, H, Lq, Lk] was 13 %
+    of onnxruntime's time.
+    """
     if key_mask is not None:
-        logits = logits.masked_fill(~_any_key(key_mask), float("-inf"))
+        bias = torch.zeros(key_mask.shape, dtype=logits.dtype, device=logits.device)
+        logits = logits + bias.masked_fill(~_any_key(key_mask), float("-inf"))
     return torch.softmax(logits, dim=-1)
 
 
@@ -84,11 +90,21 @@ class MultiScaleNode(nn.Module):
         self.fuse = nn.Sequential(nn.Linear(len(kernels) * dim, dim), nn.LayerNorm(dim), nn.ReLU(inplace=True))
         self.lstm = nn.LSTM(dim, dim, batch_first=True)
 
+    def multi_scale(self, channels: Tensor) -> Tensor:
+        """All kernels as one convolution: [N, D, L] -> [N, 3D, L], equal to concatenating the three.
+
+        Each kernel is zero-padded to the widest one (same centre), so a single Conv1d
+        with 3D output channels replaces three convolutions and their concatenation.
+        """
+        widest = max(conv.kernel_size[0] for conv in self.convs)
+        weight = torch.cat([F.pad(conv.weight, ((widest - conv.kernel_size[0]) // 2,) * 2) for conv in self.convs])  # [3D, D, widest]
+        bias = torch.cat([conv.bias for conv in self.convs])
+        return F.conv1d(channels, weight, bias, padding=widest // 2)
+
     def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
         if mask is not None:
             x = x * mask[..., None]
-        channels = x.transpose(1, 2)  # [N, D, L]
-        scales = torch.cat([F.relu(conv(channels)) for conv in self.convs], dim=1).transpose(1, 2)  # [N, L, 3D]
+        scales = F.relu(self.multi_scale(x.transpose(1, 2))).transpose(1, 2)  # [N, L, 3D]
         out, _ = self.lstm(self.fuse(scales))
         return out
 

@@ -56,6 +56,9 @@ def test_multi_scale_node_shapes_and_mask():
     changed = x.clone()
     changed[:, 20:] = 50.0
     torch.testing.assert_close(node(changed, mask), out)  # masked points do not leak in
+    channels = x.transpose(1, 2)  # the one merged convolution equals the three kernels side by side
+    separate = torch.cat([conv(channels) for conv in node.convs], dim=1)
+    torch.testing.assert_close(node.multi_scale(channels), separate, atol=1e-5, rtol=1e-5)
 
 
 def test_bilateral_query_shares_one_affinity_and_respects_masks():
