@@ -45,10 +45,13 @@ class GraphModule(nn.Module):
         return out["trajectories"][0], out["probabilities"][0]
 
 
-def metadata(model: MacFormer, checkpoint: Path, sha256: str) -> dict[str, str]:
+def metadata(model: MacFormer, checkpoint: Path, sha256: str, recorded: dict | None = None) -> dict[str, str]:
+    """The ONNX metadata_props; `recorded` is the checkpoint dict (its training record goes in too)."""
     config = model.config
     protocol = config.proto
+    training = {key: recorded[key] for key in ("step", "best_validation_minFDE", "training") if (recorded or {}).get(key) is not None}
     return {
+        "macformer.training": json.dumps(training),
         "macformer.format": "macformer-onnx/1",
         "macformer.model_version": f"{checkpoint.stem}@{__version__}",
         "macformer.protocol": protocol.name,
@@ -94,7 +97,7 @@ def export(checkpoint: str | Path, out: str | Path, opset: int = OPSET, validate
            name: str = "macformer") -> ExportReport:
     """Export, embed metadata, validate. fmt "triton" writes <out>/<name>/config.pbtxt + <out>/<name>/1/model.onnx."""
     checkpoint = Path(checkpoint)
-    model, _ = load_checkpoint(checkpoint)
+    model, recorded = load_checkpoint(checkpoint)
     graph = GraphModule(model).eval()
     protocol = model.config.proto
     out = Path(out)
@@ -109,7 +112,7 @@ def export(checkpoint: str | Path, out: str | Path, opset: int = OPSET, validate
                       external_data=False, verbose=False)
     proto = onnx.load(str(onnx_path))
     sha256 = weights_sha256(proto)
-    for key, value in metadata(model, checkpoint, sha256).items():
+    for key, value in metadata(model, checkpoint, sha256, recorded).items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
     onnx.save(proto, str(onnx_path))  # one file: onnxruntime's quantisation tools need it

@@ -34,6 +34,7 @@ PROVIDERS = {
     "cuda": ["CUDAExecutionProvider", "CPUExecutionProvider"],
     "tensorrt": ["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"],
 }
+JSON_METADATA = ("macformer.config", "macformer.training", "macformer.agent_state", "macformer.point_attributes")
 REQUIRED_METADATA = ("macformer.format", "macformer.protocol", "macformer.num_modes", "macformer.weights_sha256")
 BUNDLED_MODEL = Path(__file__).resolve().parent / "models" / "macformer-s-av1.onnx"
 
@@ -183,4 +184,4 @@ class Predictor:
     def describe(self) -> dict:
         return {"path": str(self.path), "providers": self.providers, "fallback": self.fallback,
                 "protocol": self.protocol.name, "num_modes": self.num_modes,
-                "metadata": {k: (json.loads(v) if k == "macformer.config" else v) for k, v in self.metadata.items()}}
+                "metadata": {k: (json.loads(v) if k in JSON_METADATA else v) for k, v in self.metadata.items()}}

@@ -183,6 +183,7 @@ def test_model_metadata(client, tiny_predictor):
     assert body["path"] == "macformer-tiny.onnx"  # no server folders in answers
     assert {i["name"]: i["shape"] for i in body["inputs"]}["lane_points"] == [512, 31, 15]
     assert body["metadata"]["macformer.weights_sha256"] == tiny_predictor.metadata["macformer.weights_sha256"]
+    assert isinstance(body["metadata"]["macformer.training"], dict) and isinstance(body["metadata"]["macformer.config"], dict)
 
 
 def test_open_inference_protocol_v2(client, tiny_predictor, av2_scenario):
