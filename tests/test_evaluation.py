@@ -150,3 +150,20 @@ def test_eval_command_prints_a_table_and_writes_json_and_submission(tmp_path):
     assert table.column_names == ["scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y"]
     assert table.num_rows == 36 * 6
     assert len(table.column("predicted_trajectory_x")[0].as_py()) == 30
+
+
+def test_history_corruption_for_the_robustness_benchmark(av2_scenario):
+    from macformer.data import AV1, cut_window
+    from macformer.evaluation.corruption import corrupt_history
+
+    window = cut_window(av2_scenario, AV1)
+    h = window.num_observed
+    observed = window.tracks.valid[:, :h].any(1)
+    dropped = corrupt_history(window, 0.5, 0.0, np.random.default_rng(0))
+    share = 1 - dropped.tracks.valid[:, :h].sum() / window.tracks.valid[:, :h].sum()
+    assert 0.4 < share < 0.6
+    assert (dropped.tracks.valid[:, :h].any(1) == observed).all()  # every observed track keeps a frame
+    np.testing.assert_array_equal(dropped.tracks.valid[:, h:], window.tracks.valid[:, h:])  # the future is untouched
+    noisy = corrupt_history(window, 0.0, 1.0, np.random.default_rng(0))
+    moved = np.linalg.norm(noisy.tracks.position - window.tracks.position, axis=-1)  # [N, T]
+    assert 0.8 < moved[:, :h][window.tracks.valid[:, :h]].mean() < 1.7 and moved[:, h:].max() == 0.0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,7 @@ from tqdm import tqdm
 from macformer.data import cut_window, iter_scenario_dirs, load_scenario
 from macformer.data.errors import ScenarioError
 from macformer.data.protocol import Protocol
-from macformer.data.scenario import FOCAL_CATEGORY, SCORED_CATEGORY
+from macformer.data.scenario import FOCAL_CATEGORY, SCORED_CATEGORY, Scenario
 from macformer.evaluation.baselines import BASELINES
 from macformer.evaluation.metrics import agent_metrics, merge, summarise
 
@@ -93,11 +94,13 @@ def scenario_paths(roots: list[str | Path], limit: int | None = None) -> list[Pa
     return paths[:limit] if limit else paths
 
 
-def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: str = "focal", progress: bool = True) -> dict:
+def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: str = "focal", progress: bool = True,
+             corrupt: Callable[[Scenario, int], Scenario] | None = None) -> dict:
+    """Every predictor on every window; `corrupt(window, index)` degrades the history first (robustness)."""
     per_agent = {p.name: [] for p in predictors}
     seconds = {p.name: 0.0 for p in predictors}
     predictions = {p.name: {} for p in predictors}  # scenario_id -> {track_id: Prediction}
-    for path in tqdm(paths, desc="eval", unit="scenario", disable=not progress):
+    for index, path in enumerate(tqdm(paths, desc="eval", unit="scenario", disable=not progress)):
         window = cut_window(load_scenario(path), protocol)
         targets = evaluation_targets(window, agents)
         if not targets:
@@ -105,6 +108,8 @@ def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: st
         rows = [window.tracks.index(t) for t in targets]
         truth = window.tracks.position[rows, window.num_observed :]  # [N, f, 2]
         valid = window.tracks.valid[rows, window.num_observed :]
+        if corrupt is not None:
+            window = corrupt(window, index)
         for predictor in predictors:
             start = time.perf_counter()
             predicted = predictor.predict(window, targets)
