@@ -210,7 +210,8 @@ def cmd_bench(args) -> None:
     windows = _bench_windows(predictor.protocol)
     report = {"model": str(predictor.path), "provider": predictor.providers[0], "fallback": predictor.fallback,
               "threads": args.threads, "runs": args.runs, "scenarios": len(windows),
-              "machine": f"{platform.machine()}, {os.cpu_count()} cores", "onnxruntime": measure(predictor.run, windows, args.runs)}
+              "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+              "onnxruntime": measure(lambda batch: predictor.run_inputs(batch.graph_inputs()), windows, args.runs)}
     rows = [("onnxruntime", report["onnxruntime"])]
     if args.vs == "torch":
         import torch
