@@ -125,37 +125,38 @@ class Batcher:
                 pass
 
     async def _run(self) -> None:
-        loop = asyncio.get_running_loop()
         while True:
             group = [u for u in await self._next_group() if not u.job.abandoned]
             self.metrics.queue_depth.set(len(self._queue))
             if not group:
                 continue
-            batches = [u.batch for u in group]
-            if len(group) == 1:
-                inputs, placements = batches[0].graph_inputs(), None
-            else:
-                inputs, placements = combine(batches)
-            started = time.perf_counter()
-            for unit in group:
-                unit.job.started = unit.job.started or started
             try:
-                outputs = await loop.run_in_executor(self._executor, self.predictor.run_inputs, inputs)
-            except Exception as error:  # a failing graph call fails its requests, not the worker
+                await self._run_group(group)
+            except Exception as error:  # a failing call fails its requests, never the worker
                 for unit in group:
                     if not unit.job.future.done():
                         unit.job.future.set_exception(error)
-                continue
-            elapsed = time.perf_counter() - started
-            self.metrics.graph_calls.inc()
-            self.metrics.batch_fill.observe(sum(slots_used(b)[0] for b in batches) / NUM_AGENTS)
-            sharing = len({id(u.job) for u in group})  # requests in this call
-            self.metrics.batch_requests.observe(sharing)
-            per_scene = [outputs] if placements is None else split(outputs, placements)
-            for unit, scene_outputs in zip(group, per_scene):
-                job = unit.job
-                job.outputs[unit.index] = scene_outputs
-                job.inference_s += elapsed
-                job.shared_calls += sharing > 1
-                if all(o is not None for o in job.outputs) and not job.future.done():
-                    job.future.set_result(job)
+
+    async def _run_group(self, group: list[_Unit]) -> None:
+        batches = [u.batch for u in group]
+        if len(group) == 1:
+            inputs, placements = batches[0].graph_inputs(), None
+        else:
+            inputs, placements = combine(batches)
+        started = time.perf_counter()
+        for unit in group:
+            unit.job.started = unit.job.started or started
+        outputs = await asyncio.get_running_loop().run_in_executor(self._executor, self.predictor.run_inputs, inputs)
+        elapsed = time.perf_counter() - started
+        self.metrics.graph_calls.inc()
+        self.metrics.batch_fill.observe(sum(slots_used(b)[0] for b in batches) / NUM_AGENTS)
+        sharing = len({id(u.job) for u in group})  # requests in this call
+        self.metrics.batch_requests.observe(sharing)
+        per_scene = [outputs] if placements is None else split(outputs, placements)
+        for unit, scene_outputs in zip(group, per_scene):
+            job = unit.job
+            job.outputs[unit.index] = scene_outputs
+            job.inference_s += elapsed
+            job.shared_calls += sharing > 1
+            if all(o is not None for o in job.outputs) and not job.future.done():
+                job.future.set_result(job)

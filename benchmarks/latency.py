@@ -1,0 +1,163 @@
+"""Latency of the 32-agent graph: onnxruntime (1 and 2 threads) vs PyTorch eager vs int8, in one run.
+
+    python -m macformer.benchmarks.latency [--presets S L] [--protocols av1 av2] [--runs 5] [--ablation]
+
+For each preset and protocol: the shipped checkpoint where there is one (S, AV1), else a
+model with random weights (latency does not depend on the weights' values), exported to
+ONNX. Every engine runs the same packed real scene (the AV2 fixture). Reports p50/p99,
+the graph's matmul and convolution FLOPs (torch's FlopCounterMode), achieved GFLOP/s and
+their share of this machine's GEMM peak, measured in the same run (a large numpy and
+onnxruntime MatMul). --ablation adds the paper's context-fusion ablation: bilateral
+query vs stack attention (parameters and latency ratio). Writes benchmarks/results/latency.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+from onnx import helper
+
+from macformer import shared_data_dir
+from macformer.data import cut_window, get_protocol, read_scenario
+from macformer.export.onnx_export import GraphModule, export
+from macformer.export.variants import quantize_int8
+from macformer.model.checkpoint import load_checkpoint, save_checkpoint
+from macformer.model.config import preset
+from macformer.model.macformer import MacFormer, count_parameters
+from macformer.runtime.batching import pack_batches
+from macformer.runtime.latency import summarize
+from macformer.runtime.predictor import Predictor
+
+RESULTS = Path(__file__).resolve().parent / "results"
+SHIPPED = Path(__file__).resolve().parents[1] / "model" / "checkpoints" / "macformer-s-av1.pt"
+GEMM_SIZE = 2048
+
+
+def _time(run, runs: int, warmup: int = 1) -> dict:
+    for _ in range(warmup):
+        run()
+    seconds = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        run()
+        seconds.append(time.perf_counter() - start)
+    return summarize(seconds)
+
+
+def gemm_peak(threads: int) -> dict:
+    """GFLOP/s of a large fp32 MatMul in numpy (BLAS) and in onnxruntime, on `threads` threads."""
+    n = GEMM_SIZE
+    a, b = np.random.default_rng(0).standard_normal((2, n, n), dtype=np.float32)
+    flops = 2 * n**3
+    numpy_s = _time(lambda: a @ b, 5)["p50_ms"] / 1e3
+    graph = helper.make_graph([helper.make_node("MatMul", ["a", "b"], ["c"])], "gemm",
+                              [helper.make_tensor_value_info(x, onnx.TensorProto.FLOAT, [n, n]) for x in "ab"],
+                              [helper.make_tensor_value_info("c", onnx.TensorProto.FLOAT, [n, n])])
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    session = ort.InferenceSession(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]).SerializeToString(), options,
+                                   providers=["CPUExecutionProvider"])
+    ort_s = _time(lambda: session.run(None, {"a": a, "b": b}), 5)["p50_ms"] / 1e3
+    return {"size": n, "numpy_gflops": flops / numpy_s / 1e9, "onnxruntime_gflops": flops / ort_s / 1e9,
+            "peak_gflops": max(flops / numpy_s, flops / ort_s) / 1e9}
+
+
+def graph_flops(graph: torch.nn.Module, inputs: tuple) -> int:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter, torch.no_grad():
+        graph(*inputs)
+    return counter.get_total_flops()
+
+
+def measure_model(checkpoint: Path, workdir: Path, batch, runs: int, threads: int, label: str) -> dict:
+    model, _ = load_checkpoint(checkpoint)
+    onnx_path = export(checkpoint, workdir / f"{label}.onnx").path
+    int8_path = quantize_int8(onnx_path, workdir / f"{label}-int8.onnx")
+    inputs = batch.graph_inputs()
+    graph = GraphModule(model).eval()
+    tensors = tuple(torch.from_numpy(x) for x in inputs.values())
+    torch.set_num_threads(threads)
+
+    def torch_run():
+        with torch.no_grad():
+            graph(*tensors)
+
+    engines = {"torch_eager": _time(torch_run, runs)}
+    for name, path, engine_threads in (("onnxruntime_1_thread", onnx_path, 1), (f"onnxruntime_{threads}_threads", onnx_path, threads),
+                                       (f"int8_{threads}_threads", int8_path, threads)):
+        predictor = Predictor(path, threads=engine_threads, warmup=1)
+        engines[name] = _time(lambda: predictor.run_inputs(inputs), runs, warmup=0)
+    flops = graph_flops(graph, tensors)
+    best = f"onnxruntime_{threads}_threads"
+    return {"parameters": count_parameters(model), "weights": "shipped" if checkpoint == SHIPPED else "random", "engines": engines,
+            "graph_gflop": flops / 1e9, "onnxruntime_gflops": flops / (engines[best]["p50_ms"] / 1e3) / 1e9,
+            "ratio_onnxruntime_over_torch_p50": engines[best]["p50_ms"] / engines["torch_eager"]["p50_ms"],
+            "ratio_int8_over_fp32_p50": engines[f"int8_{threads}_threads"]["p50_ms"] / engines[best]["p50_ms"],
+            "onnx_mb": onnx_path.stat().st_size / 1e6}
+
+
+def _checkpoint(name: str, protocol: str, workdir: Path, **changes) -> Path:
+    if name == "S" and protocol == "av1" and not changes and SHIPPED.is_file():
+        return SHIPPED
+    torch.manual_seed(0)
+    path = workdir / f"{name}-{protocol}-{'-'.join(f'{k}={v}' for k, v in changes.items()) or 'base'}.pt"
+    save_checkpoint(path, MacFormer(preset(name, protocol=protocol, **changes)))
+    return path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--presets", nargs="+", choices=("S", "L"), default=["S", "L"])
+    parser.add_argument("--protocols", nargs="+", choices=("av1", "av2"), default=["av1", "av2"])
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--ablation", action="store_true", help="also bilateral query vs stack attention (S, first protocol)")
+    parser.add_argument("--json", default=str(RESULTS / "latency.json"))
+    args = parser.parse_args()
+    scene = read_scenario(shared_data_dir() / "av2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151")
+    report = {"gemm": gemm_peak(args.threads), "models": {}, "threads": args.threads, "runs": args.runs,
+              "machine": f"{platform.machine()}, {os.cpu_count()} cores", "onnxruntime": ort.__version__, "torch": torch.__version__,
+              "command": "python -m macformer.benchmarks.latency " + " ".join(sys.argv[1:])}
+    print(f"GEMM peak: {report['gemm']['peak_gflops']:.1f} GFLOP/s")
+    with tempfile.TemporaryDirectory() as tmp:
+        workdir = Path(tmp)
+        jobs = [(name, protocol, {}) for name in args.presets for protocol in args.protocols]
+        if args.ablation:
+            jobs += [("S", args.protocols[0], {"context_fusion": "stack"}), ("S", args.protocols[0], {"context_fusion": "bilateral"})]
+        for name, protocol, changes in jobs:
+            label = f"{name}-{protocol}" + "".join(f"-{v}" for v in changes.values())
+            batch = pack_batches(cut_window(scene, get_protocol(protocol)))[0]
+            result = measure_model(_checkpoint(name, protocol, workdir, **changes), workdir, batch, args.runs, args.threads, label)
+            result["share_of_gemm_peak"] = result["onnxruntime_gflops"] / report["gemm"]["peak_gflops"]
+            report["models"][label] = result
+            print(label, json.dumps({k: v for k, v in result.items() if k != "engines"}),
+                  {k: round(v["p50_ms"], 1) for k, v in result["engines"].items()})
+    if args.ablation:
+        protocol = args.protocols[0]
+        stack, bilateral = report["models"][f"S-{protocol}-stack"], report["models"][f"S-{protocol}-bilateral"]
+        best = f"onnxruntime_{args.threads}_threads"
+        report["context_fusion_ablation"] = {
+            "parameters_bilateral_over_stack": bilateral["parameters"] / stack["parameters"],
+            "onnxruntime_speedup_bilateral_vs_stack": stack["engines"][best]["p50_ms"] / bilateral["engines"][best]["p50_ms"],
+            "torch_speedup_bilateral_vs_stack": stack["engines"]["torch_eager"]["p50_ms"] / bilateral["engines"]["torch_eager"]["p50_ms"],
+        }
+        print(json.dumps(report["context_fusion_ablation"]))
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
