@@ -224,3 +224,21 @@ def test_metrics_count_requests_and_batches(client, scenario_doc):
     assert 'macformer_http_requests_total{method="POST",route="/v1/predict",status="200"}' in text
     assert "macformer_graph_calls_total" in text and "macformer_batch_fill_ratio_bucket" in text
     assert 'macformer_stage_seconds_count{stage="inference"}' in text and "macformer_queue_depth" in text
+
+
+def test_a_failing_graph_call_fails_only_its_request(tiny_predictor, scenario_doc, monkeypatch):
+    calls = {"n": 0}
+    original = tiny_predictor.run_inputs
+
+    def flaky(inputs):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise RuntimeError("simulated onnxruntime failure")
+        return original(inputs)
+
+    app = create_app(Settings(), predictor=tiny_predictor)
+    with TestClient(app, raise_server_exceptions=False) as c:
+        monkeypatch.setattr(tiny_predictor, "run_inputs", flaky)
+        failed = _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc}), 500)
+        assert "RuntimeError" in failed["error"]
+        assert c.post("/v1/predict", json={"scenario": scenario_doc}).status_code == 200  # the worker lives on
