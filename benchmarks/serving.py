@@ -135,7 +135,7 @@ def main() -> None:
     for batching in (False, True):
         port = free_port()
         server = serve(model, port, threads=args.threads, batching=str(batching).lower(), max_batch_wait_ms=args.batch_wait_ms,
-                       max_queue=1024)
+                       max_queue=1024, request_timeout_s=3600)  # a benchmark measures queueing, it does not time out
         try:
             for concurrency in args.concurrency:
                 count = max(args.requests, 2 * concurrency)
