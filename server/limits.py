@@ -35,8 +35,8 @@ def check_lanes(doc: LaneMapJSON | ScenarioJSON, settings: Settings, prefix: str
             points = getattr(lane, name)
             if len(points) > settings.max_lane_points:
                 raise _too_many(f"{prefix}lanes.{i}.{name}", len(points), settings.max_lane_points, "points")
-            for j, point in enumerate(points):
-                _check_range(point, MAX_COORDINATE_M, f"{prefix}lanes.{i}.{name}.{j}", "coordinates (m)")
+            largest = [max(map(abs, point)) for point in points]  # one value per point: the index names the point
+            _check_range(largest, MAX_COORDINATE_M, f"{prefix}lanes.{i}.{name}", "coordinates (m)")
     total_m = 0.0
     for i, lane in enumerate(doc.lanes):
         xy = np.array([point[:2] for point in lane.centerline])  # [P, 2]

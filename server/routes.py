@@ -24,7 +24,8 @@ router = APIRouter(prefix="/v1", tags=["predict"])
 
 
 def _scenario_error(error: ScenarioError, prefix: str = "scenario") -> ApiError:
-    detail = [{"loc": f"{prefix}.{d['loc']}" if d["loc"] else prefix, "msg": d["msg"]} for d in error.details]
+    """422 with each problem's location under `prefix` (the request field the document came in; "" for the body)."""
+    detail = [{"loc": ".".join(part for part in (prefix, d["loc"]) if part), "msg": d["msg"]} for d in error.details]
     return ApiError(422, str(error), detail)
 
 
@@ -104,7 +105,7 @@ def _put_map(map_id: str, body: MapRequest, service: Service):
         lane_map.validate("map")
         return service.maps.put(map_id, lane_map)
     except ScenarioError as error:
-        raise ApiError(422, str(error), [{"loc": d["loc"], "msg": d["msg"]} for d in error.details]) from None
+        raise _scenario_error(error, prefix="") from None
     except MapTooLarge as error:
         raise ApiError(413, str(error)) from None
 
