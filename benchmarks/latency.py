@@ -44,7 +44,7 @@ SHIPPED = Path(__file__).resolve().parents[1] / "model" / "checkpoints" / "macfo
 GEMM_SIZE = 2048
 
 
-def _time(run, runs: int, warmup: int = 1) -> dict:
+def time_call(run, runs: int, warmup: int = 1) -> dict:
     for _ in range(warmup):
         run()
     seconds = []
@@ -60,7 +60,7 @@ def gemm_peak(threads: int) -> dict:
     n = GEMM_SIZE
     a, b = np.random.default_rng(0).standard_normal((2, n, n), dtype=np.float32)
     flops = 2 * n**3
-    numpy_s = _time(lambda: a @ b, 5)["p50_ms"] / 1e3
+    numpy_s = time_call(lambda: a @ b, 5)["p50_ms"] / 1e3
     graph = helper.make_graph([helper.make_node("MatMul", ["a", "b"], ["c"])], "gemm",
                               [helper.make_tensor_value_info(x, onnx.TensorProto.FLOAT, [n, n]) for x in "ab"],
                               [helper.make_tensor_value_info("c", onnx.TensorProto.FLOAT, [n, n])])
@@ -68,7 +68,7 @@ def gemm_peak(threads: int) -> dict:
     options.intra_op_num_threads = threads
     session = ort.InferenceSession(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]).SerializeToString(), options,
                                    providers=["CPUExecutionProvider"])
-    ort_s = _time(lambda: session.run(None, {"a": a, "b": b}), 5)["p50_ms"] / 1e3
+    ort_s = time_call(lambda: session.run(None, {"a": a, "b": b}), 5)["p50_ms"] / 1e3
     return {"size": n, "numpy_gflops": flops / numpy_s / 1e9, "onnxruntime_gflops": flops / ort_s / 1e9,
             "peak_gflops": max(flops / numpy_s, flops / ort_s) / 1e9}
 
@@ -95,11 +95,11 @@ def measure_model(checkpoint: Path, workdir: Path, batch, runs: int, threads: in
         with torch.no_grad():
             graph(*tensors)
 
-    engines = {"torch_eager": _time(torch_run, runs)}
+    engines = {"torch_eager": time_call(torch_run, runs)}
     for name, path, engine_threads in (("onnxruntime_1_thread", onnx_path, 1), (f"onnxruntime_{threads}_threads", onnx_path, threads),
                                        (f"int8_{threads}_threads", int8_path, threads)):
         predictor = Predictor(path, threads=engine_threads, warmup=1)
-        engines[name] = _time(lambda: predictor.run_inputs(inputs), runs, warmup=0)
+        engines[name] = time_call(lambda: predictor.run_inputs(inputs), runs, warmup=0)
     flops = graph_flops(graph, tensors)
     best = f"onnxruntime_{threads}_threads"
     return {"parameters": count_parameters(model), "weights": "shipped" if checkpoint == SHIPPED else "random", "engines": engines,
@@ -109,7 +109,7 @@ def measure_model(checkpoint: Path, workdir: Path, batch, runs: int, threads: in
             "onnx_mb": onnx_path.stat().st_size / 1e6}
 
 
-def _checkpoint(name: str, protocol: str, workdir: Path, **changes) -> Path:
+def benchmark_checkpoint(name: str, protocol: str, workdir: Path, **changes) -> Path:
     if name == "S" and protocol == "av1" and not changes and SHIPPED.is_file():
         return SHIPPED
     torch.manual_seed(0)
@@ -140,7 +140,7 @@ def main() -> None:
         for name, protocol, changes in jobs:
             label = f"{name}-{protocol}" + "".join(f"-{v}" for v in changes.values())
             batch = pack_batches(cut_window(scene, get_protocol(protocol)))[0]
-            result = measure_model(_checkpoint(name, protocol, workdir, **changes), workdir, batch, args.runs, args.threads, label)
+            result = measure_model(benchmark_checkpoint(name, protocol, workdir, **changes), workdir, batch, args.runs, args.threads, label)
             result["share_of_gemm_peak"] = result["onnxruntime_gflops"] / report["gemm"]["peak_gflops"]
             report["models"][label] = result
             print(label, json.dumps({k: v for k, v in result.items() if k != "engines"}),

@@ -11,7 +11,9 @@ atol of PyTorch on real scenarios; plus `onnx.checker.check_model(full_check=Tru
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,15 +36,24 @@ ATOL = 1e-4
 
 
 class GraphModule(nn.Module):
-    """The exported graph: one 32-agent scene in, joint predictions for all 32 slots out."""
+    """The exported graph: one 32-agent scene in, joint predictions for all 32 slots out.
+
+    Only the occupied slots (observed at least once) are predicted, each exactly as in a
+    joint prediction of all 32 (a target sees only agents within 50 m); empty slots get
+    zeros. A scene with 18 agents costs 18/32 of a full one.
+    """
 
     def __init__(self, model: MacFormer):
         super().__init__()
         self.model = model
 
     def forward(self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor) -> tuple[Tensor, Tensor]:
-        out = self.model(agent_history[None], agent_valid[None], lane_points[None], lane_valid[None])
-        return out["trajectories"][0], out["probabilities"][0]
+        first = torch.arange(agent_valid.shape[0], device=agent_valid.device) == 0  # an empty scene still predicts one slot
+        slots = torch.nonzero(agent_valid.any(dim=-1) | first)[:, 0]  # [Bt]: occupied slots, a dynamic size in the graph
+        out = self.model(agent_history[None], agent_valid[None], lane_points[None], lane_valid[None], target_slots=slots[None])
+        trajectories = out["trajectories"].new_zeros((agent_valid.shape[0],) + out["trajectories"].shape[2:])  # [32, K, f, 2]
+        probabilities = out["probabilities"].new_zeros((agent_valid.shape[0], out["probabilities"].shape[-1]))  # [32, K]
+        return trajectories.index_copy(0, slots, out["trajectories"][0]), probabilities.index_copy(0, slots, out["probabilities"][0])
 
 
 def metadata(model: MacFormer, checkpoint: Path, sha256: str, recorded: dict | None = None) -> dict[str, str]:
@@ -82,6 +93,19 @@ def example_batch(protocol) -> PackedBatch:
     return pack_batches(scenario)[0]
 
 
+@contextlib.contextmanager
+def _quiet_symbolic_shapes():
+    """torch.export warns with a whole graph listing about the data-dependent sizes (occupied
+    slots, used segments), which are intended; keep its errors."""
+    logger = logging.getLogger("torch.fx.experimental.symbolic_shapes")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
 @dataclass
 class ExportReport:
     path: Path
@@ -108,8 +132,9 @@ def export(checkpoint: str | Path, out: str | Path, opset: int = OPSET, validate
     inputs = tuple(torch.from_numpy(x) for x in example.graph_inputs().values())
     names = [spec.name for spec in input_specs(protocol)]
     outputs = [spec.name for spec in output_specs(protocol, model.config.num_modes)]
-    torch.onnx.export(graph, inputs, str(onnx_path), input_names=names, output_names=outputs, opset_version=opset, dynamo=True,
-                      external_data=False, verbose=False)
+    with _quiet_symbolic_shapes():
+        torch.onnx.export(graph, inputs, str(onnx_path), input_names=names, output_names=outputs, opset_version=opset, dynamo=True,
+                          external_data=False, verbose=False)
     proto = onnx.load(str(onnx_path))
     sha256 = weights_sha256(proto)
     for key, value in metadata(model, checkpoint, sha256, recorded).items():

@@ -11,6 +11,7 @@ import math
 
 import torch
 import torch.nn.functional as F
+import torch.onnx.ops
 from torch import Tensor, nn
 
 
@@ -26,17 +27,37 @@ def _any_key(key_mask: Tensor) -> Tensor:
     return key_mask | ~key_mask.any(dim=-1, keepdim=True)
 
 
-def masked_softmax(logits: Tensor, key_mask: Tensor | None) -> Tensor:
-    """Softmax over the last axis; key_mask broadcastable to logits, True = attend.
+def attend(query: Tensor, key: Tensor, value: Tensor, heads: int, key_mask: Tensor | None = None) -> Tensor:
+    """Multi-head scaled dot-product attention, one fused kernel: [N, Lq, E] over [N, Lk, E] -> [N, Lq, E].
 
-    The mask becomes an additive bias of the mask's own (small) shape: a broadcast Add is
-    one pass over the logits, where a masked_fill (ONNX Where) over [N, H, Lq, Lk] was 13 %
-    of onnxruntime's time.
+    key_mask [N, Lk], True = attend. PyTorch runs F.scaled_dot_product_attention (a flash
+    kernel on CPU and GPU; CPU training keeps the plain softmax, see below); the exported graph gets onnxruntime's fused
+    com.microsoft.MultiHeadAttention with the same inputs. Either way the [N, H, Lq, Lk]
+    logits are never written to memory: materialised, their mask Add, Softmax and
+    MatMuls were a quarter of onnxruntime's time.
     """
+    n, lq, _ = query.shape
+    lk = key.shape[1]
     if key_mask is not None:
-        bias = torch.zeros(key_mask.shape, dtype=logits.dtype, device=logits.device)
-        logits = logits + bias.masked_fill(~_any_key(key_mask), float("-inf"))
-    return torch.softmax(logits, dim=-1)
+        key_mask = _any_key(key_mask)
+    if torch.onnx.is_in_onnx_export():
+        inputs = (query, key, value) if key_mask is None else (query, key, value, None, key_mask.to(torch.int32))
+        return torch.onnx.ops.symbolic("com.microsoft::MultiHeadAttention", inputs, {"num_heads": heads}, dtype=query.dtype,
+                                       shape=(n, lq, value.shape[-1]), version=1)
+    q = query.reshape(n, lq, heads, -1).transpose(1, 2)  # [N, H, Lq, hd]
+    k = key.reshape(n, lk, heads, -1).transpose(1, 2)  # [N, H, Lk, hd]
+    v = value.reshape(n, lk, heads, -1).transpose(1, 2)  # [N, H, Lk, hv]
+    mask = None if key_mask is None else key_mask[:, None, None, :]
+    if torch.is_grad_enabled() and query.device.type == "cpu":
+        # Training on CPU: the materialised softmax's backward is faster than the flash kernel's
+        # (1.18 against 1.38 s for [800, 4, 128, 128] under bf16 autocast).
+        logits = q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1])  # [N, H, Lq, Lk]
+        if mask is not None:  # an additive bias of the mask's small shape: one pass, where masked_fill is two
+            logits = logits + torch.zeros(mask.shape, dtype=logits.dtype, device=logits.device).masked_fill(~mask, float("-inf"))
+        out = torch.softmax(logits, dim=-1) @ v
+    else:
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # [N, H, Lq, hv]
+    return out.transpose(1, 2).reshape(n, lq, -1)
 
 
 class Attention(nn.Module):
@@ -50,15 +71,11 @@ class Attention(nn.Module):
         self.out = nn.Linear(inner, dim)
 
     def forward(self, query: Tensor, context: Tensor, key_mask: Tensor | None = None) -> Tensor:
-        n, lq, _ = query.shape
-        lk = context.shape[1]
         e = self.q.out_features
-        hd = e // self.heads
-        q = self.q(query).reshape(n, lq, self.heads, hd).transpose(1, 2)  # [N, H, Lq, hd]
-        k, v = self.kv(context).reshape(n, lk, 2, self.heads, hd).permute(2, 0, 3, 1, 4)  # each [N, H, Lk, hd]
-        logits = q @ k.transpose(-1, -2) / math.sqrt(hd)  # [N, H, Lq, Lk]
-        weights = masked_softmax(logits, None if key_mask is None else key_mask[:, None, None, :])
-        return self.out((weights @ v).transpose(1, 2).reshape(n, lq, e))
+        # Two projections from the halves of one weight: no Split of a [N, Lk, 2E] tensor.
+        k = F.linear(context, self.kv.weight[:e], self.kv.bias[:e])  # [N, Lk, E]
+        v = F.linear(context, self.kv.weight[e:], self.kv.bias[e:])  # [N, Lk, E]
+        return self.out(attend(self.q(query), k, v, self.heads, key_mask))
 
 
 class TransformerLayer(nn.Module):
@@ -113,8 +130,9 @@ class BilateralQuery(nn.Module):
     """The paper's bilateral query: one shared affinity, read from both sides.
 
     z_agent = W_bq F_A, z_map = W_bq F_C (one projection), M_aff = z_agent z_map^T per
-    head, computed once. The paper's "scaled element-product with the mean query" is read
-    as an input-dependent scale per head (see DESIGN.md section 2): the mean agent query
+    head: one affinity. Each direction reads it inside a fused attention kernel, which is
+    cheaper than writing [N, H, A, M] to memory once and reading it twice. The paper's
+    "scaled element-product with the mean query" is read as an input-dependent scale per head (see DESIGN.md section 2): the mean agent query
     (one value per head) scales M_aff before the softmax over segments (agents gather map
     values); the mean map query scales M_aff^T before the softmax over agents (segments
     gather agent values). Then residual + LayerNorm + MLP on each side.
@@ -144,21 +162,20 @@ class BilateralQuery(nn.Module):
 
     def forward(self, agents: Tensor, agent_mask: Tensor, segments: Tensor, segment_mask: Tensor) -> tuple[Tensor, Tensor]:
         """agents [N, A, D], segments [N, M, D], masks [N, A] / [N, M] -> updated (agents, segments)."""
-        n, a, d = agents.shape
-        m = segments.shape[1]
-        hz = self.w_bq.out_features // self.heads
-        hd = d // self.heads
-        z_agent = self.w_bq(agents).reshape(n, a, self.heads, hz).transpose(1, 2)  # [N, H, A, hz]
-        z_map = self.w_bq(segments).reshape(n, m, self.heads, hz).transpose(1, 2)  # [N, H, M, hz]
-        affinity = z_agent @ z_map.transpose(-1, -2) / math.sqrt(hz)  # [N, H, A, M], computed once
-        scale_agent = F.softplus(self._mean(self.q_agent(agents), agent_mask))[:, :, None, None]  # [N, H, 1, 1]
-        scale_map = F.softplus(self._mean(self.q_map(segments), segment_mask))[:, :, None, None]
-        v_map = self.v_map(segments).reshape(n, m, self.heads, hd).transpose(1, 2)  # [N, H, M, hd]
-        v_agent = self.v_agent(agents).reshape(n, a, self.heads, hd).transpose(1, 2)  # [N, H, A, hd]
-        to_agents = masked_softmax(scale_agent * affinity, segment_mask[:, None, None, :]) @ v_map  # [N, H, A, hd]
-        to_map = masked_softmax(scale_map * affinity.transpose(-1, -2), agent_mask[:, None, None, :]) @ v_agent  # [N, H, M, hd]
-        h_agent = self.norm_agent(to_agents.transpose(1, 2).reshape(n, a, d) + agents)
-        h_map = self.norm_map(to_map.transpose(1, 2).reshape(n, m, d) + segments)
+        z_agent = self.w_bq(agents)  # [N, A, E]
+        z_map = self.w_bq(segments)  # [N, M, E]
+
+        def scaled(z: Tensor, scale: Tensor) -> Tensor:
+            """z [N, L, E] with each head's part times its scale [N, H]."""
+            return (z.reshape(*z.shape[:2], self.heads, -1) * scale[:, None, :, None]).reshape(z.shape)
+
+        scale_agent = F.softplus(self._mean(self.q_agent(agents), agent_mask))  # [N, H]
+        scale_map = F.softplus(self._mean(self.q_map(segments), segment_mask))  # [N, H]
+        # softmax_M(scale_agent * M_aff) V_map and softmax_A(scale_map * M_aff^T) V_agent
+        to_agents = attend(scaled(z_agent, scale_agent), z_map, self.v_map(segments), self.heads, segment_mask)  # [N, A, D]
+        to_map = attend(scaled(z_map, scale_map), z_agent, self.v_agent(agents), self.heads, agent_mask)  # [N, M, D]
+        h_agent = self.norm_agent(to_agents + agents)
+        h_map = self.norm_map(to_map + segments)
         return h_agent + self.mlp_agent(h_agent), h_map + self.mlp_map(h_map)
 
 

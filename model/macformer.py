@@ -31,6 +31,20 @@ def masked_max(x: Tensor, mask: Tensor, dim: int) -> Tensor:
     return filled.masked_fill(torch.isinf(filled), 0.0)
 
 
+def drop_unused_segments(index: Tensor, selected: Tensor) -> tuple[Tensor, Tensor]:
+    """Cut the segment slots that no target uses: index, selected [G, Bt, N_m] -> [G, Bt, M].
+
+    Each target's nearest segments come sorted by distance, so its selected ones are a
+    prefix of its N_m slots, and M = the longest prefix (at least 1) keeps every selected
+    segment. Exact: an unselected slot is masked everywhere. On sparse maps most of the 128
+    slots are padding (81 % in the AV2 fixture), and every map-branch tensor scales with M.
+    """
+    used = selected.sum(dim=-1).amax(dim=(0, 1)).clamp(min=1).item()  # data-dependent: a dynamic size in the exported graph
+    torch._check(used >= 1)
+    torch._check(used <= index.shape[-1])
+    return index[..., :used], selected[..., :used]
+
+
 class MacFormer(nn.Module):
     def __init__(self, config: MacFormerConfig):
         super().__init__()
@@ -95,6 +109,7 @@ class MacFormer(nn.Module):
         target_xy = torch.gather(agent_history[..., :2], 1, target_slots[..., None, None].expand(-1, -1, h, 2))  # [G, Bt, h, 2]
         target_valid = torch.gather(agent_valid, 1, target_slots[..., None].expand(-1, -1, h))  # [G, Bt, h]
         index, selected = geometry.select_segments(lane_points, lane_valid, origin, target_present, self.config.num_segments)
+        index, selected = drop_unused_segments(index, selected)  # [G, Bt, M <= N_m]
         map_points, map_valid, segment_xy = geometry.map_features(lane_points, lane_valid, index, selected, origin, heading)
         relative, relative_valid = geometry.relative_motions(target_xy, target_valid, segment_xy, map_valid, heading)
         return {

@@ -41,6 +41,19 @@ def test_export_passes_validation(exported):
     assert len(report.sha256) == 64
 
 
+def test_attention_is_exported_as_fused_kernels(exported):
+    """Every attention is one com.microsoft.MultiHeadAttention: no [N, H, Lq, Lk] logits in the graph."""
+    import onnx
+
+    _, report = exported
+    nodes = onnx.load(str(report.path)).graph.node
+    fused = [node for node in nodes if node.op_type == "MultiHeadAttention"]
+    assert {node.domain for node in fused} == {"com.microsoft"}
+    # agent temporal + social, map social, bilateral (both ways), reference cross + self, coupled motion
+    assert len(fused) == 8
+    assert sum(node.op_type == "Softmax" for node in nodes) == 1  # the mode probabilities only
+
+
 def test_metadata_is_embedded(exported):
     import onnx
 

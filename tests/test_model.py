@@ -8,7 +8,7 @@ from conftest import NGSIM_VAL
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.model import geometry
 from macformer.model.config import PAPER_PARAMETERS, MacFormerConfig, preset
-from macformer.model.layers import Attention, BilateralQuery, MultiScaleNode, StackAttention
+from macformer.model.layers import Attention, BilateralQuery, MultiScaleNode, StackAttention, attend
 from macformer.model.macformer import MacFormer, count_parameters
 from macformer.runtime.batching import pack_batches
 from macformer.runtime.geometry import agent_centric_features
@@ -43,6 +43,18 @@ def test_attention_ignores_masked_keys():
     torch.testing.assert_close(attention(query, changed, mask), out)
     mask[0] = False  # no valid key at all: finite output, not NaN
     assert torch.isfinite(attention(query, context, mask)).all()
+
+
+def test_training_and_inference_attention_kernels_agree():
+    """CPU training uses the plain softmax, inference the fused kernel: the same numbers."""
+    query, key, value = torch.randn(3, 5, 16), torch.randn(3, 7, 16), torch.randn(3, 7, 8)  # v head size differs
+    mask = torch.rand(3, 7) < 0.6
+    mask[1] = False  # no valid key: all keys, as documented
+    with torch.no_grad():
+        fused = attend(query, key, value, 4, mask)
+    plain = attend(query, key, value, 4, mask)
+    assert fused.shape == (3, 5, 8)
+    torch.testing.assert_close(plain, fused, atol=1e-5, rtol=1e-5)
 
 
 def test_multi_scale_node_shapes_and_mask():
@@ -80,6 +92,29 @@ def test_bilateral_query_shares_one_affinity_and_respects_masks():
     a2, s2 = bq(changed_agents, agent_mask, changed_segments, segment_mask)
     torch.testing.assert_close(a2[:, :4], new_agents[:, :4])  # masked segments/agents are not read
     torch.testing.assert_close(s2[:, :6], new_segments[:, :6])
+
+
+def test_bilateral_query_equals_the_materialised_affinity():
+    """The fused kernels compute the paper's formula: one M_aff, softmax over segments for the
+    agents and over agents (M_aff^T) for the segments, each scaled by its domain's mean query."""
+    torch.manual_seed(1)
+    bq = BilateralQuery(16, 4, 32, 64)
+    torch.nn.init.normal_(bq.q_agent.weight), torch.nn.init.normal_(bq.q_map.weight)  # scales that differ per head
+    agents, segments = torch.randn(2, 5, 16), torch.randn(2, 9, 16)
+    agent_mask, segment_mask = torch.rand(2, 5) < 0.7, torch.rand(2, 9) < 0.7
+    agent_mask[:, 0] = segment_mask[:, 0] = True
+    with torch.no_grad():
+        new_agents, new_segments = bq(agents, agent_mask, segments, segment_mask)
+        heads = lambda x: x.reshape(*x.shape[:2], 4, -1).transpose(1, 2)  # noqa: E731 - [N, L, E] -> [N, H, L, E/H]
+        affinity = heads(bq.w_bq(agents)) @ heads(bq.w_bq(segments)).transpose(-1, -2) / 8 ** 0.5  # [N, H, A, M], hz = 8
+        scale_agent = torch.nn.functional.softplus(bq._mean(bq.q_agent(agents), agent_mask))[:, :, None, None]
+        scale_map = torch.nn.functional.softplus(bq._mean(bq.q_map(segments), segment_mask))[:, :, None, None]
+        to_agents = (scale_agent * affinity).masked_fill(~segment_mask[:, None, None], -torch.inf).softmax(-1) @ heads(bq.v_map(segments))
+        to_map = (scale_map * affinity.transpose(-1, -2)).masked_fill(~agent_mask[:, None, None], -torch.inf).softmax(-1) @ heads(bq.v_agent(agents))
+        h_agent = bq.norm_agent(to_agents.transpose(1, 2).reshape(2, 5, 16) + agents)
+        h_map = bq.norm_map(to_map.transpose(1, 2).reshape(2, 9, 16) + segments)
+    torch.testing.assert_close(new_agents, h_agent + bq.mlp_agent(h_agent), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(new_segments, h_map + bq.mlp_map(h_map), atol=1e-5, rtol=1e-5)
 
 
 def test_stack_attention_has_two_cross_and_four_self_layers():
@@ -153,6 +188,26 @@ def test_single_target_equals_its_row_of_joint_prediction(av1_window):
         joint = model(*inputs)
         single = model(*inputs, target_slots=torch.tensor([[3]]))
     torch.testing.assert_close(single["trajectories"][0, 0], joint["trajectories"][0, 3], atol=1e-5, rtol=1e-5)
+
+
+def test_cutting_unused_segment_slots_and_empty_agent_slots_is_exact(av1_window, monkeypatch):
+    """The graph computes only the segment slots some target uses and only occupied agent
+    slots; the answers equal the full 32 x 128 computation, and empty slots are zeros."""
+    import macformer.model.macformer as macformer_module
+    from macformer.export.onnx_export import GraphModule
+
+    model = MacFormer(TINY.with_(num_segments=128)).eval()
+    batch, inputs = _inputs(av1_window)
+    occupied = torch.from_numpy(batch.agent_valid.any(-1))
+    with torch.no_grad():
+        used = model.coupled_inputs(*inputs, torch.arange(32)[None])["map_valid"].shape[2]
+        trajectories, probabilities = GraphModule(model)(*(x[0] for x in inputs))
+        monkeypatch.setattr(macformer_module, "drop_unused_segments", lambda index, selected: (index, selected))
+        full = model(*inputs)  # every agent slot, all 128 segment slots
+    assert 1 <= used < 128 and 0 < occupied.sum() < 32  # the fixture exercises both cuts
+    torch.testing.assert_close(trajectories[occupied], full["trajectories"][0][occupied], atol=1e-4, rtol=1e-5)
+    torch.testing.assert_close(probabilities[occupied], full["probabilities"][0][occupied], atol=1e-5, rtol=1e-5)
+    assert (trajectories[~occupied] == 0).all() and (probabilities[~occupied] == 0).all()
 
 
 def test_padding_values_do_not_change_predictions(av1_window):
