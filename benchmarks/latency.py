@@ -4,8 +4,11 @@
 
 For each preset and protocol: the shipped checkpoint where there is one (S, AV1), else a
 model with random weights (latency does not depend on the weights' values), exported to
-ONNX. Every engine runs the same packed real scene (the AV2 fixture). Reports p50/p99,
-the graph's matmul and convolution FLOPs (torch's FlopCounterMode), achieved GFLOP/s and
+ONNX. Every engine runs the same packed real scenes, one sparse (the AV2 fixture) and one
+dense (an NGSIM val scene with 32 agents): the graph computes only occupied agent slots and
+the segment slots its targets use, so the cost depends on the scene. Reports p50/p99, the
+FLOPs the graph does on that scene (matmuls, convolutions and attention, torch's
+FlopCounterMode), achieved GFLOP/s and
 their share of this machine's GEMM peak, measured in the same run (a large numpy and
 onnxruntime MatMul). --ablation adds the paper's context-fusion ablation: bilateral
 query vs stack attention (parameters and latency ratio). Writes benchmarks/results/latency.json.
@@ -42,6 +45,12 @@ from macformer.runtime.predictor import Predictor
 RESULTS = Path(__file__).resolve().parent / "results"
 SHIPPED = Path(__file__).resolve().parents[1] / "model" / "checkpoints" / "macformer-s-av1.pt"
 GEMM_SIZE = 2048
+# Two real scenes: a sparse one (18 agents, 53 of 128 segment slots used) and a dense one
+# (32 agents, about 100 segment slots): the graph computes only occupied and used slots.
+SCENES = {
+    "av2-fixture": shared_data_dir() / "av2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151",
+    "ngsim-dense": shared_data_dir() / "ngsim" / "val" / "ngsim-lankershim-1_2_t-1-1432-000",
+}
 
 
 def time_call(run, runs: int, warmup: int = 1) -> dict:
@@ -82,31 +91,44 @@ def graph_flops(graph: torch.nn.Module, inputs: tuple) -> int:
     return counter.get_total_flops()
 
 
-def measure_model(checkpoint: Path, workdir: Path, batch, runs: int, threads: int, label: str) -> dict:
+def scene_size(model: MacFormer, inputs: dict) -> dict:
+    """What the graph computes for this scene: occupied agent slots and segment slots used (M <= 128)."""
+    tensors = [torch.from_numpy(x)[None] for x in inputs.values()]
+    occupied = int(inputs["agent_valid"].any(-1).sum())
+    with torch.no_grad():
+        segments = model.coupled_inputs(*tensors, torch.arange(32)[None])["map_valid"].shape[2]
+    return {"occupied_agent_slots": occupied, "segment_slots_used": segments}
+
+
+def measure_model(checkpoint: Path, workdir: Path, batches: dict, runs: int, threads: int, label: str) -> dict:
+    """Every engine on every scene in batches (name -> PackedBatch), one export."""
     model, _ = load_checkpoint(checkpoint)
     onnx_path = export(checkpoint, workdir / f"{label}.onnx").path
     int8_path = quantize_int8(onnx_path, workdir / f"{label}-int8.onnx")
-    inputs = batch.graph_inputs()
     graph = GraphModule(model).eval()
-    tensors = tuple(torch.from_numpy(x) for x in inputs.values())
     torch.set_num_threads(threads)
-
-    def torch_run():
-        with torch.no_grad():
-            graph(*tensors)
-
-    engines = {"torch_eager": time_call(torch_run, runs)}
-    for name, path, engine_threads in (("onnxruntime_1_thread", onnx_path, 1), (f"onnxruntime_{threads}_threads", onnx_path, threads),
-                                       (f"int8_{threads}_threads", int8_path, threads)):
-        predictor = Predictor(path, threads=engine_threads, warmup=1)
-        engines[name] = time_call(lambda: predictor.run_inputs(inputs), runs, warmup=0)
-    flops = graph_flops(graph, tensors)
     best = f"onnxruntime_{threads}_threads"
-    return {"parameters": count_parameters(model), "weights": "shipped" if checkpoint == SHIPPED else "random", "engines": engines,
-            "graph_gflop": flops / 1e9, "onnxruntime_gflops": flops / (engines[best]["p50_ms"] / 1e3) / 1e9,
-            "ratio_onnxruntime_over_torch_p50": engines[best]["p50_ms"] / engines["torch_eager"]["p50_ms"],
-            "ratio_int8_over_fp32_p50": engines[f"int8_{threads}_threads"]["p50_ms"] / engines[best]["p50_ms"],
-            "onnx_mb": onnx_path.stat().st_size / 1e6}
+    predictors = {"onnxruntime_1_thread": Predictor(onnx_path, threads=1, warmup=1), best: Predictor(onnx_path, threads=threads, warmup=1),
+                  f"int8_{threads}_threads": Predictor(int8_path, threads=threads, warmup=1)}
+    scenes = {}
+    for scene, batch in batches.items():
+        inputs = batch.graph_inputs()
+        tensors = tuple(torch.from_numpy(x) for x in inputs.values())
+
+        def torch_run(tensors=tensors):
+            with torch.no_grad():
+                graph(*tensors)
+
+        engines = {"torch_eager": time_call(torch_run, runs)}
+        for name, predictor in predictors.items():
+            engines[name] = time_call(lambda predictor=predictor, inputs=inputs: predictor.run_inputs(inputs), runs)
+        flops = graph_flops(graph, tensors)
+        scenes[scene] = {**scene_size(model, inputs), "engines": engines, "graph_gflop": flops / 1e9,
+                         "onnxruntime_gflops": flops / (engines[best]["p50_ms"] / 1e3) / 1e9,
+                         "ratio_onnxruntime_over_torch_p50": engines[best]["p50_ms"] / engines["torch_eager"]["p50_ms"],
+                         "ratio_int8_over_fp32_p50": engines[f"int8_{threads}_threads"]["p50_ms"] / engines[best]["p50_ms"]}
+    return {"parameters": count_parameters(model), "weights": "shipped" if checkpoint == SHIPPED else "random",
+            "onnx_mb": onnx_path.stat().st_size / 1e6, "scenes": scenes}
 
 
 def benchmark_checkpoint(name: str, protocol: str, workdir: Path, **changes) -> Path:
@@ -127,9 +149,10 @@ def main() -> None:
     parser.add_argument("--ablation", action="store_true", help="also bilateral query vs stack attention (S, first protocol)")
     parser.add_argument("--json", default=str(RESULTS / "latency.json"))
     args = parser.parse_args()
-    scene = read_scenario(shared_data_dir() / "av2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151")
+    scenes = {name: read_scenario(path) for name, path in SCENES.items()}
     report = {"gemm": gemm_peak(args.threads), "models": {}, "threads": args.threads, "runs": args.runs,
               "machine": f"{platform.machine()}, {os.cpu_count()} cores", "onnxruntime": ort.__version__, "torch": torch.__version__,
+              "scenes": {name: str(path.relative_to(shared_data_dir())) for name, path in SCENES.items()},
               "command": "python -m macformer.benchmarks.latency " + " ".join(sys.argv[1:])}
     print(f"GEMM peak: {report['gemm']['peak_gflops']:.1f} GFLOP/s")
     with tempfile.TemporaryDirectory() as tmp:
@@ -139,21 +162,23 @@ def main() -> None:
             jobs += [("S", args.protocols[0], {"context_fusion": "stack"}), ("S", args.protocols[0], {"context_fusion": "bilateral"})]
         for name, protocol, changes in jobs:
             label = f"{name}-{protocol}" + "".join(f"-{v}" for v in changes.values())
-            batch = pack_batches(cut_window(scene, get_protocol(protocol)))[0]
-            result = measure_model(benchmark_checkpoint(name, protocol, workdir, **changes), workdir, batch, args.runs, args.threads, label)
-            result["share_of_gemm_peak"] = result["onnxruntime_gflops"] / report["gemm"]["peak_gflops"]
+            batches = {scene: pack_batches(cut_window(scenario, get_protocol(protocol)))[0] for scene, scenario in scenes.items()}
+            result = measure_model(benchmark_checkpoint(name, protocol, workdir, **changes), workdir, batches, args.runs, args.threads, label)
+            for scene, row in result["scenes"].items():
+                row["share_of_gemm_peak"] = row["onnxruntime_gflops"] / report["gemm"]["peak_gflops"]
+                print(label, scene, json.dumps({k: v for k, v in row.items() if k != "engines"}),
+                      {k: round(v["p50_ms"], 1) for k, v in row["engines"].items()})
             report["models"][label] = result
-            print(label, json.dumps({k: v for k, v in result.items() if k != "engines"}),
-                  {k: round(v["p50_ms"], 1) for k, v in result["engines"].items()})
     if args.ablation:
         protocol = args.protocols[0]
         stack, bilateral = report["models"][f"S-{protocol}-stack"], report["models"][f"S-{protocol}-bilateral"]
         best = f"onnxruntime_{args.threads}_threads"
-        report["context_fusion_ablation"] = {
-            "parameters_bilateral_over_stack": bilateral["parameters"] / stack["parameters"],
-            "onnxruntime_speedup_bilateral_vs_stack": stack["engines"][best]["p50_ms"] / bilateral["engines"][best]["p50_ms"],
-            "torch_speedup_bilateral_vs_stack": stack["engines"]["torch_eager"]["p50_ms"] / bilateral["engines"]["torch_eager"]["p50_ms"],
-        }
+        report["context_fusion_ablation"] = {"parameters_bilateral_over_stack": bilateral["parameters"] / stack["parameters"]}
+        for scene in scenes:
+            stack_ms = {k: v["p50_ms"] for k, v in stack["scenes"][scene]["engines"].items()}
+            bilateral_ms = {k: v["p50_ms"] for k, v in bilateral["scenes"][scene]["engines"].items()}
+            report["context_fusion_ablation"][scene] = {"onnxruntime_speedup_bilateral_vs_stack": stack_ms[best] / bilateral_ms[best],
+                                                        "torch_speedup_bilateral_vs_stack": stack_ms["torch_eager"] / bilateral_ms["torch_eager"]}
         print(json.dumps(report["context_fusion_ablation"]))
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2) + "\n")

@@ -38,9 +38,10 @@ ATOL = 1e-4
 class GraphModule(nn.Module):
     """The exported graph: one 32-agent scene in, joint predictions for all 32 slots out.
 
-    Only the occupied slots (observed at least once) are predicted, each exactly as in a
-    joint prediction of all 32 (a target sees only agents within 50 m); empty slots get
-    zeros. A scene with 18 agents costs 18/32 of a full one.
+    Only the occupied slots (observed at least once) enter the network, as targets and as
+    context: the answers are exactly those of all 32 slots (empty slots are masked
+    everywhere), and empty slots get zeros. A scene with 18 agents costs about 18/32 of a
+    full one.
     """
 
     def __init__(self, model: MacFormer):
@@ -50,7 +51,7 @@ class GraphModule(nn.Module):
     def forward(self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor) -> tuple[Tensor, Tensor]:
         first = torch.arange(agent_valid.shape[0], device=agent_valid.device) == 0  # an empty scene still predicts one slot
         slots = torch.nonzero(agent_valid.any(dim=-1) | first)[:, 0]  # [Bt]: occupied slots, a dynamic size in the graph
-        out = self.model(agent_history[None], agent_valid[None], lane_points[None], lane_valid[None], target_slots=slots[None])
+        out = self.model(agent_history[slots][None], agent_valid[slots][None], lane_points[None], lane_valid[None])  # joint, Bt agents
         trajectories = out["trajectories"].new_zeros((agent_valid.shape[0],) + out["trajectories"].shape[2:])  # [32, K, f, 2]
         probabilities = out["probabilities"].new_zeros((agent_valid.shape[0], out["probabilities"].shape[-1]))  # [32, K]
         return trajectories.index_copy(0, slots, out["trajectories"][0]), probabilities.index_copy(0, slots, out["probabilities"][0])

@@ -15,11 +15,23 @@ import torch.onnx.ops
 from torch import Tensor, nn
 
 
+class Linear(nn.Linear):
+    """nn.Linear over the last axis of any shape, computed as one 2-D product with its bias.
+
+    Same parameters as nn.Linear. A 2-D input exports as one ONNX Gemm (product and bias
+    fused), where a 3-D or 4-D one exports as MatMul plus a separate full-size Add: 11 % of
+    onnxruntime's time once the graph's sizes became data-dependent.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        return super().forward(x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], self.out_features)
+
+
 class MLP(nn.Sequential):
     """Linear -> LayerNorm -> ReLU -> Linear (the paper's MLP blocks)."""
 
     def __init__(self, d_in: int, d_hidden: int, d_out: int):
-        super().__init__(nn.Linear(d_in, d_hidden), nn.LayerNorm(d_hidden), nn.ReLU(inplace=True), nn.Linear(d_hidden, d_out))
+        super().__init__(Linear(d_in, d_hidden), nn.LayerNorm(d_hidden), nn.ReLU(inplace=True), Linear(d_hidden, d_out))
 
 
 def _any_key(key_mask: Tensor) -> Tensor:
@@ -66,15 +78,16 @@ class Attention(nn.Module):
     def __init__(self, dim: int, heads: int, inner: int):
         super().__init__()
         self.heads = heads
-        self.q = nn.Linear(dim, inner)
-        self.kv = nn.Linear(dim, 2 * inner)
-        self.out = nn.Linear(inner, dim)
+        self.q = Linear(dim, inner)
+        self.kv = Linear(dim, 2 * inner)
+        self.out = Linear(inner, dim)
 
     def forward(self, query: Tensor, context: Tensor, key_mask: Tensor | None = None) -> Tensor:
         e = self.q.out_features
         # Two projections from the halves of one weight: no Split of a [N, Lk, 2E] tensor.
-        k = F.linear(context, self.kv.weight[:e], self.kv.bias[:e])  # [N, Lk, E]
-        v = F.linear(context, self.kv.weight[e:], self.kv.bias[e:])  # [N, Lk, E]
+        rows = context.reshape(-1, context.shape[-1])  # 2-D, as in Linear
+        k = F.linear(rows, self.kv.weight[:e], self.kv.bias[:e]).reshape(*context.shape[:-1], e)  # [N, Lk, E]
+        v = F.linear(rows, self.kv.weight[e:], self.kv.bias[e:]).reshape(*context.shape[:-1], e)  # [N, Lk, E]
         return self.out(attend(self.q(query), k, v, self.heads, key_mask))
 
 
@@ -85,7 +98,7 @@ class TransformerLayer(nn.Module):
         super().__init__()
         self.attention = Attention(dim, heads, inner)
         self.norm1 = nn.LayerNorm(dim)
-        self.ffn = nn.Sequential(nn.Linear(dim, ffn_hidden), nn.ReLU(inplace=True), nn.Linear(ffn_hidden, dim))
+        self.ffn = nn.Sequential(Linear(dim, ffn_hidden), nn.ReLU(inplace=True), Linear(ffn_hidden, dim))
         self.norm2 = nn.LayerNorm(dim)
         self.dropout = nn.Dropout(dropout)
 
@@ -104,7 +117,7 @@ class MultiScaleNode(nn.Module):
     def __init__(self, dim: int, kernels: tuple[int, ...]):
         super().__init__()
         self.convs = nn.ModuleList(nn.Conv1d(dim, dim, k, padding=k // 2) for k in kernels)
-        self.fuse = nn.Sequential(nn.Linear(len(kernels) * dim, dim), nn.LayerNorm(dim), nn.ReLU(inplace=True))
+        self.fuse = nn.Sequential(Linear(len(kernels) * dim, dim), nn.LayerNorm(dim), nn.ReLU(inplace=True))
         self.lstm = nn.LSTM(dim, dim, batch_first=True)
 
     def multi_scale(self, channels: Tensor) -> Tensor:
@@ -141,18 +154,18 @@ class BilateralQuery(nn.Module):
     def __init__(self, dim: int, heads: int, inner: int, ffn_hidden: int):
         super().__init__()
         self.heads = heads
-        self.w_bq = nn.Linear(dim, inner)  # shared by both domains
-        self.q_agent = nn.Linear(dim, heads)
-        self.q_map = nn.Linear(dim, heads)
-        self.v_agent = nn.Linear(dim, dim)
-        self.v_map = nn.Linear(dim, dim)
+        self.w_bq = Linear(dim, inner)  # shared by both domains
+        self.q_agent = Linear(dim, heads)
+        self.q_map = Linear(dim, heads)
+        self.v_agent = Linear(dim, dim)
+        self.v_map = Linear(dim, dim)
         for query in (self.q_agent, self.q_map):  # start as plain scaled dot-product: softplus(0.5413) = 1
             nn.init.zeros_(query.weight)
             nn.init.constant_(query.bias, math.log(math.e - 1))
         self.norm_agent = nn.LayerNorm(dim)
         self.norm_map = nn.LayerNorm(dim)
-        self.mlp_agent = nn.Sequential(nn.Linear(dim, ffn_hidden), nn.ReLU(inplace=True), nn.Linear(ffn_hidden, dim))
-        self.mlp_map = nn.Sequential(nn.Linear(dim, ffn_hidden), nn.ReLU(inplace=True), nn.Linear(ffn_hidden, dim))
+        self.mlp_agent = nn.Sequential(Linear(dim, ffn_hidden), nn.ReLU(inplace=True), Linear(ffn_hidden, dim))
+        self.mlp_map = nn.Sequential(Linear(dim, ffn_hidden), nn.ReLU(inplace=True), Linear(ffn_hidden, dim))
 
     @staticmethod
     def _mean(x: Tensor, mask: Tensor) -> Tensor:

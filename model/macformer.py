@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 from macformer.model import geometry
 from macformer.model.config import MacFormerConfig
-from macformer.model.layers import MLP, BilateralQuery, MultiScaleNode, StackAttention, TransformerLayer
+from macformer.model.layers import MLP, BilateralQuery, Linear, MultiScaleNode, StackAttention, TransformerLayer
 
 
 def masked_max(x: Tensor, mask: Tensor, dim: int) -> Tensor:
@@ -75,7 +75,7 @@ class MacFormer(nn.Module):
         if config.reference_extractor:
             self.mode_tokens = nn.Parameter(torch.randn(config.num_modes, d) * 0.02)
             self.mode_embedding = nn.Parameter(torch.randn(config.num_modes, d) * 0.02)
-            self.token_fuse = nn.Linear(2 * d, d)
+            self.token_fuse = Linear(2 * d, d)
             self.reference_cross = TransformerLayer(d, *attention, config.dropout)
             self.reference_self = TransformerLayer(d, *attention, config.dropout)
         else:
@@ -89,7 +89,7 @@ class MacFormer(nn.Module):
         self.z_capture = MLP(2, d // 2, d // 2)
         self.decoder_in = MLP(2 * d, d, d)
         self.decoder_lstm = nn.LSTM(d, d, batch_first=True)
-        self.decoder_out = nn.Linear(d, 5)
+        self.decoder_out = Linear(d, 5)
         self.probability_head = MLP(d, d, 1)
 
     # --- geometry ------------------------------------------------------------------

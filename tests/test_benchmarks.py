@@ -45,3 +45,37 @@ def test_failures_and_a_spent_budget_do_not_stop_the_run():
 
     assert gpu._guarded(broken, time.monotonic() + 60) == {"status": "failed: RuntimeError: TensorRT could not build an engine"}
     assert gpu._guarded(lambda: {"status": "ok"}, time.monotonic() - 1)["status"] == "skipped: the time budget was spent"
+
+
+def test_mtos_ablation_variants_share_one_budget_and_differ_only_in_their_losses():
+    import argparse
+
+    from macformer.benchmarks import mtos_ablation
+    from macformer.model.train import build_parser
+
+    args = argparse.Namespace(data=["train-a", "train-b"], runs_dir="runs/mtos", epochs=0.2129, precision="bf16", cache="cache")
+    parsed = {variant: vars(build_parser().parse_args(mtos_ablation.train_command(variant, args)[4:])) for variant in mtos_ablation.VARIANTS}
+    switches = ("out", "no_couple_loss", "no_capture_loss")
+    recipe = {key: value for key, value in parsed["full"].items() if key not in switches}
+    for variant, values in parsed.items():
+        assert {key: value for key, value in values.items() if key not in switches} == recipe
+        assert values["out"] == f"runs/mtos/{variant}"
+    assert recipe["epochs"] == 0.2129 and recipe["seed"] == 0 and recipe["data"] == ["train-a", "train-b"]
+    assert [(v["no_couple_loss"], v["no_capture_loss"]) for v in parsed.values()] == [(False, False), (True, False), (False, True), (True, True)]
+
+
+def test_speed_changes_times_every_model_on_every_scene(tiny_onnx, tmp_path, monkeypatch):
+    import json
+    import sys
+
+    from macformer.benchmarks import speed_changes
+
+    out = tmp_path / "speed.json"
+    monkeypatch.setattr(sys, "argv", ["speed_changes", "--models", f"a={tiny_onnx}", f"b={tiny_onnx}", "--runs", "2", "--threads", "1",
+                                      "--json", str(out)])
+    speed_changes.main()
+    report = json.loads(out.read_text())
+    assert set(report["scenes"]) == {"av2-fixture", "ngsim-dense"}
+    for rows in report["scenes"].values():
+        assert set(rows) == {"a", "b"} and rows["a"]["p50_over_first"] == 1.0
+        assert rows["b"]["p50_ms"] > 0 and rows["b"]["p50_over_first"] > 0
