@@ -26,6 +26,7 @@ from torch import Tensor, nn
 from macformer import __version__
 from macformer.data import cut_window, load_scenario
 from macformer.model.checkpoint import load_checkpoint
+from macformer.model.layers import standard_onnx_attention
 from macformer.model.macformer import MacFormer
 from macformer.runtime.batching import PackedBatch, pack_batches
 from macformer.runtime.contract import AGENT_STATE, POINT_ATTRIBUTES, input_specs, output_specs
@@ -119,8 +120,12 @@ class ExportReport:
 
 
 def export(checkpoint: str | Path, out: str | Path, opset: int = OPSET, validate_on: list[str | Path] = (), fmt: str = "onnx",
-           name: str = "macformer") -> ExportReport:
-    """Export, embed metadata, validate. fmt "triton" writes <out>/<name>/config.pbtxt + <out>/<name>/1/model.onnx."""
+           name: str = "macformer", standard_ops: bool = False) -> ExportReport:
+    """Export, embed metadata, validate. fmt "triton" writes <out>/<name>/config.pbtxt + <out>/<name>/1/model.onnx.
+
+    standard_ops: attention as standard ONNX operators, not onnxruntime's fused
+    com.microsoft.MultiHeadAttention (for other runtimes; slower on onnxruntime).
+    """
     checkpoint = Path(checkpoint)
     model, recorded = load_checkpoint(checkpoint)
     graph = GraphModule(model).eval()
@@ -133,12 +138,12 @@ def export(checkpoint: str | Path, out: str | Path, opset: int = OPSET, validate
     inputs = tuple(torch.from_numpy(x) for x in example.graph_inputs().values())
     names = [spec.name for spec in input_specs(protocol)]
     outputs = [spec.name for spec in output_specs(protocol, model.config.num_modes)]
-    with _quiet_symbolic_shapes():
+    with _quiet_symbolic_shapes(), standard_onnx_attention() if standard_ops else contextlib.nullcontext():
         torch.onnx.export(graph, inputs, str(onnx_path), input_names=names, output_names=outputs, opset_version=opset, dynamo=True,
                           external_data=False, verbose=False)
     proto = onnx.load(str(onnx_path))
     sha256 = weights_sha256(proto)
-    for key, value in metadata(model, checkpoint, sha256, recorded).items():
+    for key, value in {**metadata(model, checkpoint, sha256, recorded), "macformer.attention": "standard" if standard_ops else "fused"}.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
     onnx.save(proto, str(onnx_path))  # one file: onnxruntime's quantisation tools need it

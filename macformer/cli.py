@@ -138,7 +138,8 @@ def cmd_export(args) -> None:
     if validate_on is None:  # the real scenarios beside the repository, when present
         shared = shared_data_dir()
         validate_on = [p for p in (shared / "av2").glob("*")] + sorted((shared / "ngsim" / "val").glob("*"))[:3]
-    report = export(args.checkpoint, args.out, opset=args.opset or OPSET, validate_on=validate_on, fmt=args.format, name=args.name)
+    report = export(args.checkpoint, args.out, opset=args.opset or OPSET, validate_on=validate_on, fmt=args.format, name=args.name,
+                    standard_ops=args.standard_ops)
     print(format_report(report))
     if not report.passed:
         raise SystemExit(1)
@@ -336,6 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--opset", type=int, default=None, help="ONNX opset (default 18)")
     export.add_argument("--name", default="macformer", help="model name in a Triton repository")
     export.add_argument("--validate-on", nargs="*", default=None, help="scenarios to compare PyTorch and ONNX on")
+    export.add_argument("--standard-ops", action="store_true",
+                        help="attention as standard ONNX operators instead of onnxruntime's fused com.microsoft.MultiHeadAttention "
+                             "(for runtimes other than onnxruntime; slower there)")
     export.add_argument("--variants", nargs="*", choices=("int8", "fp16"), default=[],
                         help="also write int8 (dynamic quantisation, CPU) and/or fp16 (GPU) variants beside the model")
     export.set_defaults(run=cmd_export)

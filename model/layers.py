@@ -7,6 +7,8 @@ query's shared affinity and the ONNX export are all under our control.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
 
 import torch
@@ -39,6 +41,21 @@ def _any_key(key_mask: Tensor) -> Tensor:
     return key_mask | ~key_mask.any(dim=-1, keepdim=True)
 
 
+_FUSED_EXPORT = contextvars.ContextVar("macformer_fused_attention_export", default=True)
+
+
+@contextlib.contextmanager
+def standard_onnx_attention():
+    """Within this block an ONNX export writes attention with standard operators only
+    (MatMul, Softmax) instead of com.microsoft.MultiHeadAttention: for runtimes other than
+    onnxruntime, at the cost of speed."""
+    token = _FUSED_EXPORT.set(False)
+    try:
+        yield
+    finally:
+        _FUSED_EXPORT.reset(token)
+
+
 def attend(query: Tensor, key: Tensor, value: Tensor, heads: int, key_mask: Tensor | None = None) -> Tensor:
     """Multi-head scaled dot-product attention, one fused kernel: [N, Lq, E] over [N, Lk, E] -> [N, Lq, E].
 
@@ -52,7 +69,7 @@ def attend(query: Tensor, key: Tensor, value: Tensor, heads: int, key_mask: Tens
     lk = key.shape[1]
     if key_mask is not None:
         key_mask = _any_key(key_mask)
-    if torch.onnx.is_in_onnx_export():
+    if torch.onnx.is_in_onnx_export() and _FUSED_EXPORT.get():
         inputs = (query, key, value) if key_mask is None else (query, key, value, None, key_mask.to(torch.int32))
         return torch.onnx.ops.symbolic("com.microsoft::MultiHeadAttention", inputs, {"num_heads": heads}, dtype=query.dtype,
                                        shape=(n, lq, value.shape[-1]), version=1)

@@ -54,6 +54,25 @@ def test_attention_is_exported_as_fused_kernels(exported):
     assert sum(node.op_type == "Softmax" for node in nodes) == 1  # the mode probabilities only
 
 
+def test_standard_ops_export_has_no_contrib_operator_and_the_same_answers(exported, tmp_path):
+    import onnx
+
+    from macformer.export.onnx_export import export
+    from macformer.runtime.predictor import Predictor
+
+    root, report = exported
+    standard = export(root / "tiny.pt", tmp_path / "standard.onnx", standard_ops=True)
+    assert standard.passed
+    proto = onnx.load(str(standard.path))
+    assert {node.domain for node in proto.graph.node} <= {"", "ai.onnx"}
+    assert {p.key: p.value for p in proto.metadata_props}["macformer.attention"] == "standard"
+    scenario = read_scenario(AV2_FIXTURE)
+    fused = Predictor(report.path).predict(scenario).predictions
+    plain = Predictor(standard.path).predict(scenario).predictions
+    for track, prediction in fused.items():
+        np.testing.assert_allclose(plain[track].trajectories, prediction.trajectories, atol=1e-4)
+
+
 def test_metadata_is_embedded(exported):
     import onnx
 
