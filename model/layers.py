@@ -59,11 +59,12 @@ def standard_onnx_attention():
 def attend(query: Tensor, key: Tensor, value: Tensor, heads: int, key_mask: Tensor | None = None) -> Tensor:
     """Multi-head scaled dot-product attention, one fused kernel: [N, Lq, E] over [N, Lk, E] -> [N, Lq, E].
 
-    key_mask [N, Lk], True = attend. PyTorch runs F.scaled_dot_product_attention (a flash
-    kernel on CPU and GPU; CPU training keeps the plain softmax, see below); the exported graph gets onnxruntime's fused
-    com.microsoft.MultiHeadAttention with the same inputs. Either way the [N, H, Lq, Lk]
-    logits are never written to memory: materialised, their mask Add, Softmax and
-    MatMuls were a quarter of onnxruntime's time.
+    key_mask [N, Lk], True = attend. PyTorch runs F.scaled_dot_product_attention, a flash
+    kernel on CPU and GPU (CPU training keeps the plain softmax, see below). The exported
+    graph gets onnxruntime's fused com.microsoft.MultiHeadAttention with the same inputs
+    (standard_onnx_attention() for plain operators). Either way the [N, H, Lq, Lk] logits
+    are never written to memory: materialised, their mask Add, Softmax and MatMuls were a
+    quarter of onnxruntime's time.
     """
     n, lq, _ = query.shape
     lk = key.shape[1]
