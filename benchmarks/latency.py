@@ -45,7 +45,7 @@ from macformer.runtime.predictor import Predictor
 RESULTS = Path(__file__).resolve().parent / "results"
 SHIPPED = Path(__file__).resolve().parents[1] / "model" / "checkpoints" / "macformer-s-av1.pt"
 GEMM_SIZE = 2048
-# Two real scenes: a sparse one (18 agents, 53 of 128 segment slots used) and a dense one
+# Two real scenes: a sparse one (22 occupied agent slots, 53 of 128 segment slots used) and a dense one
 # (32 agents, about 100 segment slots): the graph computes only occupied and used slots.
 SCENES = {
     "av2-fixture": shared_data_dir() / "av2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151",
