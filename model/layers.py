@@ -71,9 +71,7 @@ def attend(query: Tensor, key: Tensor, value: Tensor, heads: int, key_mask: Tens
     if key_mask is not None:
         key_mask = _any_key(key_mask)
     if torch.onnx.is_in_onnx_export() and _FUSED_EXPORT.get():
-        inputs = (query, key, value) if key_mask is None else (query, key, value, None, key_mask.to(torch.int32))
-        return torch.onnx.ops.symbolic("com.microsoft::MultiHeadAttention", inputs, {"num_heads": heads}, dtype=query.dtype,
-                                       shape=(n, lq, value.shape[-1]), version=1)
+        return _onnxruntime_attention(query, key, value, heads, key_mask)
     q = query.reshape(n, lq, heads, -1).transpose(1, 2)  # [N, H, Lq, hd]
     k = key.reshape(n, lk, heads, -1).transpose(1, 2)  # [N, H, Lk, hd]
     v = value.reshape(n, lk, heads, -1).transpose(1, 2)  # [N, H, Lk, hv]
@@ -88,6 +86,33 @@ def attend(query: Tensor, key: Tensor, value: Tensor, heads: int, key_mask: Tens
     else:
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # [N, H, Lq, hv]
     return out.transpose(1, 2).reshape(n, lq, -1)
+
+
+def _onnxruntime_attention(query: Tensor, key: Tensor, value: Tensor, heads: int, key_mask: Tensor | None) -> Tensor:
+    """attend() as com.microsoft.MultiHeadAttention, always without a mask.
+
+    onnxruntime runs its flash kernel only when no mask is given; with key_padding_mask it
+    falls back to an unfused kernel 2.4x slower. So the mask goes into the values instead,
+    exactly: masked keys and values are zeroed (logit 0, no contribution) and each head's
+    values get one more channel, 1 for a valid key and 0 for a masked one. That channel of
+    the output is then the share of the softmax that fell on valid keys, and dividing by it
+    gives the masked softmax. (It could only underflow if every valid logit of a row were
+    about 80 below 0, far from what scaled dot products of normalised features give.)
+    """
+    n, lq, _ = query.shape
+    lk = key.shape[1]
+
+    def fused(q: Tensor, k: Tensor, v: Tensor) -> Tensor:
+        return torch.onnx.ops.symbolic("com.microsoft::MultiHeadAttention", (q, k, v), {"num_heads": heads}, dtype=q.dtype,
+                                       shape=(n, lq, v.shape[-1]), version=1)
+
+    if key_mask is None:
+        return fused(query, key, value)
+    keep = key_mask.to(query.dtype)[..., None]  # [N, Lk, 1]
+    hv = value.shape[-1] // heads
+    flagged = torch.cat([(value * keep).reshape(n, lk, heads, hv), keep[..., None].expand(n, lk, heads, 1)], dim=-1)  # [N, Lk, H, hv + 1]
+    out = fused(query, key * keep, flagged.reshape(n, lk, heads * (hv + 1))).reshape(n, lq, heads, hv + 1)
+    return (out[..., :hv] / out[..., hv:]).reshape(n, lq, heads * hv)
 
 
 class Attention(nn.Module):
