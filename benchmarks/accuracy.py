@@ -21,6 +21,20 @@ RESULTS = Path(__file__).resolve().parent / "results"
 SHARED = shared_data_dir()
 
 
+def evaluate_sets(predictors: list, sumo_val: str | None, sumo_limit: int | None) -> dict:
+    """Every predictor on NGSIM val and (if given) a SUMO val set; prints one table per set."""
+    sets = {"NGSIM Lankershim val (real)": [SHARED / "ngsim" / "val"]}
+    if sumo_val:
+        sets["SUMO val (unseen seeds)"] = [Path(sumo_val)]
+    results = {}
+    for title, roots in sets.items():
+        result = evaluate(predictors, scenario_paths(roots, sumo_limit if "SUMO" in title else None), AV1)
+        result.pop("_predictions")
+        results[title] = result
+        print(f"\n{title}: {result['scenarios']} scenarios\n{format_table(result)}")
+    return results
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", required=True)
@@ -29,16 +43,7 @@ def main() -> None:
     parser.add_argument("--json", default=str(RESULTS / "accuracy.json"))
     args = parser.parse_args()
     predictors = [load_predictor(args.model)] + [cls() for cls in BASELINES.values()]
-    sets = {"NGSIM Lankershim val (real)": [SHARED / "ngsim" / "val"]}
-    if args.sumo_val:
-        sets["SUMO val (unseen seeds)"] = [Path(args.sumo_val)]
-    report = {"model": args.model, "protocol": AV1.name, "sets": {}}
-    for title, roots in sets.items():
-        limit = args.sumo_limit if "SUMO" in title else None
-        result = evaluate(predictors, scenario_paths(roots, limit), AV1)
-        result.pop("_predictions")
-        report["sets"][title] = result
-        print(f"\n{title}: {result['scenarios']} scenarios\n{format_table(result)}")
+    report = {"model": args.model, "protocol": AV1.name, "sets": evaluate_sets(predictors, args.sumo_val, args.sumo_limit)}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
 

@@ -20,9 +20,10 @@ import sys
 from pathlib import Path
 
 from macformer import shared_data_dir
+from macformer.benchmarks.accuracy import evaluate_sets
 from macformer.data import AV1
 from macformer.evaluation.baselines import BASELINES
-from macformer.evaluation.runner import evaluate, format_table, load_predictor, scenario_paths
+from macformer.evaluation.runner import load_predictor
 
 RESULTS = Path(__file__).resolve().parent / "results"
 VARIANTS = {
@@ -65,17 +66,10 @@ def main() -> None:
         predictor.name = f"MacFormer-S {variant}"
         predictors.append(predictor)
     predictors += [cls() for cls in BASELINES.values()]
-    sets = {"NGSIM Lankershim val (real)": [shared_data_dir() / "ngsim" / "val"]}
-    if args.sumo_val:
-        sets["SUMO val (unseen seeds)"] = [Path(args.sumo_val)]
-    report = {"protocol": AV1.name, "budget_epochs": args.epochs, "variants": {v: VARIANTS[v] for v in VARIANTS},
+    report = {"protocol": AV1.name, "budget_epochs": args.epochs, "variants": dict(VARIANTS),
               "training": {v: json.loads((Path(args.runs_dir) / v / "config.json").read_text())["args"] for v in VARIANTS},
-              "sets": {}, "command": "python -m macformer.benchmarks.mtos_ablation " + " ".join(sys.argv[1:])}
-    for title, roots in sets.items():
-        result = evaluate(predictors, scenario_paths(roots, args.sumo_limit if "SUMO" in title else None), AV1)
-        result.pop("_predictions")
-        report["sets"][title] = result
-        print(f"\n{title}: {result['scenarios']} scenarios\n{format_table(result)}")
+              "sets": evaluate_sets(predictors, args.sumo_val, args.sumo_limit),
+              "command": "python -m macformer.benchmarks.mtos_ablation " + " ".join(sys.argv[1:])}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
 

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from macformer.benchmarks.latency import SCENES
-from macformer.data import cut_window, get_protocol, read_scenario
+from macformer.data import cut_window, read_scenario
 from macformer.runtime.batching import pack_batches
 from macformer.runtime.latency import summarize
 from macformer.runtime.predictor import Predictor
@@ -51,15 +51,13 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--json", default=str(RESULTS / "speed_changes.json"))
     args = parser.parse_args()
-    engines = {}
-    for spec in args.models:
-        label, _, path = spec.partition("=")
-        predictor = Predictor(path, threads=args.threads, warmup=1)
-        engines[label] = predictor.run_inputs
+    models = dict(spec.partition("=")[::2] for spec in args.models)  # label -> path
+    predictors = {label: Predictor(path, threads=args.threads, warmup=1) for label, path in models.items()}
+    engines = {label: predictor.run_inputs for label, predictor in predictors.items()}
     if args.checkpoint:
         engines["torch_eager"] = torch_engine(args.checkpoint, args.threads)
-    protocol = get_protocol(Predictor(args.models[0].partition("=")[2], warmup=0).metadata["macformer.protocol"])
-    report = {"threads": args.threads, "runs": args.runs, "models": dict(spec.partition("=")[::2] for spec in args.models),
+    protocol = next(iter(predictors.values())).protocol
+    report = {"threads": args.threads, "runs": args.runs, "models": models,
               "scenes": {}, "command": "python -m macformer.benchmarks.speed_changes " + " ".join(sys.argv[1:])}
     baseline = next(iter(engines))
     for scene, path in SCENES.items():
