@@ -29,11 +29,47 @@ class Linear(nn.Linear):
         return super().forward(x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], self.out_features)
 
 
-class MLP(nn.Sequential):
+def linear_of_concat(linear: nn.Linear, first: Tensor, second: Tensor) -> Tensor:
+    """linear(torch.cat([first, second], -1)) for inputs that broadcast against each other.
+
+    The weight is split instead of the inputs expanded and concatenated: a part repeated
+    along an axis (a per-segment feature at every timestamp) is projected once, and the
+    concatenation is never written to memory.
+    """
+    split = first.shape[-1]
+    return F.linear(first, linear.weight[:, :split], linear.bias) + F.linear(second, linear.weight[:, split:])
+
+
+class RowWise(nn.Sequential):
+    """Layers that act on each row of the last axis (Linear, LayerNorm, ReLU), run on one 2-D
+    [rows, C] view: the exported graph then has Gemm -> Relu adjacent, which onnxruntime fuses
+    into one kernel (a Reshape between them, one per Linear, kept them apart)."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.rows(x, self)
+
+    @staticmethod
+    def rows(x: Tensor, layers) -> Tensor:
+        out = x.reshape(-1, x.shape[-1])
+        for layer in layers:
+            out = layer(out)
+        return out.reshape(*x.shape[:-1], out.shape[-1])
+
+
+def feed_forward(dim: int, hidden: int) -> RowWise:
+    """The transformer's position-wise FFN: Linear -> ReLU -> Linear."""
+    return RowWise(nn.Linear(dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, dim))
+
+
+class MLP(RowWise):
     """Linear -> LayerNorm -> ReLU -> Linear (the paper's MLP blocks)."""
 
     def __init__(self, d_in: int, d_hidden: int, d_out: int):
-        super().__init__(Linear(d_in, d_hidden), nn.LayerNorm(d_hidden), nn.ReLU(inplace=True), Linear(d_hidden, d_out))
+        super().__init__(nn.Linear(d_in, d_hidden), nn.LayerNorm(d_hidden), nn.ReLU(inplace=True), nn.Linear(d_hidden, d_out))
+
+    def of_concat(self, first: Tensor, second: Tensor) -> Tensor:
+        """self(torch.cat([first, second], -1)) for inputs that broadcast (see linear_of_concat)."""
+        return self.rows(linear_of_concat(self[0], first, second), list(self)[1:])
 
 
 def _any_key(key_mask: Tensor) -> Tensor:
@@ -141,7 +177,7 @@ class TransformerLayer(nn.Module):
         super().__init__()
         self.attention = Attention(dim, heads, inner)
         self.norm1 = nn.LayerNorm(dim)
-        self.ffn = nn.Sequential(Linear(dim, ffn_hidden), nn.ReLU(inplace=True), Linear(ffn_hidden, dim))
+        self.ffn = feed_forward(dim, ffn_hidden)
         self.norm2 = nn.LayerNorm(dim)
         self.dropout = nn.Dropout(dropout)
 
@@ -153,32 +189,39 @@ class TransformerLayer(nn.Module):
 class MultiScaleNode(nn.Module):
     """The paper's MSN: three Conv1d of different kernel sizes, fused, then an LSTM.
 
-    Input [N, L, D] (a batch of sequences over points or over time) -> [N, L, D], the
-    LSTM's output at every position. Masked positions are zeroed before the convolutions.
+    Input [N, L, D] (a batch of sequences over points or over time) -> the LSTM's output at
+    every position, time-major [L, N, D] (the LSTM's own layout: no transpose back; callers
+    pool or reorder it once). Masked positions are zeroed before the convolutions.
     """
 
     def __init__(self, dim: int, kernels: tuple[int, ...]):
         super().__init__()
         self.convs = nn.ModuleList(nn.Conv1d(dim, dim, k, padding=k // 2) for k in kernels)
-        self.fuse = nn.Sequential(Linear(len(kernels) * dim, dim), nn.LayerNorm(dim), nn.ReLU(inplace=True))
-        self.lstm = nn.LSTM(dim, dim, batch_first=True)
+        self.fuse = RowWise(nn.Linear(len(kernels) * dim, dim), nn.LayerNorm(dim), nn.ReLU(inplace=True))
+        self.lstm = nn.LSTM(dim, dim)
 
-    def multi_scale(self, channels: Tensor) -> Tensor:
-        """All kernels as one convolution: [N, D, L] -> [N, 3D, L], equal to concatenating the three.
+    def multi_scale(self, x: Tensor) -> Tensor:
+        """All kernels as one channels-last convolution along L, then ReLU: [N, L, D] -> [N, L, 3D],
+        equal to concatenating the three Conv1d outputs.
 
-        Each kernel is zero-padded to the widest one (same centre), so a single Conv1d
-        with 3D output channels replaces three convolutions and their concatenation.
+        Each kernel is zero-padded to the widest one (same centre), so a single convolution
+        with 3D output channels replaces three and their concatenation. It runs as a 2-D
+        convolution of height 1 on a channels-last view: PyTorch (oneDNN) and onnxruntime
+        (its NCHWc kernels, which read and write channels-last directly) both run that 1.5-1.8x
+        faster than Conv1d on [N, D, L] with a transpose on each side.
         """
         widest = max(conv.kernel_size[0] for conv in self.convs)
         weight = torch.cat([F.pad(conv.weight, ((widest - conv.kernel_size[0]) // 2,) * 2) for conv in self.convs])  # [3D, D, widest]
         bias = torch.cat([conv.bias for conv in self.convs])
-        return F.conv1d(channels, weight, bias, padding=widest // 2)
+        image = x[:, None].permute(0, 3, 1, 2)  # [N, D, 1, L], a view of channels-last memory
+        out = F.relu(F.conv2d(image, weight[:, :, None, :], bias, padding=(0, widest // 2)))  # [N, 3D, 1, L]
+        return out.permute(0, 2, 3, 1).reshape(x.shape[0], x.shape[1], -1)  # [N, L, 3D]
 
     def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
         if mask is not None:
             x = x * mask[..., None]
-        scales = F.relu(self.multi_scale(x.transpose(1, 2))).transpose(1, 2)  # [N, L, 3D]
-        out, _ = self.lstm(self.fuse(scales))
+        fused = self.fuse(self.multi_scale(x))  # [N, L, D]
+        out, _ = self.lstm(fused.transpose(0, 1))  # [L, N, D]
         return out
 
 
@@ -207,8 +250,8 @@ class BilateralQuery(nn.Module):
             nn.init.constant_(query.bias, math.log(math.e - 1))
         self.norm_agent = nn.LayerNorm(dim)
         self.norm_map = nn.LayerNorm(dim)
-        self.mlp_agent = nn.Sequential(Linear(dim, ffn_hidden), nn.ReLU(inplace=True), Linear(ffn_hidden, dim))
-        self.mlp_map = nn.Sequential(Linear(dim, ffn_hidden), nn.ReLU(inplace=True), Linear(ffn_hidden, dim))
+        self.mlp_agent = feed_forward(dim, ffn_hidden)
+        self.mlp_map = feed_forward(dim, ffn_hidden)
 
     @staticmethod
     def _mean(x: Tensor, mask: Tensor) -> Tensor:

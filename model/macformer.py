@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 from macformer.model import geometry
 from macformer.model.config import MacFormerConfig
-from macformer.model.layers import MLP, BilateralQuery, Linear, MultiScaleNode, StackAttention, TransformerLayer
+from macformer.model.layers import MLP, BilateralQuery, Linear, MultiScaleNode, StackAttention, TransformerLayer, linear_of_concat
 
 
 def masked_max(x: Tensor, mask: Tensor, dim: int) -> Tensor:
@@ -149,15 +149,17 @@ class MacFormer(nn.Module):
         n, m, p = map_valid.shape
         t, d = self.config.num_timesteps, self.config.dim
         points = self.point_embed(map_points).reshape(n * m, p, d)
-        topology = self.topo_gate(points, map_valid.reshape(n * m, p).to(points.dtype))  # [N*M, P, D]
-        topology = masked_max(topology.reshape(n, m, p, d), map_valid, dim=2)[:, None]  # [N, 1, M, D]
+        topology = self.topo_gate(points, map_valid.reshape(n * m, p).to(points.dtype)).reshape(p, n, m, d)  # point-major
+        topology = masked_max(topology, map_valid.permute(2, 0, 1), dim=0)[:, None]  # [N, 1, M, D]
         segment_mask = map_valid.any(dim=-1)  # [N, M]
         if self.config.relative_motions:
-            relative, flag = self._pad_future(relative, relative_valid)
-            r = self.relative_embed(torch.cat([relative, flag[..., None].to(relative.dtype)], dim=-1)) + self.time_embedding
-            r = self.motion_gate(r.reshape(n * m, t, d), flag.reshape(n * m, t).to(r.dtype))  # [N*M, T, D]
-            r = r.reshape(n, m, t, d).transpose(1, 2)  # [N, T, M, D]
-            coupled = self.map_fuse(torch.cat([topology.expand(-1, t, -1, -1), r], dim=-1))
+            # Embedded on the h observed steps only: the f future steps are zeros (the MSN masks them).
+            h = relative_valid.shape[-1]
+            flagged = torch.cat([relative, relative_valid[..., None].to(relative.dtype)], dim=-1)  # [N, M, h, 4]
+            r, flag = self._pad_future(self.relative_embed(flagged) + self.time_embedding[:h], relative_valid)  # [N, M, T, D]
+            r = self.motion_gate(r.reshape(n * m, t, d), flag.reshape(n * m, t).to(r.dtype))  # [T, N*M, D]
+            r = r.reshape(t, n, m, d).transpose(0, 1)  # [N, T, M, D]
+            coupled = self.map_fuse.of_concat(topology, r)  # topology projected once per segment, not per timestamp
         else:
             coupled = topology + self.time_embedding[None, :, None, :]  # map topology only (ablation)
         mask = segment_mask[:, None, :].expand(n, t, m).reshape(n * t, m)
@@ -180,7 +182,7 @@ class MacFormer(nn.Module):
             return self.direct_modes(target).reshape(n, t, k, d)
         pooled = masked_max(segments, segment_mask[:, None, :].expand(n, t, m), dim=2)  # [N, T, D]
         tokens = (self.mode_tokens + self.mode_embedding)[None] + self.time_embedding[:, None]  # [T, K, D]
-        tokens = self.token_fuse(torch.cat([tokens.expand(n, -1, -1, -1), pooled[:, :, None].expand(-1, -1, k, -1)], dim=-1))
+        tokens = linear_of_concat(self.token_fuse, tokens, pooled[:, :, None])  # [N, T, K, D]
         mask = segment_mask[:, None, :].expand(n, t, m).reshape(n * t, m)
         queries = self.reference_cross(tokens.reshape(n * t, k, d), segments.reshape(n * t, m, d), mask)
         return self.reference_self(queries).reshape(n, t, k, d)
@@ -226,7 +228,7 @@ class MacFormer(nn.Module):
 
         # Primary task: map-conditioned regression guided by the references.
         refs = self.references(segments, segment_mask, target)  # F_psi [N, T, K, D]
-        decoder_input = self.decoder_in(torch.cat([refs[:, h:], z_pooled[:, :, None].expand(-1, -1, k, -1)], dim=-1))
+        decoder_input = self.decoder_in.of_concat(refs[:, h:], z_pooled[:, :, None])  # [N, f, K, D]
         hidden, _ = self.decoder_lstm(decoder_input.transpose(1, 2).reshape(n * k, f, -1))  # over the f steps
         steps = self.decoder_out(hidden).float().reshape(g, bt, k, f, 5)  # fp32 even under bf16 autocast: summed below
         # Positions are the running sum of per-step displacements (each point builds on the

@@ -54,6 +54,29 @@ def test_attention_is_exported_as_fused_kernels(exported):
     assert sum(node.op_type == "Softmax" for node in nodes) == 1  # the mode probabilities only
 
 
+def test_convolutions_read_and_write_channels_last(exported):
+    """Both MSN convolutions take a channels-last view (Transpose [0, 3, 1, 2]) and give one back:
+    onnxruntime's NCHWc kernels read and write that layout directly, with no transposes left."""
+    import onnx
+
+    _, report = exported
+    nodes = onnx.load(str(report.path)).graph.node
+    producer = {out: node for node in nodes for out in node.output}
+    consumers = {}
+    for node in nodes:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+    convolutions = [node for node in nodes if node.op_type == "Conv"]
+    assert len(convolutions) == 2  # topology gate over points, motion gate over time
+    for conv in convolutions:
+        source = producer[conv.input[0]]
+        assert source.op_type == "Transpose" and list(source.attribute[0].ints) == [0, 3, 1, 2]
+        (relu,) = consumers[conv.output[0]]
+        assert relu.op_type == "Relu"
+        (sink,) = consumers[relu.output[0]]
+        assert sink.op_type == "Transpose" and list(sink.attribute[0].ints) == [0, 2, 3, 1]
+
+
 def test_standard_ops_export_has_no_contrib_operator_and_the_same_answers(exported, tmp_path):
     import onnx
 

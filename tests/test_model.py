@@ -8,7 +8,7 @@ from conftest import NGSIM_VAL
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.model import geometry
 from macformer.model.config import PAPER_PARAMETERS, MacFormerConfig, preset
-from macformer.model.layers import Attention, BilateralQuery, MultiScaleNode, StackAttention, attend
+from macformer.model.layers import MLP, Attention, BilateralQuery, MultiScaleNode, StackAttention, attend
 from macformer.model.macformer import MacFormer, count_parameters
 from macformer.runtime.batching import pack_batches
 from macformer.runtime.geometry import agent_centric_features
@@ -64,13 +64,29 @@ def test_multi_scale_node_shapes_and_mask():
     mask = torch.ones(4, 31)
     mask[:, 20:] = 0
     out = node(x, mask)
-    assert out.shape == (4, 31, 16)
+    assert out.shape == (31, 4, 16)  # time-major, the LSTM's layout
     changed = x.clone()
     changed[:, 20:] = 50.0
     torch.testing.assert_close(node(changed, mask), out)  # masked points do not leak in
-    channels = x.transpose(1, 2)  # the one merged convolution equals the three kernels side by side
-    separate = torch.cat([conv(channels) for conv in node.convs], dim=1)
-    torch.testing.assert_close(node.multi_scale(channels), separate, atol=1e-5, rtol=1e-5)
+    # The one channels-last convolution equals the three Conv1d kernels side by side (then ReLU).
+    channels = x.transpose(1, 2)  # [N, D, L]
+    separate = torch.relu(torch.cat([conv(channels) for conv in node.convs], dim=1)).transpose(1, 2)
+    torch.testing.assert_close(node.multi_scale(x), separate, atol=1e-5, rtol=1e-5)
+    # And the whole node equals the paper's form: Conv1d x3, concat, fuse, batch-first LSTM.
+    lstm = torch.nn.LSTM(16, 16, batch_first=True)
+    lstm.load_state_dict(node.lstm.state_dict())
+    reference, _ = lstm(node.fuse(torch.relu(torch.cat([conv((x * mask[..., None]).transpose(1, 2)) for conv in node.convs], 1)).transpose(1, 2)))
+    torch.testing.assert_close(out.transpose(0, 1), reference, atol=1e-5, rtol=1e-5)
+
+
+def test_mlp_of_a_concatenation_without_writing_it():
+    mlp = MLP(16 + 8, 32, 5)
+    per_segment = torch.randn(3, 1, 7, 16)  # repeated along the timestamp axis
+    per_timestamp = torch.randn(3, 11, 7, 8)
+    concatenated = torch.cat([per_segment.expand(-1, 11, -1, -1), per_timestamp], dim=-1)
+    out = mlp.of_concat(per_segment, per_timestamp)
+    assert out.shape == (3, 11, 7, 5)
+    torch.testing.assert_close(out, mlp(concatenated), atol=1e-5, rtol=1e-5)
 
 
 def test_bilateral_query_shares_one_affinity_and_respects_masks():
