@@ -53,6 +53,14 @@ SCENES = {
 }
 
 
+def allocator() -> str:
+    """The memory allocator this process runs on. It matters for PyTorch eager, which allocates every
+    intermediate afresh: with glibc malloc its large tensors come from new pages each call, and
+    first touching them cost up to 1.7x its time on the dense scene here. onnxruntime reuses its arena."""
+    preload = os.environ.get("LD_PRELOAD", "")
+    return next((name for name in ("jemalloc", "tcmalloc", "mimalloc") if name in preload), "system malloc")
+
+
 def time_call(run, runs: int, warmup: int = 1) -> dict:
     for _ in range(warmup):
         run()
@@ -152,6 +160,7 @@ def main() -> None:
     scenes = {name: read_scenario(path) for name, path in SCENES.items()}
     report = {"gemm": gemm_peak(args.threads), "models": {}, "threads": args.threads, "runs": args.runs,
               "machine": f"{platform.machine()}, {os.cpu_count()} cores", "onnxruntime": ort.__version__, "torch": torch.__version__,
+              "allocator": allocator(), "malloc_conf": os.environ.get("MALLOC_CONF", ""),
               "scenes": {name: str(path.relative_to(shared_data_dir())) for name, path in SCENES.items()},
               "command": "python -m macformer.benchmarks.latency " + " ".join(sys.argv[1:])}
     print(f"GEMM peak: {report['gemm']['peak_gflops']:.1f} GFLOP/s")

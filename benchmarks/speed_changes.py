@@ -1,7 +1,7 @@
 """Speed changes side by side: several exported ONNX files (and PyTorch eager) on the same scenes, in one run.
 
     python -m macformer.benchmarks.speed_changes --models before=old.onnx after=runtime/models/macformer-s-av1.onnx \
-        [--checkpoint model/checkpoints/macformer-s-av1.pt] [--threads 2] [--runs 5]
+        [--every-rewrite before] [--checkpoint model/checkpoints/macformer-s-av1.pt] [--threads 2] [--runs 5]
 
 Each model runs the latency benchmark's scenes (a sparse AV2 scene and a dense NGSIM one).
 Calls are interleaved round by round (every engine once, then again), so that a slow
@@ -17,11 +17,11 @@ import sys
 import time
 from pathlib import Path
 
-from macformer.benchmarks.latency import SCENES
+from macformer.benchmarks.latency import SCENES, allocator
 from macformer.data import cut_window, read_scenario
 from macformer.runtime.batching import pack_batches
 from macformer.runtime.latency import summarize
-from macformer.runtime.predictor import Predictor
+from macformer.runtime.predictor import CPU_DISABLED_OPTIMIZERS, Predictor
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -46,18 +46,22 @@ def torch_engine(checkpoint: str, threads: int):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--models", nargs="+", required=True, metavar="LABEL=PATH", help="ONNX files, the baseline first")
+    parser.add_argument("--every-rewrite", nargs="+", default=[], metavar="LABEL",
+                        help="run these models with all of onnxruntime's graph rewrites (the predictor leaves some out on CPU)")
     parser.add_argument("--checkpoint", help="also time PyTorch eager on this checkpoint")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--json", default=str(RESULTS / "speed_changes.json"))
     args = parser.parse_args()
     models = dict(spec.partition("=")[::2] for spec in args.models)  # label -> path
-    predictors = {label: Predictor(path, threads=args.threads, warmup=1) for label, path in models.items()}
+    predictors = {label: Predictor(path, threads=args.threads, warmup=1, disabled_optimizers=() if label in args.every_rewrite else None)
+                  for label, path in models.items()}
     engines = {label: predictor.run_inputs for label, predictor in predictors.items()}
     if args.checkpoint:
         engines["torch_eager"] = torch_engine(args.checkpoint, args.threads)
     protocol = next(iter(predictors.values())).protocol
-    report = {"threads": args.threads, "runs": args.runs, "models": models,
+    report = {"threads": args.threads, "runs": args.runs, "models": models, "every_rewrite": args.every_rewrite,
+              "cpu_disabled_optimizers": list(CPU_DISABLED_OPTIMIZERS), "allocator": allocator(),
               "scenes": {}, "command": "python -m macformer.benchmarks.speed_changes " + " ".join(sys.argv[1:])}
     baseline = next(iter(engines))
     for scene, path in SCENES.items():

@@ -106,7 +106,8 @@ class MacFormer(nn.Module):
         origin = torch.gather(agent_origin, 1, target_slots[..., None].expand(-1, -1, 2))  # [G, Bt, 2]
         heading = torch.gather(heading, 1, target_slots)  # [G, Bt]
         target_present = torch.gather(present, 1, target_slots)  # [G, Bt]
-        target_xy = torch.gather(agent_history[..., :2], 1, target_slots[..., None, None].expand(-1, -1, h, 2))  # [G, Bt, h, 2]
+        target_state = torch.gather(agent_history, 1, target_slots[..., None, None].expand(-1, -1, h, agent_history.shape[-1]))
+        target_xy = target_state[..., :2]  # [G, Bt, h, 2]
         target_valid = torch.gather(agent_valid, 1, target_slots[..., None].expand(-1, -1, h))  # [G, Bt, h]
         index, selected = geometry.select_segments(lane_points, lane_valid, origin, target_present, self.config.num_segments)
         index, selected = drop_unused_segments(index, selected)  # [G, Bt, M <= N_m]

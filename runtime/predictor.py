@@ -37,6 +37,10 @@ PROVIDERS = {
 JSON_METADATA = ("macformer.config", "macformer.training", "macformer.agent_state", "macformer.point_attributes")
 REQUIRED_METADATA = ("macformer.format", "macformer.protocol", "macformer.num_modes", "macformer.weights_sha256")
 BUNDLED_MODEL = Path(__file__).resolve().parent / "models" / "macformer-s-av1.onnx"
+# onnxruntime graph rewrites left out on the CPU provider: at hidden size 64 its fused
+# SkipLayerNormalization takes 46 ms on [168000, 64] where LayerNormalization takes 16 ms and
+# the Add a few (benchmarks/README.md, "Profile and changes").
+CPU_DISABLED_OPTIMIZERS = ("SkipLayerNormFusion",)
 
 
 class ModelError(ValueError):
@@ -82,7 +86,7 @@ class PreparedScene:
 
 class Predictor:
     def __init__(self, model: str | Path | None = None, provider: str = "cpu", threads: int | None = None,
-                 warmup: int = 1, verify: bool = True):
+                 warmup: int = 1, verify: bool = True, disabled_optimizers: tuple[str, ...] | None = None):
         path = Path(model) if model else bundled_model()
         if path is None:
             raise ModelError("no model given and no trained model is bundled with this installation")
@@ -104,7 +108,10 @@ class Predictor:
             options.intra_op_num_threads = threads
             options.inter_op_num_threads = 1
         try:
-            self.session = ort.InferenceSession(str(path), options, providers=wanted)
+            if disabled_optimizers is None:  # the default: what is fastest for the provider
+                disabled_optimizers = CPU_DISABLED_OPTIMIZERS if wanted[0] == "CPUExecutionProvider" else ()
+            disabled = list(disabled_optimizers)
+            self.session = ort.InferenceSession(str(path), options, providers=wanted, disabled_optimizers=disabled)
         except Exception as error:  # onnxruntime raises its own exception types for unreadable files
             raise ModelError(f"{path}: onnxruntime cannot load it ({type(error).__name__}: {error})") from None
         self.providers = self.session.get_providers()

@@ -72,9 +72,12 @@ def test_speed_changes_times_every_model_on_every_scene(tiny_onnx, tmp_path, mon
 
     out = tmp_path / "speed.json"
     monkeypatch.setattr(sys, "argv", ["speed_changes", "--models", f"a={tiny_onnx}", f"b={tiny_onnx}", "--runs", "2", "--threads", "1",
-                                      "--json", str(out)])
+                                      "--every-rewrite", "b", "--json", str(out)])
+    monkeypatch.setenv("LD_PRELOAD", "/usr/lib/x86_64-linux-gnu/libjemalloc.so.2")  # only read, to be recorded
     speed_changes.main()
     report = json.loads(out.read_text())
+    assert report["every_rewrite"] == ["b"] and report["cpu_disabled_optimizers"] == ["SkipLayerNormFusion"]
+    assert report["allocator"] == "jemalloc"
     assert set(report["scenes"]) == {"av2-fixture", "ngsim-dense"}
     for rows in report["scenes"].values():
         assert set(rows) == {"a", "b"} and rows["a"]["p50_over_first"] == 1.0

@@ -30,6 +30,23 @@ def test_bundled_onnx_loads_and_predicts():
     assert prediction.probabilities.sum() == pytest.approx(1.0, abs=1e-5)
 
 
+def test_cpu_predictor_without_the_skip_layer_norm_fusion_gives_the_same_answers():
+    """The CPU predictor leaves out one onnxruntime rewrite (slow at hidden size 64); a session with
+    every rewrite must agree with it on a real scene."""
+    import onnxruntime as ort
+
+    from macformer.data import cut_window, read_scenario
+    from macformer.runtime.batching import pack_batches
+    from macformer.runtime.predictor import CPU_DISABLED_OPTIMIZERS
+
+    predictor = Predictor(threads=2, warmup=0)
+    assert CPU_DISABLED_OPTIMIZERS and predictor.providers[0] == "CPUExecutionProvider"
+    inputs = pack_batches(cut_window(read_scenario(AV2_FIXTURE), predictor.protocol))[0].graph_inputs()
+    every_rewrite = ort.InferenceSession(str(BUNDLED_MODEL), providers=["CPUExecutionProvider"])
+    for ours, reference in zip(predictor.run_inputs(inputs), every_rewrite.run(None, inputs)):
+        np.testing.assert_allclose(ours, reference, atol=1e-4)
+
+
 def test_bundled_onnx_is_the_export_of_the_bundled_checkpoint():
     import onnx
 
