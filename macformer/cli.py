@@ -275,7 +275,7 @@ def cmd_serve(args) -> None:
     except ImportError as error:
         raise ScenarioError("macformer serve", f"needs the serve extra ({error.name} is missing): pip install 'macformer[serve]'") from None
     flags = {"model": args.model, "provider": args.provider, "threads": args.threads, "host": args.host, "port": args.port,
-             "max_batch_wait_ms": args.max_batch_wait_ms, "batching": False if args.no_batching else None}
+             "max_batch_wait_ms": args.max_batch_wait_ms, "batching": args.batching}
     settings = Settings(**{k: v for k, v in flags.items() if v is not None})  # flags, then MACFORMER_* variables, then defaults
     print(f"serving {settings.model or 'the bundled model'} on http://{settings.host}:{settings.port} "
           f"(docs: /docs, auth: {'bearer token' if settings.token else 'off'})", file=sys.stderr)
@@ -373,7 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--host", default=None, help="default 127.0.0.1 (use 0.0.0.0 in a container)")
     serve.add_argument("--port", type=int, default=None, help="default 8000")
     serve.add_argument("--max-batch-wait-ms", type=float, default=None, help="dynamic batching window (default 5 ms)")
-    serve.add_argument("--no-batching", action="store_true", help="one graph call per request batch, never shared")
+    serve.add_argument("--batching", action=argparse.BooleanOptionalAction, default=None,
+                       help="let concurrent requests share graph calls (default off: on CPU it costs throughput, see docs/server.md)")
     serve.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
     serve.set_defaults(run=cmd_serve)
 

@@ -106,6 +106,7 @@ class MacFormer(nn.Module):
         origin = torch.gather(agent_origin, 1, target_slots[..., None].expand(-1, -1, 2))  # [G, Bt, 2]
         heading = torch.gather(heading, 1, target_slots)  # [G, Bt]
         target_present = torch.gather(present, 1, target_slots)  # [G, Bt]
+        # Gathered whole, then sliced: other runtimes (OpenVINO) want GatherElements indices of the data's shape.
         target_state = torch.gather(agent_history, 1, target_slots[..., None, None].expand(-1, -1, h, agent_history.shape[-1]))
         target_xy = target_state[..., :2]  # [G, Bt, h, 2]
         target_valid = torch.gather(agent_valid, 1, target_slots[..., None].expand(-1, -1, h))  # [G, Bt, h]

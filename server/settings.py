@@ -15,8 +15,10 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535)
 
-    # Dynamic batching: concurrent requests that fit together share one 32-agent graph call.
-    batching: bool = True
+    # Dynamic batching: concurrent requests that fit together share one 32-agent graph call. Off by
+    # default: the graph computes only occupied slots, so sharing a call saves no work, and on CPU it
+    # cost a third of the throughput (docs/server.md).
+    batching: bool = False
     max_batch_wait_ms: float = Field(5.0, ge=0, description="how long a graph call waits for more requests to join")
     max_queue: int = Field(64, ge=1, description="requests waiting for the model; more are refused with 503")
     request_timeout_s: float = Field(30.0, gt=0, description="a request still unanswered after this gets 504")

@@ -51,7 +51,7 @@ def _metric(text: str, name: str) -> float:
 def test_a_burst_of_concurrent_requests_is_batched_and_each_gets_its_own_answer(tiny_onnx, templates):
     scenes, expected = templates
     port = free_port()
-    server = _serve(tiny_onnx, port, max_batch_wait_ms=20, max_queue=256)
+    server = _serve(tiny_onnx, port, batching="true", max_batch_wait_ms=20, max_queue=256)
     try:
         bodies = [{"scenario": {**scenes[k % TEMPLATES], "scenario_id": f"request-{k}"}} for k in range(200)]
         responses = _burst(port, bodies, concurrency=16)
