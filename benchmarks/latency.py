@@ -39,7 +39,7 @@ from macformer.model.checkpoint import load_checkpoint, save_checkpoint
 from macformer.model.config import preset
 from macformer.model.macformer import MacFormer, count_parameters
 from macformer.runtime.batching import pack_batches
-from macformer.runtime.latency import summarize
+from macformer.runtime.latency import allocator, summarize
 from macformer.runtime.predictor import Predictor
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -51,14 +51,6 @@ SCENES = {
     "av2-fixture": shared_data_dir() / "av2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151",
     "ngsim-dense": shared_data_dir() / "ngsim" / "val" / "ngsim-lankershim-1_2_t-1-1432-000",
 }
-
-
-def allocator() -> str:
-    """The memory allocator this process runs on. It matters for PyTorch eager, which allocates every
-    intermediate afresh: with glibc malloc its large tensors come from new pages each call, and
-    first touching them cost up to 1.7x its time on the dense scene here. onnxruntime reuses its arena."""
-    preload = os.environ.get("LD_PRELOAD", "")
-    return next((name for name in ("jemalloc", "tcmalloc", "mimalloc") if name in preload), "system malloc")
 
 
 def time_call(run, runs: int, warmup: int = 1) -> dict:

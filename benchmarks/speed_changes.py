@@ -17,7 +17,8 @@ import sys
 import time
 from pathlib import Path
 
-from macformer.benchmarks.latency import SCENES, allocator
+from macformer.benchmarks.latency import SCENES
+from macformer.runtime.latency import allocator
 from macformer.data import cut_window, read_scenario
 from macformer.runtime.batching import pack_batches
 from macformer.runtime.latency import summarize

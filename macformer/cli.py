@@ -205,13 +205,13 @@ def _bench_windows(protocol) -> list:
 def cmd_bench(args) -> None:
     import platform
 
-    from macformer.runtime.latency import measure
+    from macformer.runtime.latency import allocator, measure
 
     predictor = _load_predictor(args)
     windows = _bench_windows(predictor.protocol)
     report = {"model": str(predictor.path), "provider": predictor.providers[0], "fallback": predictor.fallback,
               "threads": args.threads, "runs": args.runs, "scenarios": len(windows),
-              "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+              "machine": f"{platform.machine()}, {os.cpu_count()} cores", "allocator": allocator(),
               "onnxruntime": measure(lambda batch: predictor.run_inputs(batch.graph_inputs()), windows, args.runs)}
     rows = [("onnxruntime", report["onnxruntime"])]
     if args.vs == "torch":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 
@@ -12,6 +13,14 @@ from macformer.runtime.batching import PackedBatch, pack_batches
 from macformer.runtime.lanes import segment_lanes
 
 PERCENTILES = (50, 90, 95, 99)
+
+
+def allocator() -> str:
+    """The memory allocator this process runs on. It matters for PyTorch eager, which allocates every
+    intermediate afresh: with glibc malloc its large tensors come from new pages each call, and
+    first touching them cost up to 1.7x its time on the dense scene here. onnxruntime reuses its arena."""
+    preload = os.environ.get("LD_PRELOAD", "")
+    return next((name for name in ("jemalloc", "tcmalloc", "mimalloc") if name in preload), "system malloc")
 
 
 def summarize(seconds: list[float]) -> dict[str, float]:
