@@ -62,6 +62,20 @@ def test_mtos_ablation_variants_share_one_budget_and_differ_only_in_their_losses
         assert values["out"] == f"runs/mtos/{variant}"
     assert recipe["epochs"] == 0.2129 and recipe["seed"] == 0 and recipe["data"] == ["train-a", "train-b"]
     assert [(v["no_couple_loss"], v["no_capture_loss"]) for v in parsed.values()] == [(False, False), (True, False), (False, True), (True, True)]
+    other_seed = vars(build_parser().parse_args(mtos_ablation.train_command("no-both", args, seed=1)[4:]))
+    assert other_seed["seed"] == 1 and other_seed["out"] == "runs/mtos/no-both-seed1"
+    assert {k: v for k, v in other_seed.items() if k not in switches + ("seed",)} == {k: v for k, v in recipe.items() if k != "seed"}
+
+
+def test_mtos_ablation_means_each_variant_over_its_seeds():
+    from macformer.benchmarks import mtos_ablation
+
+    runs = [(variant, seed) for seed in (0, 1) for variant in mtos_ablation.VARIANTS]
+    names = [f"{variant} seed {seed}" for variant, seed in runs]
+    rows = {name: {"minADE6": 1.0, "minFDE6": 2.0 + k, "MR6": 0.5} for k, name in enumerate(names)}
+    means = mtos_ablation.mean_over_seeds({"set": {"results": rows}}, names, runs)["set"]
+    assert means["full"]["minFDE6"] == 4.0 and means["full"]["minFDE6_spread"] == 4.0  # runs 0 and 4
+    assert means["no-both"]["minFDE6"] == 7.0 and means["no-both"]["MR6"] == 0.5
 
 
 def test_speed_changes_times_every_model_on_every_scene(tiny_onnx, tmp_path, monkeypatch):
