@@ -82,17 +82,18 @@ def main() -> None:
         if not (run_dir(args.runs_dir, variant, seed) / "last.pt").is_file():
             print(f"training {variant}, seed {seed}: {' '.join(train_command(variant, args, seed))}", flush=True)
             subprocess.run(train_command(variant, args, seed), check=True)
+    names = [f"MacFormer-S {variant}" + (f" seed {seed}" if len(args.seeds) > 1 else "") for variant, seed in runs]
     predictors = []
-    for variant, seed in runs:
+    for (variant, seed), name in zip(runs, names):
         predictor = load_predictor(str(run_dir(args.runs_dir, variant, seed) / "last.pt"))
-        predictor.name = f"MacFormer-S {variant}" + (f" seed {seed}" if len(args.seeds) > 1 else "")
+        predictor.name = name
         predictors.append(predictor)
     predictors += [cls() for cls in BASELINES.values()]
     sets = evaluate_sets(predictors, args.sumo_val, args.sumo_limit)
     report = {"protocol": AV1.name, "budget_epochs": args.epochs, "seeds": args.seeds, "variants": dict(VARIANTS),
               "training": {run_dir(args.runs_dir, v, s).name: json.loads((run_dir(args.runs_dir, v, s) / "config.json").read_text())["args"]
                            for v, s in runs},
-              "sets": sets, "mean_over_seeds": mean_over_seeds(sets, [p.name for p in predictors[:len(runs)]], runs),
+              "sets": sets, "mean_over_seeds": mean_over_seeds(sets, names, runs),
               "command": "python -m macformer.benchmarks.mtos_ablation " + " ".join(sys.argv[1:])}
     for title, means in report["mean_over_seeds"].items():
         print(f"\n{title}, mean over seeds {args.seeds}:")

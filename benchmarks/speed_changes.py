@@ -18,10 +18,9 @@ import time
 from pathlib import Path
 
 from macformer.benchmarks.latency import SCENES
-from macformer.runtime.latency import allocator
 from macformer.data import cut_window, read_scenario
 from macformer.runtime.batching import pack_batches
-from macformer.runtime.latency import summarize
+from macformer.runtime.latency import allocator, summarize
 from macformer.runtime.predictor import CPU_DISABLED_OPTIMIZERS, Predictor
 
 RESULTS = Path(__file__).resolve().parent / "results"

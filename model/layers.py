@@ -17,16 +17,25 @@ import torch.onnx.ops
 from torch import Tensor, nn
 
 
-class Linear(nn.Linear):
-    """nn.Linear over the last axis of any shape, computed as one 2-D product with its bias.
+def over_rows(x: Tensor, layers) -> Tensor:
+    """Apply layers that act on each row of the last axis to x [..., C], on one 2-D [rows, C] view.
 
-    Same parameters as nn.Linear. A 2-D input exports as one ONNX Gemm (product and bias
-    fused), where a 3-D or 4-D one exports as MatMul plus a separate full-size Add: 11 % of
-    onnxruntime's time once the graph's sizes became data-dependent.
+    A 2-D Linear exports as one ONNX Gemm (product and bias fused), where a 3-D or 4-D one
+    exports as MatMul plus a separate full-size Add: 11 % of onnxruntime's time once the
+    graph's sizes became data-dependent.
     """
+    out = x.reshape(-1, x.shape[-1])
+    for layer in layers:
+        out = layer(out)
+    return out.reshape(*x.shape[:-1], out.shape[-1])
+
+
+class Linear(nn.Linear):
+    """nn.Linear over the last axis of any shape, computed as one 2-D product with its bias
+    (over_rows). Same parameters as nn.Linear."""
 
     def forward(self, x: Tensor) -> Tensor:
-        return super().forward(x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], self.out_features)
+        return over_rows(x, (super().forward,))
 
 
 def linear_of_concat(linear: nn.Linear, first: Tensor, second: Tensor) -> Tensor:
@@ -41,19 +50,12 @@ def linear_of_concat(linear: nn.Linear, first: Tensor, second: Tensor) -> Tensor
 
 
 class RowWise(nn.Sequential):
-    """Layers that act on each row of the last axis (Linear, LayerNorm, ReLU), run on one 2-D
-    [rows, C] view: the exported graph then has Gemm -> Relu adjacent, which onnxruntime fuses
-    into one kernel (a Reshape between them, one per Linear, kept them apart)."""
+    """Layers that act on each row of the last axis (Linear, LayerNorm, ReLU), all on one 2-D
+    view (over_rows): the exported graph then has Gemm -> Relu adjacent, which onnxruntime
+    fuses into one kernel (a Reshape between them, one per Linear, kept them apart)."""
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.rows(x, self)
-
-    @staticmethod
-    def rows(x: Tensor, layers) -> Tensor:
-        out = x.reshape(-1, x.shape[-1])
-        for layer in layers:
-            out = layer(out)
-        return out.reshape(*x.shape[:-1], out.shape[-1])
+        return over_rows(x, self)
 
 
 def feed_forward(dim: int, hidden: int) -> RowWise:
@@ -69,7 +71,7 @@ class MLP(RowWise):
 
     def of_concat(self, first: Tensor, second: Tensor) -> Tensor:
         """self(torch.cat([first, second], -1)) for inputs that broadcast (see linear_of_concat)."""
-        return self.rows(linear_of_concat(self[0], first, second), list(self)[1:])
+        return over_rows(linear_of_concat(self[0], first, second), list(self)[1:])
 
 
 def _any_key(key_mask: Tensor) -> Tensor:

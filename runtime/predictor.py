@@ -110,8 +110,7 @@ class Predictor:
         try:
             if disabled_optimizers is None:  # the default: what is fastest for the provider
                 disabled_optimizers = CPU_DISABLED_OPTIMIZERS if wanted[0] == "CPUExecutionProvider" else ()
-            disabled = list(disabled_optimizers)
-            self.session = ort.InferenceSession(str(path), options, providers=wanted, disabled_optimizers=disabled)
+            self.session = ort.InferenceSession(str(path), options, providers=wanted, disabled_optimizers=list(disabled_optimizers))
         except Exception as error:  # onnxruntime raises its own exception types for unreadable files
             raise ModelError(f"{path}: onnxruntime cannot load it ({type(error).__name__}: {error})") from None
         self.providers = self.session.get_providers()
