@@ -2,8 +2,11 @@
 
     python -m macformer.benchmarks.accuracy --model MODEL.onnx|CKPT.pt --sumo-val data/sumo-av1-val
 
-Writes benchmarks/results/accuracy.json and prints one table per data set (focal agents,
-Argoverse-1 protocol, metrics as in `macformer eval`).
+Writes benchmarks/results/accuracy.json and prints one table per data set and agent choice
+(Argoverse-1 protocol, metrics as in `macformer eval`): real NGSIM Lankershim val and the
+held-out US-101 recordings (`--split us101-heldout`), each on its focal agents and on all
+scored agents (the focal agents are chosen to move; the scored ones include slow and queued
+cars), and SUMO val on its focal agents.
 """
 
 from __future__ import annotations
@@ -22,13 +25,19 @@ SHARED = shared_data_dir()
 
 
 def evaluate_sets(predictors: list, sumo_val: str | None, sumo_limit: int | None) -> dict:
-    """Every predictor on NGSIM val and (if given) a SUMO val set; prints one table per set."""
-    sets = {"NGSIM Lankershim val (real)": [SHARED / "ngsim" / "val"]}
+    """Every predictor on the real sets (focal and scored agents) and, if given, a SUMO val set; one table each."""
+    lankershim, us101 = scenario_paths([SHARED / "ngsim" / "val"]), scenario_paths([SHARED / "ngsim" / "train"], split="us101-heldout")
+    sets = {
+        "NGSIM Lankershim val (real), focal agents": (lankershim, "focal"),
+        "NGSIM Lankershim val (real), scored agents": (lankershim, "scored"),
+        "NGSIM US-101 held-out recordings (real), focal agents": (us101, "focal"),
+        "NGSIM US-101 held-out recordings (real), scored agents": (us101, "scored"),
+    }
     if sumo_val:
-        sets["SUMO val (unseen seeds)"] = [Path(sumo_val)]
+        sets["SUMO val (unseen seeds), focal agents"] = (scenario_paths([Path(sumo_val)], sumo_limit), "focal")
     results = {}
-    for title, roots in sets.items():
-        result = evaluate(predictors, scenario_paths(roots, sumo_limit if "SUMO" in title else None), AV1)
+    for title, (paths, agents) in sets.items():
+        result = evaluate(predictors, paths, AV1, agents)
         result.pop("_predictions")
         results[title] = result
         print(f"\n{title}: {result['scenarios']} scenarios\n{format_table(result)}")

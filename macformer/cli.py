@@ -10,6 +10,7 @@ from pathlib import Path
 
 from macformer import shared_data_dir
 from macformer.data.errors import ScenarioError
+from macformer.data.splits import SPLITS
 
 
 def _scenario_inputs(source: Path) -> list[Path]:
@@ -89,7 +90,7 @@ def cmd_eval(args) -> None:
         raise ScenarioError("--model", "nothing to evaluate (give --model or drop --no-baselines)")
     model_protocols = {p.protocol.name for p in models if hasattr(p, "protocol")}
     protocol_name = args.protocol or (model_protocols.pop() if len(model_protocols) == 1 else "av1")
-    report = evaluate(predictors, scenario_paths(args.data, args.limit), get_protocol(protocol_name), args.agents)
+    report = evaluate(predictors, scenario_paths(args.data, args.limit, args.split, args.exclude_split), get_protocol(protocol_name), args.agents)
     predictions = report.pop("_predictions")
     report["data"] = [str(d) for d in args.data]
     print(f"{report['scenarios']} scenarios, protocol {protocol_name}, {args.agents} agents")
@@ -315,6 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--agents", choices=("focal", "scored"), default="focal", help="focal only, or focal + scored tracks")
     evaluate.add_argument("--no-baselines", action="store_true", help="skip the baselines that run by default")
     evaluate.add_argument("--limit", type=int, help="evaluate only the first N scenarios")
+    evaluate.add_argument("--split", choices=sorted(SPLITS), help="only the scenarios of this split by recording")
+    evaluate.add_argument("--exclude-split", choices=sorted(SPLITS), help="leave out the scenarios of this split")
     evaluate.add_argument("--json", help="write the results to this JSON file")
     evaluate.add_argument("--submission", help="write the first model's predictions as an AV2 submission parquet")
     evaluate.set_defaults(run=cmd_eval)

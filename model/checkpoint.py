@@ -32,6 +32,22 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[MacFor
     return model.eval(), checkpoint
 
 
+def load_compatible(model: MacFormer, source: MacFormer) -> list[str]:
+    """Copy into model every parameter of source with the same name, shape and meaning; returns the rest.
+
+    The decoder's output layer and the motion-capture head mean motion in the paper's
+    decoder and corrections to a kinematic rollout in an anchored one: copied across, they
+    would add the anchor's motion to motion already predicted (every speed doubled), so
+    they start fresh.
+    """
+    own, theirs = model.state_dict(), source.state_dict()
+    anchored = ("decoder_out.", "capture_head.") if model.config.anchor != source.config.anchor else ()
+    fresh = [name for name, value in own.items()
+             if name not in theirs or theirs[name].shape != value.shape or name.startswith(anchored)]
+    model.load_state_dict({**own, **{name: theirs[name] for name in own if name not in fresh}})
+    return fresh
+
+
 def release_checkpoint(source: str | Path, target: str | Path, **extra) -> None:
     """Copy only the config and weights of a training checkpoint (no optimizer state), plus `extra`."""
     model, checkpoint = load_checkpoint(source)

@@ -5,7 +5,11 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 
 from macformer.data.protocol import PROTOCOLS, Protocol
+from macformer.evaluation.baselines import KINEMATIC_MODES
 from macformer.runtime.contract import NUM_POINT_ATTRIBUTES, POINTS_PER_SEGMENT, SEGMENTS_PER_AGENT
+
+
+ANCHORS = ("none", "constant_velocity", "kinematic")
 
 
 @dataclass(frozen=True)
@@ -27,18 +31,37 @@ class MacFormerConfig:
     reference_extractor: bool = True  # False: regress directly from the agent feature
     couple_loss: bool = True  # MTOS coupled-motion task
     capture_loss: bool = True  # MTOS motion-capture task
+    # Deployment recipe (DESIGN.md section 8; each switch off = the paper exactly).
+    # Positions = learned offsets from each target's own rollout: "none" (the paper), one
+    # constant-velocity rollout for every mode, or one kinematic rollout per mode (baseline:cv6's six).
+    anchor: str = "none"  # "none" | "constant_velocity" | "kinematic"
+    ranking_head: str = "paper"  # "paper": MLP(mean F_psi) | "mode_state": also the target, each mode's decoder state and endpoint
+    losses: str = "paper"  # "paper": GMM + max margin, L_couple in m^2 | "balanced": per-step metres, cross-entropy on the best mode
 
     def __post_init__(self):
         if self.dim % self.heads or self.attention_dim % self.heads:
             raise ValueError(f"dim ({self.dim}) and attention_dim ({self.attention_dim}) must be divisible by heads ({self.heads})")
         if self.context_fusion not in ("bilateral", "stack"):
             raise ValueError(f"context_fusion must be 'bilateral' or 'stack', not {self.context_fusion!r}")
+        if self.anchor not in ANCHORS:
+            raise ValueError(f"anchor must be one of {ANCHORS}, not {self.anchor!r}")
+        if self.anchor == "kinematic" and self.num_modes != len(KINEMATIC_MODES):
+            raise ValueError(f"anchor 'kinematic' has {len(KINEMATIC_MODES)} rollouts; num_modes is {self.num_modes}")
+        if self.ranking_head not in ("paper", "mode_state"):
+            raise ValueError(f"ranking_head must be 'paper' or 'mode_state', not {self.ranking_head!r}")
+        if self.losses not in ("paper", "balanced"):
+            raise ValueError(f"losses must be 'paper' or 'balanced', not {self.losses!r}")
         if self.protocol not in PROTOCOLS:
             raise ValueError(f"protocol must be one of {sorted(PROTOCOLS)}, not {self.protocol!r}")
 
     @property
     def proto(self) -> Protocol:
         return PROTOCOLS[self.protocol]
+
+    @property
+    def anchor_modes(self) -> tuple:
+        """The (acceleration, yaw-rate offset, observed yaw rate) of each anchor rollout; () for none."""
+        return {"none": (), "constant_velocity": ((0.0, 0.0, False),), "kinematic": KINEMATIC_MODES}[self.anchor]
 
     @property
     def ffn_hidden(self) -> int:
@@ -73,11 +96,18 @@ PRESETS = {
     "S": MacFormerConfig(dim=64),
     "L": MacFormerConfig(dim=128),
 }
+# The recipe of the shipped model: the paper's architecture with an anchored decoder, a
+# ranking head that sees what it ranks, and losses whose terms all reach the shared layers.
+RECIPES = {
+    "paper": {},
+    "deploy": {"anchor": "kinematic", "ranking_head": "mode_state", "losses": "balanced"},
+}
 PAPER_PARAMETERS = {"S": 879_000, "L": 2_485_000}
 
 
-def preset(name: str, **changes) -> MacFormerConfig:
-    try:
-        return PRESETS[name].with_(**changes)
-    except KeyError:
-        raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}") from None
+def preset(name: str, recipe: str = "paper", **changes) -> MacFormerConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}")
+    if recipe not in RECIPES:
+        raise ValueError(f"unknown recipe {recipe!r}; expected one of {sorted(RECIPES)}")
+    return PRESETS[name].with_(**{**RECIPES[recipe], **changes})

@@ -61,10 +61,12 @@ def _write_shard(path: Path, samples: list[dict]) -> None:
 
 
 def build_cache(data: list[str | Path], cache: Path, protocol: str, targets: str = "focal", workers: int = 1,
-                limit: int | None = None) -> dict:
-    """Preprocess every scenario under `data` once; returns the cache's manifest."""
+                limit: int | None = None, exclude_split: str | None = None) -> dict:
+    """Preprocess every scenario under `data` (less `exclude_split`'s recordings) once; returns the cache's manifest."""
     settings = {"version": CACHE_VERSION, "data": [str(Path(d).resolve()) for d in data], "protocol": protocol,
                 "targets": targets, "limit": limit}
+    if exclude_split:  # absent otherwise, so caches built before the option still match
+        settings["exclude_split"] = exclude_split
     manifest_path = cache / "manifest.json"
     if manifest_path.exists():
         manifest = json.loads(manifest_path.read_text())
@@ -72,7 +74,7 @@ def build_cache(data: list[str | Path], cache: Path, protocol: str, targets: str
             return manifest
         raise ValueError(f"{cache} holds a cache built with other settings ({manifest['settings']}); use another --cache folder")
     cache.mkdir(parents=True, exist_ok=True)
-    paths = scenario_paths(data, limit)
+    paths = scenario_paths(data, limit, exclude_split=exclude_split)
     buffer, shards, count = [], [], 0
     with ProcessPoolExecutor(max_workers=workers) as pool:
         results = pool.map(samples_of_scenario, paths, [protocol] * len(paths), [targets] * len(paths), chunksize=16)

@@ -130,3 +130,54 @@ def relative_motions(positions: Tensor, valid: Tensor, segment_xy: Tensor, segme
     mask = valid[:, :, None, :] & segment_valid.any(dim=-1)[..., None]
     out = torch.cat([length[..., None], direction], dim=-1)
     return out.masked_fill(~mask[..., None], 0.0), mask
+
+
+
+MOVING_SPEED_MPS = 0.5  # below this, a measured velocity's direction is noise: use the heading (as baseline:cv does)
+# Yaw rate as baseline:cv6 measures it: the heading change over the last second of observed
+# frames, zero below 1 m/s, clipped to 0.5 rad/s.
+YAW_RATE_WINDOW_STEPS, YAW_RATE_MIN_SPEED_MPS, MAX_YAW_RATE = 10, 1.0, 0.5
+
+
+def kinematic_rollouts(
+    target_history: Tensor, target_valid: Tensor, heading: Tensor, modes: tuple, future: int, timestep_s: float
+) -> tuple[Tensor, Tensor]:
+    """Each target's kinematic rollouts [G, B, M, f, 2] and velocity [G, B, 2], in its own frame.
+
+    target_history [G, B, h, 5] (packing frame: x, y, heading, vx, vy), target_valid [G, B, h],
+    heading [G, B] of each target's frame; modes: M tuples (acceleration m/s^2, yaw-rate
+    offset rad/s, whether to add the observed yaw rate), as baseline:cv6's. Mode (0, 0,
+    False) is constant velocity, exactly baseline:cv. Rollouts start at the last observed
+    step, so a target last seen before the prediction time is extrapolated over the gap.
+    A target never observed gets zeros.
+    """
+    h = target_valid.shape[-1]
+    steps = torch.arange(h, device=target_valid.device)
+    last = torch.where(target_valid, steps, -1).max(dim=-1).values  # [G, B]
+    index = last.clamp(min=0)[..., None, None].expand(-1, -1, 1, target_history.shape[-1])
+    state = torch.gather(target_history, 2, index)[:, :, 0]  # [G, B, 5]
+    velocity = rotate_into(state[..., 3:5], heading)  # [G, B, 2] in the target's frame
+    speed = torch.linalg.vector_norm(velocity, dim=-1)  # [G, B]
+    direction = torch.where(speed > MOVING_SPEED_MPS, torch.atan2(velocity[..., 1], velocity[..., 0]), torch.zeros_like(speed))
+    # Observed yaw rate: from the oldest observed frame within the last second.
+    recent = target_valid & (steps >= (last - YAW_RATE_WINDOW_STEPS)[..., None])  # [G, B, h]
+    first = torch.argmax(recent.to(torch.int32), dim=-1)  # [G, B]
+    turned = state[..., 2] - torch.gather(target_history[..., 2], 2, first[..., None])[..., 0]
+    turned = torch.atan2(torch.sin(turned), torch.cos(turned))
+    elapsed = (last - first).to(speed.dtype) * timestep_s
+    yaw_rate = torch.where(elapsed > 0, turned / elapsed.clamp(min=1e-9), torch.zeros_like(speed))
+    yaw_rate = torch.where(speed > YAW_RATE_MIN_SPEED_MPS, yaw_rate.clamp(-MAX_YAW_RATE, MAX_YAW_RATE), torch.zeros_like(speed))
+    acceleration, yaw_offset, observed_yaw = (torch.tensor([m[i] for m in modes], dtype=speed.dtype, device=speed.device)
+                                              for i in range(3))  # [M] each
+    mode_yaw = yaw_rate[..., None] * observed_yaw + yaw_offset  # [G, B, M]
+    # Integrated on one grid of timesteps from the earliest possible last observation (step 0)
+    # to the horizon, then read at each target's own future steps: exact over any gap.
+    fine = torch.arange(1, h + future, device=speed.device, dtype=speed.dtype) * timestep_s  # [F = h - 1 + f]
+    mode_speed = (speed[..., None, None] + acceleration[:, None] * fine).clamp(min=0.0)  # [G, B, M, F]
+    mode_heading = direction[..., None, None] + mode_yaw[..., None] * fine  # [G, B, M, F]
+    moves = torch.stack([torch.cos(mode_heading), torch.sin(mode_heading)], dim=-1) * (mode_speed * timestep_s)[..., None]
+    paths = torch.cumsum(moves, dim=-2)  # [G, B, M, F, 2]
+    index = (h - 1 - last.clamp(min=0))[..., None] + torch.arange(future, device=speed.device)  # [G, B, f] into the grid
+    index = index[:, :, None, :, None].expand(-1, -1, paths.shape[2], -1, 2)
+    unseen = (last < 0)[..., None]
+    return torch.gather(paths, 3, index).masked_fill(unseen[..., None, None], 0.0), velocity.masked_fill(unseen, 0.0)

@@ -8,6 +8,14 @@ L = L_primary + L_couple + L_capture, with
             mode closest to the ground truth)
   L_couple  = ||R - R_gt||^2 with R_gt = phi(Y_gt, M)   (coupled motion task)
   L_capture = smooth-L1(J - Y_gt[x, y])                  (motion capture task)
+The "balanced" losses of the deployment recipe (`MacFormerConfig.losses`) keep the three
+tasks but put every term in comparable units, so that no term drowns the others in the
+shared layers (measured by `python -m macformer.benchmarks.loss_balance`):
+  L_regression = smooth-L1 of the best mode's positions (winner takes all, by ADE), metres per step
+  L_attributes = smooth-L1 of the best mode's cos a, sin a, v, per step
+  L_ranking    = cross-entropy of the probabilities on the mode with the smallest endpoint error
+  L_couple     = the coupled-motion L2 with distances in units of COUPLE_DISTANCE_SCALE_M
+  L_capture    = as in the paper (already metres per step)
 Each term is first averaged within a target (over its observed future steps and
 segments), then over the targets that count (`loss_mask`), so every target weighs the
 same and data-parallel ranks with equal batch sizes average to the single-process loss.
@@ -68,13 +76,46 @@ def gmm_and_margin(local_states: Tensor, probabilities: Tensor, target: Tensor, 
     return gmm, margin, best
 
 
+COUPLE_DISTANCE_SCALE_M = 10.0  # balanced L_couple: distances to segments (up to 50 m) in tens of metres
+
+
+def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor, valid: Tensor) -> dict:
+    """Per-target balanced primary terms [...] and the mode each is trained towards.
+
+    local_states [..., K, f, 5], probabilities [..., K], target [..., f, 5], valid [..., f].
+    """
+    step_mask = valid[..., None, :].expand(local_states.shape[:-1])  # [..., K, f]
+    displacement = torch.linalg.vector_norm(local_states[..., :2] - target[..., None, :, :2], dim=-1)  # [..., K, f]
+    best = _masked_mean(displacement, step_mask, dims=(-1,)).argmin(dim=-1)  # [...] by ADE: the whole path counts
+    # The ranking target is the mode that minFDE scores: the smallest error at the last observed step.
+    steps = torch.arange(valid.shape[-1], device=valid.device)
+    last = torch.where(valid, steps, 0).amax(dim=-1)  # [...]
+    final_error = torch.gather(displacement, -1, last[..., None, None].expand(displacement.shape[:-1] + (1,)))[..., 0]  # [..., K]
+    closest = final_error.argmin(dim=-1)
+    best_states = torch.gather(local_states, -3, best[..., None, None, None].expand(best.shape + (1,) + local_states.shape[-2:]))[..., 0, :, :]
+    error = F.smooth_l1_loss(best_states, target, reduction="none", beta=1.0)  # [..., f, 5]
+    log_p_closest = torch.log(torch.gather(probabilities, -1, closest[..., None])[..., 0].clamp(min=1e-12))
+    return {
+        "regression": _masked_mean(error[..., :2].sum(-1), valid, dims=(-1,)),
+        "attributes": _masked_mean(error[..., 2:].sum(-1), valid, dims=(-1,)),
+        "ranking": -log_p_closest,
+        "best": best,
+        "closest": closest,
+    }
+
+
 def mtos_loss(outputs: dict, agent_future: Tensor, future_valid: Tensor, loss_mask: Tensor, config: MacFormerConfig) -> dict:
     """The total loss and each term. loss_mask [G, Bt]: targets that are trained on."""
     target, valid, future_xy = local_future(agent_future, future_valid, outputs)
     counts = loss_mask & valid.any(dim=-1)  # [G, Bt]
-    gmm, margin, _ = gmm_and_margin(outputs["local_states"], outputs["probabilities"], target, valid)
-    terms = {"gmm": _masked_mean(gmm, counts), "margin": _masked_mean(margin, counts)}
-    terms["primary"] = terms["gmm"] + terms["margin"]
+    if config.losses == "balanced":
+        primary = winner_takes_all(outputs["local_states"], outputs["probabilities"], target, valid)
+        terms = {name: _masked_mean(primary[name], counts) for name in ("regression", "attributes", "ranking")}
+        terms["primary"] = terms["regression"] + terms["attributes"] + terms["ranking"]
+    else:
+        gmm, margin, _ = gmm_and_margin(outputs["local_states"], outputs["probabilities"], target, valid)
+        terms = {"gmm": _masked_mean(gmm, counts), "margin": _masked_mean(margin, counts)}
+        terms["primary"] = terms["gmm"] + terms["margin"]
     total = terms["primary"]
 
     step_mask = valid & counts[..., None]  # [G, Bt, f]
@@ -86,7 +127,10 @@ def mtos_loss(outputs: dict, agent_future: Tensor, future_valid: Tensor, loss_ma
     geo = outputs["geometry"]
     with torch.no_grad():
         coupled_target, coupled_valid = geometry.relative_motions(future_xy, step_mask, geo["segment_xy"], geo["map_valid"], geo["heading"])
-    couple = ((outputs["coupled_motion"] - coupled_target) ** 2).sum(-1)  # [G, Bt, M, f]
+    couple_error = outputs["coupled_motion"] - coupled_target  # [G, Bt, M, f, 3] = [dist, cos b, sin b]
+    if config.losses == "balanced":
+        couple_error = couple_error / couple_error.new_tensor([COUPLE_DISTANCE_SCALE_M, 1.0, 1.0])
+    couple = (couple_error**2).sum(-1)  # [G, Bt, M, f]
     terms["couple"] = _masked_mean(_masked_mean(couple, coupled_valid, dims=(-2, -1)), counts & coupled_valid.flatten(-2).any(-1))
     if config.couple_loss:
         total = total + terms["couple"]

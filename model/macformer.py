@@ -20,9 +20,13 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from macformer.data.scenario import TIMESTEP_S
 from macformer.model import geometry
 from macformer.model.config import MacFormerConfig
 from macformer.model.layers import MLP, BilateralQuery, Linear, MultiScaleNode, StackAttention, TransformerLayer, linear_of_concat
+
+
+POSITION_SCALE_M = 10.0  # metres per unit of the ranking head's path inputs
 
 
 def masked_max(x: Tensor, mask: Tensor, dim: int) -> Tensor:
@@ -90,7 +94,17 @@ class MacFormer(nn.Module):
         self.decoder_in = MLP(2 * d, d, d)
         self.decoder_lstm = nn.LSTM(d, d, batch_first=True)
         self.decoder_out = Linear(d, 5)
-        self.probability_head = MLP(d, d, 1)
+        if config.anchor != "none":  # offsets from the anchors start near zero: "keep going" is the easy output
+            nn.init.normal_(self.decoder_out.weight, std=0.01)
+            nn.init.zeros_(self.decoder_out.bias)
+        if config.ranking_head == "mode_state":
+            # Each mode is scored from what distinguishes it: its reference feature, its decoder
+            # state and its path (mid and end points, and the end point against its anchor),
+            # next to the target's own encoded state at the current step.
+            self.mode_path_embed = MLP(6, d, d)
+            self.probability_head = MLP(4 * d, d, 1)
+        else:
+            self.probability_head = MLP(d, d, 1)
 
     # --- geometry ------------------------------------------------------------------
 
@@ -114,7 +128,12 @@ class MacFormer(nn.Module):
         index, selected = drop_unused_segments(index, selected)  # [G, Bt, M <= N_m]
         map_points, map_valid, segment_xy = geometry.map_features(lane_points, lane_valid, index, selected, origin, heading)
         relative, relative_valid = geometry.relative_motions(target_xy, target_valid, segment_xy, map_valid, heading)
+        extra = {}
+        if self.config.anchor != "none" or self.config.ranking_head == "mode_state":
+            extra["anchors"], extra["velocity"] = geometry.kinematic_rollouts(
+                target_state, target_valid, heading, self.config.anchor_modes or ((0.0, 0.0, False),), self.config.future, TIMESTEP_S)
         return {
+            **extra,  # anchors [G, Bt, 1 or K, f, 2] (constant velocity first), velocity [G, Bt, 2]: each target's own, in its frame
             "origin": origin,  # [G, Bt, 2]
             "heading": heading,  # [G, Bt]
             "context_agents": geometry.context_agents(agent_origin, present, origin),  # [G, Bt, A]
@@ -189,6 +208,24 @@ class MacFormer(nn.Module):
         queries = self.reference_cross(tokens.reshape(n * t, k, d), segments.reshape(n * t, m, d), mask)
         return self.reference_self(queries).reshape(n, t, k, d)
 
+    def mode_scores(self, refs: Tensor, final_state: Tensor, target_now: Tensor, positions: Tensor, geo: dict) -> Tensor:
+        """Unnormalised log-probabilities [N, K] of the modes.
+
+        refs F_psi [N, T, K, D], final_state [N, K, D] (the decoder LSTM's last step),
+        target_now [N, D] (the target's encoded feature at the current step), positions
+        [G, Bt, K, f, 2] in each target's frame.
+        """
+        if self.config.ranking_head == "paper":
+            return self.probability_head(refs.mean(dim=1))[..., 0]  # P = softmax(MLP(F_psi))
+        n, k = final_state.shape[:2]
+        f = positions.shape[-2]
+        end = positions[..., -1, :]  # [G, Bt, K, 2]
+        path = torch.cat([positions[..., f // 2 - 1, :], end, end - geo["anchors"][..., -1, :]], dim=-1)  # [G, Bt, K, 6]
+        # The path and the decoder state are inputs, not targets: ranking must not bend the trajectories.
+        path = self.mode_path_embed(path.detach().reshape(n, k, 6) / POSITION_SCALE_M)  # [N, K, D]
+        features = torch.cat([refs.mean(dim=1), final_state.detach(), target_now[:, None].expand(-1, k, -1), path], dim=-1)
+        return self.probability_head(features)[..., 0]
+
     def forward(
         self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor, target_slots: Tensor | None = None
     ) -> dict:
@@ -225,6 +262,8 @@ class MacFormer(nn.Module):
         coupled = self.couple_attention(segments[:, h:].reshape(n * f, m, -1), key_mask=future_mask.reshape(n * f, m))
         coupled_motion = self.couple_head(coupled.reshape(n, f, m, -1))  # R [N, f, M, 3]
         motion_capture = self.capture_head(target[:, h:])  # J [N, f, 2]
+        if cfg.anchor != "none":  # J, too, is a correction to the first anchor (constant velocity, or keep speed and turn rate)
+            motion_capture = motion_capture + geo["anchors"][:, :, 0].reshape(n, f, 2)
         z = torch.cat([self.z_couple(coupled_motion), self.z_capture(motion_capture)[:, :, None].expand(-1, -1, m, -1)], dim=-1)
         z_pooled = masked_max(z, future_mask, dim=2)  # Pool(Z) [N, f, D]
 
@@ -235,8 +274,16 @@ class MacFormer(nn.Module):
         steps = self.decoder_out(hidden).float().reshape(g, bt, k, f, 5)  # fp32 even under bf16 autocast: summed below
         # Positions are the running sum of per-step displacements (each point builds on the
         # previous ones, and holding a velocity is the easy case); cos a, sin a, v are direct.
-        local_states = torch.cat([torch.cumsum(steps[..., :2], dim=-2), steps[..., 2:]], dim=-1)  # Y in each target's frame
-        probabilities = torch.softmax(self.probability_head(refs.mean(dim=1))[..., 0], dim=-1).reshape(g, bt, k)
+        positions = torch.cumsum(steps[..., :2], dim=-2)  # [G, Bt, K, f, 2]
+        attributes = steps[..., 2:]  # [G, Bt, K, f, 3] = cos a, sin a, v
+        if cfg.anchor != "none":  # the outputs are corrections to the anchors: zero = keep going, or stand still
+            positions = positions + geo["anchors"]  # [G, Bt, 1 or K, f, 2] broadcast over the K modes
+            speed = torch.linalg.vector_norm(geo["velocity"], dim=-1)  # [G, Bt]
+            held = torch.stack([torch.ones_like(speed), torch.zeros_like(speed), speed], dim=-1)  # heading and speed held
+            attributes = attributes + held[:, :, None, None]
+        local_states = torch.cat([positions, attributes], dim=-1)  # Y in each target's frame
+        logits = self.mode_scores(refs, hidden[:, -1].reshape(n, k, -1), target[:, h - 1], positions, geo)  # [N, K]
+        probabilities = torch.softmax(logits.float(), dim=-1).reshape(g, bt, k)  # fp32: bf16 would round p to 3 digits
         trajectories = geometry.from_frame(local_states[..., :2], geo["origin"], geo["heading"])  # [G, Bt, K, f, 2]
         return {
             "trajectories": trajectories,

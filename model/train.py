@@ -22,9 +22,10 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
+from macformer.data.splits import SPLITS
 from macformer.evaluation.metrics import agent_metrics, merge, summarise
-from macformer.model.checkpoint import load_checkpoint, save_checkpoint
-from macformer.model.config import preset
+from macformer.model.checkpoint import load_checkpoint, load_compatible, save_checkpoint
+from macformer.model.config import RECIPES, preset
 from macformer.model.dataset import Augmentation, SampleSet, build_cache, collate
 from macformer.model.losses import mtos_loss
 from macformer.model.macformer import MacFormer, count_parameters
@@ -36,6 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val", nargs="+", required=True, help="AV2 dataset folder(s) to validate on (focal agents)")
     p.add_argument("--out", required=True, help="run folder: checkpoints, log.jsonl, config")
     p.add_argument("--preset", choices=("S", "L"), default="S")
+    p.add_argument("--recipe", choices=sorted(RECIPES), default="paper",
+                   help="paper: the paper's decoder and MTOS losses; deploy: anchored decoder, mode-state ranking head, "
+                        "balanced losses (the shipped model's recipe)")
     p.add_argument("--dim", type=int, default=None, help="override the preset's D (quick experiments and tests)")
     p.add_argument("--protocol", choices=("av1", "av2"), default="av1")
     p.add_argument("--targets", choices=("focal", "scored"), default="focal", help="training targets per scenario")
@@ -52,9 +56,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache", default=None, help="cache folder (default: <out>/cache)")
     p.add_argument("--cache-workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--limit", type=int, default=None, help="use only the first N scenarios of each --data folder set")
+    p.add_argument("--exclude-split", choices=sorted(SPLITS), default=None,
+                   help="leave this split's recordings out of --data (e.g. us101-heldout, validated on instead)")
     p.add_argument("--drop-frames", type=float, default=0.0, help="augmentation: drop each history frame with this probability")
     p.add_argument("--position-noise", type=float, default=0.0, help="augmentation: std (m) of history position noise")
-    p.add_argument("--init", default=None, help="start from this checkpoint's weights (fine-tuning)")
+    p.add_argument("--init", default=None, help="start from this checkpoint's weights (fine-tuning); parameters it lacks, "
+                                                   "or that another recipe gives another meaning, start fresh")
     p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
     p.add_argument("--val-every", type=int, default=None, help="validate every N steps (default: every epoch)")
     p.add_argument("--val-limit", type=int, default=None, help="validate on the first N validation samples only")
@@ -112,13 +119,15 @@ class Trainer:
         self.device = torch.device(args.device)
         self.out = Path(args.out)
         overrides = {"dim": args.dim} if args.dim else {}
-        self.config = preset(args.preset, protocol=args.protocol, couple_loss=not args.no_couple_loss,
+        self.config = preset(args.preset, args.recipe, protocol=args.protocol, couple_loss=not args.no_couple_loss,
                              capture_loss=not args.no_capture_loss, **overrides)
         torch.manual_seed(args.seed)
         self.model = MacFormer(self.config).to(self.device)
         if args.init:
             initial, _ = load_checkpoint(args.init)
-            self.model.load_state_dict(initial.state_dict())
+            fresh = load_compatible(self.model, initial)
+            if rank == 0 and fresh:
+                tqdm.write(f"--init {args.init}: {len(fresh)} parameters start fresh: {', '.join(fresh)}")
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=args.lr)
         self.steps_per_epoch = len(train_set) // args.batch_size
         if self.steps_per_epoch == 0:
@@ -226,7 +235,7 @@ def main(argv: list[str] | None = None) -> None:
         args.device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
     cache = Path(args.cache or Path(args.out) / "cache")
     if rank == 0:  # one process builds the caches; the others wait
-        build_cache(args.data, cache / "train", args.protocol, args.targets, args.cache_workers, args.limit)
+        build_cache(args.data, cache / "train", args.protocol, args.targets, args.cache_workers, args.limit, args.exclude_split)
         build_cache(args.val, cache / "val", args.protocol, "focal", args.cache_workers)
     if world > 1:
         dist.barrier()

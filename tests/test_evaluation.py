@@ -29,6 +29,8 @@ def test_metrics_by_hand():
     assert m["MR"][0] == 0.0  # 2.0 m is not a miss (> 2.0 is)
     assert m["brier-minFDE"][0] == pytest.approx(2.0 + 0.7**2)
     assert m["FDE1"][0] == pytest.approx(3.0) and m["ADE1"][0] == pytest.approx(1.0)  # the most probable mode
+    assert m["top1-hit"][0] == 0.0  # the most probable mode is not the best one
+    assert agent_metrics(modes, probabilities[:, ::-1], truth, np.ones((1, 3), bool))["top1-hit"][0] == 1.0
     summary = summarise(m, 6)
     assert summary["minFDE6"] == pytest.approx(2.0) and summary["agents"] == 1
 

@@ -22,12 +22,16 @@ torch = pytest.importorskip("torch")
 def exported(tmp_path_factory):
     from macformer.export.onnx_export import export
     from macformer.model.checkpoint import save_checkpoint
-    from macformer.model.config import MacFormerConfig
+    from macformer.model.config import RECIPES, MacFormerConfig
     from macformer.model.macformer import MacFormer
 
     root = tmp_path_factory.mktemp("export")
     torch.manual_seed(0)
-    save_checkpoint(root / "tiny.pt", MacFormer(MacFormerConfig(dim=16, attention_dim=16, ffn_multiplier=2)))
+    # The shipped model's recipe (in-graph kinematic anchors, mode-state ranking head); the paper's
+    # graph is exported by conftest's tiny_onnx. Offsets large enough that the anchors alone would not pass.
+    model = MacFormer(MacFormerConfig(dim=16, attention_dim=16, ffn_multiplier=2, **RECIPES["deploy"]))
+    torch.nn.init.normal_(model.decoder_out.weight, std=0.3)
+    save_checkpoint(root / "tiny.pt", model)
     report = export(root / "tiny.pt", root / "repo", validate_on=[AV2_FIXTURE, sorted(NGSIM_VAL.iterdir())[0]], fmt="triton",
                     name="macformer")
     return root, report

@@ -95,3 +95,39 @@ def test_task_switches_remove_their_terms_from_the_total():
     assert no_couple["total"].item() == pytest.approx(full["primary"].item() + full["capture"].item())
     none_counted = mtos_loss(outputs, future, valid, torch.zeros(1, 1, dtype=torch.bool), base)
     assert none_counted["total"].item() == 0.0
+
+
+def test_balanced_primary_terms_by_hand():
+    from macformer.model.losses import winner_takes_all
+
+    target = torch.zeros(3, 5)  # f = 3 steps at the origin
+    target[:, 2] = 1.0  # cos a = 1
+    states = torch.zeros(2, 3, 5)
+    states[..., 2] = 1.0
+    states[0, :, 0] = torch.tensor([0.5, 0.5, 0.5])  # mode 0: 0.5 m off at every step (ADE 0.5, FDE 0.5)
+    states[1, :, 0] = torch.tensor([0.0, 0.0, 0.9])  # mode 1: exact until the end (ADE 0.3, FDE 0.9)
+    valid = torch.ones(3, dtype=torch.bool)
+    terms = winner_takes_all(states, torch.tensor([0.8, 0.2]), target, valid)
+    assert terms["best"].item() == 1  # regression follows the whole path
+    assert terms["closest"].item() == 0  # ranking follows what minFDE scores
+    assert terms["regression"].item() == pytest.approx(0.5 * 0.9**2 / 3)  # smooth-L1 (beta 1), per step
+    assert terms["attributes"].item() == pytest.approx(0.0)
+    assert terms["ranking"].item() == pytest.approx(-math.log(0.8))
+    # The end point of a partly observed future is its last observed step.
+    terms = winner_takes_all(states, torch.tensor([0.8, 0.2]), target, torch.tensor([True, True, False]))
+    assert terms["closest"].item() == 1 and terms["regression"].item() == pytest.approx(0.0)
+
+
+def test_balanced_couple_distances_are_in_tens_of_metres():
+    outputs, truth_xy = _outputs(capture_error=0.0, couple_value=0.0)
+    future = torch.zeros(1, 1, 2, 5)
+    future[..., :2] = truth_xy
+    valid = torch.ones(1, 1, 2, dtype=torch.bool)
+    mask = torch.ones(1, 1, dtype=torch.bool)
+    paper = mtos_loss(outputs, future, valid, mask, MacFormerConfig(num_modes=1))
+    balanced = mtos_loss(outputs, future, valid, mask, MacFormerConfig(num_modes=1, losses="balanced"))
+    # R = 0 against R_gt = [2 m, cos, sin] of the vector from the segment (2 m to the left: [2, 0, 1]).
+    assert paper["couple"].item() == pytest.approx(2.0**2 + 1.0)
+    assert balanced["couple"].item() == pytest.approx(0.2**2 + 1.0)
+    assert set(balanced) >= {"regression", "attributes", "ranking"} and "gmm" not in balanced
+    assert balanced["total"].item() == pytest.approx(balanced["primary"].item() + balanced["capture"].item() + balanced["couple"].item())

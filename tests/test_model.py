@@ -353,3 +353,50 @@ def test_checkpoint_round_trip_and_eval_with_a_checkpoint(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "macformer", "eval", str(NGSIM_VAL), "--model", str(tmp_path / "junk.pt")],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "junk.pt" in bad.stderr
+
+
+# --- the deployment recipe ---------------------------------------------------------------
+
+DEPLOY = TINY.with_(anchor="kinematic", ranking_head="mode_state", losses="balanced")
+
+
+@pytest.mark.parametrize("anchor", ["constant_velocity", "kinematic"])
+def test_anchored_decoder_with_zero_corrections_is_its_baseline(av1_window, anchor):
+    """Zero learned offsets give exactly baseline:cv (every mode) or baseline:cv6 (mode by mode), in world coordinates."""
+    from macformer.evaluation.baselines import ConstantVelocity, Kinematic
+
+    model = MacFormer(DEPLOY.with_(anchor=anchor)).eval()
+    torch.nn.init.zeros_(model.decoder_out.weight)
+    torch.nn.init.zeros_(model.decoder_out.bias)
+    batch, inputs = _inputs(av1_window)
+    with torch.no_grad():
+        out = model(*inputs)
+    targets = [av1_window.tracks.ids[i] for i in batch.track_index if i >= 0]
+    expected = (ConstantVelocity() if anchor == "constant_velocity" else Kinematic()).predict(av1_window, targets)
+    for slot, track in enumerate(targets):
+        trajectories = out["trajectories"][0, slot].double().numpy() + batch.origin  # packing frame -> world
+        baseline = expected[track].trajectories  # [1 or K, f, 2]
+        np.testing.assert_allclose(trajectories, np.broadcast_to(baseline, trajectories.shape), atol=2e-3, err_msg=track)
+    speed = out["local_states"][0, :len(targets), :, :, 4]  # held speed, as the anchor
+    assert (speed >= 0).all() and speed.std(dim=-1).max() < 1e-5
+
+
+def test_ranking_head_sees_each_mode_but_does_not_move_it(av1_window):
+    model = MacFormer(DEPLOY)
+    _, inputs = _inputs(av1_window)
+    out = model(*inputs, target_slots=torch.tensor([[0]]))
+    assert out["probabilities"][0, 0].std() > 0  # modes get different scores
+    out["probabilities"][0, 0, 0].backward()
+    assert model.decoder_out.weight.grad is None or model.decoder_out.weight.grad.abs().max() == 0  # paths are inputs only
+    assert model.agent_embed[0].weight.grad.abs().max() > 0  # but the shared encoder learns from the ranking
+
+
+def test_fine_tuning_a_paper_checkpoint_into_the_anchored_recipe():
+    from macformer.model.checkpoint import load_compatible
+
+    paper, deploy = MacFormer(TINY), MacFormer(DEPLOY)
+    fresh = load_compatible(deploy, paper)
+    assert {"decoder_out.weight", "decoder_out.bias", "probability_head.0.weight", "mode_path_embed.0.weight"} <= set(fresh)
+    assert all(name.startswith(("decoder_out.", "capture_head.", "probability_head.", "mode_path_embed.")) for name in fresh)
+    torch.testing.assert_close(deploy.agent_embed[0].weight, paper.agent_embed[0].weight)
+    assert load_compatible(MacFormer(TINY), paper) == []  # same recipe: everything carries over

@@ -102,3 +102,20 @@ def test_ddp_with_two_processes_matches_one_process(cache, tmp_path):
     b = torch.load(tmp_path / "ddp" / "last.pt", weights_only=True)["state_dict"]
     for key in a:
         torch.testing.assert_close(b[key], a[key], rtol=1e-3, atol=1e-5, msg=key)
+
+
+def test_deploy_recipe_fine_tunes_a_paper_checkpoint_and_learns_to_rank(tmp_path):
+    """The shipped model's recipe: from a paper-recipe checkpoint, the loss, the regression and the ranking
+    cross-entropy fall on a repeated batch (four focal samples, batch 4)."""
+    paper, deploy = tmp_path / "paper", tmp_path / "deploy"
+    args = [a if a != "scored" else "focal" for a in COMMON]
+    args[args.index("--limit") + 1] = "4"
+    args += ["--cache", str(tmp_path / "cache"), "--lr", "3e-3"]
+    train_main(args + ["--out", str(paper), "--epochs", "1"])
+    train_main(args + ["--out", str(deploy), "--recipe", "deploy", "--init", str(paper / "last.pt"), "--epochs", "30"])
+    config = json.loads((deploy / "config.json").read_text())["model"]
+    assert (config["anchor"], config["ranking_head"], config["losses"]) == ("kinematic", "mode_state", "balanced")
+    rows = [row for row in _log(deploy) if "total" in row]
+    assert {"regression", "attributes", "ranking", "couple", "capture"} <= set(rows[0])
+    for term in ("total", "regression", "ranking"):
+        assert rows[-1][term] < rows[0][term], (term, [r[term] for r in rows])

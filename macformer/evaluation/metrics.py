@@ -5,7 +5,8 @@ For each agent the *best* mode is the one with the smallest endpoint error; then
   minADE_K = its average displacement error (the leaderboard convention: the ADE of the
              best-endpoint mode, not the smallest ADE over modes),
   MR_K     = 1 if minFDE_K > 2.0 m,
-  brier-minFDE_K = minFDE_K + (1 - p_best)^2.
+  brier-minFDE_K = minFDE_K + (1 - p_best)^2,
+  top1-hit = 1 if the most probable mode is the best one (uniform probabilities: 1/K).
 The K = 1 metrics use the most probable mode. Agents whose ground truth lacks the final
 future step have no endpoint and are not scored.
 """
@@ -42,19 +43,20 @@ def agent_metrics(trajectories: np.ndarray, probabilities: np.ndarray, truth: np
         "brier-minFDE": min_fde + (1.0 - probabilities[rows, best]) ** 2,
         "ADE1": ade[rows, top],
         "FDE1": fde[rows, top],
+        "top1-hit": (top == best).astype(float),
     }
 
 
 def merge(chunks: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     """Per-agent metrics of several batches (from `agent_metrics`) joined into one set."""
-    keys = ("minADE", "minFDE", "MR", "brier-minFDE", "ADE1", "FDE1")
+    keys = ("minADE", "minFDE", "MR", "brier-minFDE", "ADE1", "FDE1", "top1-hit")
     return {key: np.concatenate([c[key] for c in chunks]) if chunks else np.zeros(0) for key in keys}
 
 
 def summarise(per_agent: dict[str, np.ndarray], num_modes: int) -> dict[str, float]:
     """Means over agents, named with K (minADE6, ...), plus the agent count."""
     names = {"minADE": f"minADE{num_modes}", "minFDE": f"minFDE{num_modes}", "MR": f"MR{num_modes}",
-             "brier-minFDE": f"brier-minFDE{num_modes}", "ADE1": "minADE1", "FDE1": "minFDE1"}
+             "brier-minFDE": f"brier-minFDE{num_modes}", "ADE1": "minADE1", "FDE1": "minFDE1", "top1-hit": "top1-hit"}
     count = len(per_agent["minFDE"])
     summary = {names[key]: float(np.mean(values)) if count else float("nan") for key, values in per_agent.items()}
     summary["agents"] = count

@@ -11,7 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from macformer.data import cut_window, iter_scenario_dirs, load_scenario
+from macformer.data import cut_window, iter_scenario_dirs, load_scenario, splits
 from macformer.data.errors import ScenarioError
 from macformer.data.protocol import Protocol
 from macformer.data.scenario import FOCAL_CATEGORY, SCORED_CATEGORY, Scenario
@@ -84,13 +84,19 @@ def evaluation_targets(window, agents: str) -> list[str]:
     return [tracks.ids[i] for i in rows]
 
 
-def scenario_paths(roots: list[str | Path], limit: int | None = None) -> list[Path]:
+def scenario_paths(roots: list[str | Path], limit: int | None = None, split: str | None = None,
+                   exclude_split: str | None = None) -> list[Path]:
+    """Scenario folders/files under roots, optionally only those in `split` or not in `exclude_split`
+    (macformer.data.splits), then the first `limit`."""
     paths = []
     for root in roots:
         root = Path(root)
         paths.extend([root] if root.suffix == ".json" else iter_scenario_dirs(root))
     if not paths:
         raise ScenarioError(", ".join(map(str, roots)), "holds no scenario")
+    paths = splits.select(paths, split, exclude_split)
+    if not paths:
+        raise ScenarioError(", ".join(map(str, roots)), f"holds no scenario with split={split!r}, exclude_split={exclude_split!r}")
     return paths[:limit] if limit else paths
 
 
@@ -127,7 +133,7 @@ def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: st
 
 def format_table(report: dict) -> str:
     k = TABLE_MODES
-    columns = [f"minADE{k}", f"minFDE{k}", f"MR{k}", f"brier-minFDE{k}", "minADE1", "minFDE1", "agents"]
+    columns = [f"minADE{k}", f"minFDE{k}", f"MR{k}", f"brier-minFDE{k}", "minADE1", "minFDE1", "top1-hit", "agents"]
     header = "| model | " + " | ".join(columns) + " |"
     lines = [header, "|" + "---|" * (len(columns) + 1)]
     for name, row in report["results"].items():
