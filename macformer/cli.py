@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 from macformer import shared_data_dir
@@ -387,6 +388,30 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Files each command writes, by argument name: their folders are made before the work, so a
+# folder that cannot be made fails in one line up front, not with a traceback at the end.
+OUTPUT_FILES = {"schema": ("out",), "plot": ("out",), "predict": ("out", "plot"), "eval": ("json", "submission"), "bench": ("json",)}
+
+
+def prepare_outputs(args) -> None:
+    """Create the parent folders of the command's output files (and of the destination of `convert`)."""
+    paths = [(f"--{name}", getattr(args, name)) for name in OUTPUT_FILES.get(getattr(args, "command", None), ())]
+    if getattr(args, "command", None) == "convert":  # its folder: the destination itself is made only by a conversion that works
+        paths.append(("destination", args.destination))
+    for flag, path in paths:
+        if path is None:
+            continue
+        folder = Path(path).parent
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise ScenarioError(flag, f"cannot create the folder {folder} for {path}: {error.strerror or error}") from None
+        try:  # a real probe: permission bits do not tell (root, read-only mounts, /proc)
+            tempfile.TemporaryFile(dir=folder).close()
+        except OSError as error:
+            raise ScenarioError(flag, f"cannot write into {folder} for {path}: {error.strerror or error}") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
@@ -395,6 +420,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         args = parser.parse_args(argv)
     try:
+        prepare_outputs(args)
         args.run(args)
     except ScenarioError as error:
         print(f"error: {error}", file=sys.stderr)

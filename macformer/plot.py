@@ -1,7 +1,10 @@
 """Bird's-eye plots of a scenario, styled like the paper's qualitative figure.
 
-Lanes grey, observed history black, future ground truth red, predicted modes green with
-the most probable mode's endpoint as a blue star and its probability in the corner.
+Lanes grey, observed histories black (the focal agent's marked), the K predicted modes of
+each target in one colour per rank with their probabilities, the ground-truth future red on
+top where the window has it, a legend and a scale bar. With predictions, each panel fits its
+target (one panel per target, up to MAX_PANELS); without, the view is a square around the
+focal agent.
 """
 
 from __future__ import annotations
@@ -11,27 +14,36 @@ import numpy as np
 from macformer.data.prediction import Prediction
 from macformer.data.scenario import FOCAL_CATEGORY, SCORED_CATEGORY, Scenario
 
+VIEW_MARGIN_M = 10.0
+MODE_COLOURS = ("#1b9e77", "#7570b3", "#d95f02", "#e7298a", "#66a61e", "#e6ab02", "#a6761d", "#666666")  # by rank
+LABELLED_PROBABILITY = 0.05  # modes less likely than this get no probability label
+MAX_PANELS = 4
 
-def plot_scenario(
-    scenario: Scenario,
-    out_path,
-    predictions: dict[str, Prediction] | None = None,
-    view_radius_m: float = 60.0,
-    title: str | None = None,
-) -> None:
-    """Draw `scenario` (and optional predictions by track id) to a PNG at `out_path`."""
-    try:
-        import matplotlib
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise SystemExit("plotting needs matplotlib: pip install 'macformer[plot]'") from None
+def _view(scenario: Scenario, predictions: dict[str, Prediction], view_radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(lower-left, upper-right) corners of a square view that fits `predictions` (their modes, histories
+    and ground truth), or of the square of half width view_radius_m around the focal agent."""
+    tracks, h = scenario.tracks, scenario.num_observed
+    if predictions:
+        rows = [tracks.index(t) for t in predictions]
+        points = np.concatenate([p.trajectories.reshape(-1, 2) for p in predictions.values()]
+                                + [tracks.position[r][tracks.valid[r]] for r in rows])
+        low, high = points.min(0) - VIEW_MARGIN_M, points.max(0) + VIEW_MARGIN_M
+        center, half = (low + high) / 2, max((high - low).max() / 2, 20.0)
+        return center - half, center + half
+    focal = tracks.index(scenario.focal_track_id) if scenario.focal_track_id in tracks.ids else None
+    if focal is not None and tracks.valid[focal, :h].any():
+        center = tracks.position[focal, :h][tracks.valid[focal, :h]][-1]
+    else:
+        observed = tracks.position[:, :h][tracks.valid[:, :h]]
+        center = observed.mean(0) if len(observed) else np.zeros(2)
+    return center - view_radius_m, center + view_radius_m
 
-    predictions = predictions or {}
+
+def _draw_scene(ax, scenario: Scenario, predictions: dict[str, Prediction]) -> int:
+    """Lanes, histories, every target's ranked modes and the ground truth on top; returns the most modes drawn."""
     tracks = scenario.tracks
     h = scenario.num_observed
-    fig, ax = plt.subplots(figsize=(8, 8), dpi=120)
     for lane in scenario.lane_map.lanes.values():
         for boundary in (lane.left_boundary, lane.right_boundary):
             if len(boundary):
@@ -41,37 +53,78 @@ def plot_scenario(
     focal = tracks.index(scenario.focal_track_id) if scenario.focal_track_id in tracks.ids else None
     for i, track_id in enumerate(tracks.ids):
         history = tracks.position[i, :h][tracks.valid[i, :h]]
-        future = tracks.position[i, h:][tracks.valid[i, h:]]
         important = i == focal or tracks.categories[i] == SCORED_CATEGORY or track_id in predictions
         if len(history):
             ax.plot(history[:, 0], history[:, 1], color="black", lw=2.0 if important else 0.8, alpha=1.0 if important else 0.5, zorder=3)
             ax.scatter(history[-1, 0], history[-1, 1], color="black", s=18 if important else 6, zorder=4)
-        if len(future) and important:
-            ax.plot(future[:, 0], future[:, 1], color="red", lw=2.0, zorder=3)
+        if i == focal and len(history):
+            ax.scatter(history[-1, 0], history[-1, 1], marker="o", s=140, facecolors="none", edgecolors="red", lw=1.5, zorder=8)
+            ax.annotate("focal", history[-1], xytext=(-28, 6), textcoords="offset points", color="red", fontsize=8, zorder=8)
+        future = tracks.position[i, h:][tracks.valid[i, h:]]
+        if len(future) and important:  # the truth on top of the modes, with a white edge to stand out
+            ax.plot(future[:, 0], future[:, 1], color="white", lw=3.4, zorder=7)
+            ax.plot(future[:, 0], future[:, 1], color="red", lw=1.8, ls=(0, (3, 1.5)), zorder=7)
+            ax.scatter(future[-1, 0], future[-1, 1], marker="x", color="red", s=40, zorder=7)
 
-    corner_text = []
-    for track_id, prediction in predictions.items():
-        for mode in prediction.trajectories:
-            ax.plot(mode[:, 0], mode[:, 1], color=(0, 140 / 255, 0), lw=1.5, zorder=5)
-        best = int(np.argmax(prediction.probabilities))
-        end = prediction.trajectories[best, -1]
-        ax.scatter(end[0], end[1], marker="*", s=160, color="blue", zorder=6)
-        corner_text.append(f"{track_id}: p={prediction.probabilities[best]:.2f}")
-    if corner_text:
-        ax.text(0.02, 0.02, "\n".join(corner_text), transform=ax.transAxes, fontsize=9, color="blue", va="bottom")
+    num_modes = 0
+    for prediction in predictions.values():
+        order = np.argsort(-prediction.probabilities)  # rank 1 first, drawn last (on top)
+        num_modes = max(num_modes, len(order))
+        for rank in reversed(range(len(order))):
+            mode = order[rank]
+            path, p = prediction.trajectories[mode], float(prediction.probabilities[mode])
+            colour = MODE_COLOURS[rank % len(MODE_COLOURS)]
+            ax.plot(path[:, 0], path[:, 1], color=colour, lw=2.2 if rank == 0 else 1.3, zorder=5 + (rank == 0))
+            ax.scatter(path[-1, 0], path[-1, 1], color=colour, s=20, zorder=6)
+            if p >= LABELLED_PROBABILITY:
+                ax.annotate(f"{p:.2f}", path[-1], xytext=(4, -3), textcoords="offset points", color=colour, fontsize=7, zorder=7)
+    return num_modes
 
-    if focal is not None and tracks.valid[focal, :h].any():
-        center = tracks.position[focal, :h][tracks.valid[focal, :h]][-1]
-    else:
-        observed = tracks.position[:, :h][tracks.valid[:, :h]]
-        center = observed.mean(0) if len(observed) else np.zeros(2)
-    ax.set_xlim(center[0] - view_radius_m, center[0] + view_radius_m)
-    ax.set_ylim(center[1] - view_radius_m, center[1] + view_radius_m)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
+
+def plot_scenario(
+    scenario: Scenario,
+    out_path,
+    predictions: dict[str, Prediction] | None = None,
+    view_radius_m: float = 60.0,
+    title: str | None = None,
+) -> None:
+    """Draw `scenario` (and optional predictions by track id) to a PNG at `out_path`: one panel per
+    predicted target (up to MAX_PANELS; more share one view that fits them all)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        from matplotlib.lines import Line2D
+        from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
+    except ImportError:
+        raise SystemExit("plotting needs matplotlib: pip install 'macformer[plot]'") from None
+
+    predictions = predictions or {}
+    panels = [{t: p} for t, p in predictions.items()] if 1 < len(predictions) <= MAX_PANELS else [predictions]
+    fig, axes = plt.subplots(1, len(panels), figsize=(7 * len(panels), 7), dpi=110, squeeze=False)
+    for ax, focus in zip(axes[0], panels):
+        num_modes = _draw_scene(ax, scenario, predictions)
+        low, high = _view(scenario, focus, view_radius_m)
+        ax.set_xlim(low[0], high[0])
+        ax.set_ylim(low[1], high[1])
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        span = high[0] - low[0]
+        bar = 5.0 if span <= 60 else 10.0 if span <= 150 else 50.0
+        ax.add_artist(AnchoredSizeBar(ax.transData, bar, f"{bar:.0f} m", "lower right", pad=0.5, frameon=False, size_vertical=span / 400))
+        legend = [Line2D([], [], color="black", lw=2, label="observed history"),
+                  Line2D([], [], color="red", lw=1.8, ls=(0, (3, 1.5)), marker="x", label="ground-truth future")]
+        legend += [Line2D([], [], color=MODE_COLOURS[r % len(MODE_COLOURS)], lw=2.2 if r == 0 else 1.3,
+                          label=f"mode ranked {r + 1}" + (" (most probable)" if r == 0 else "")) for r in range(num_modes)]
+        ax.legend(handles=legend, loc="upper left", fontsize=7, framealpha=0.85)
+        if len(panels) > 1:
+            ax.set_title(f"target {next(iter(focus))}; labels: mode probabilities", fontsize=9)
+    tracks = scenario.tracks
     categories = int((tracks.categories == FOCAL_CATEGORY).sum())
-    ax.set_title(title or f"{scenario.scenario_id}  ({tracks.num_tracks} tracks, {categories} focal, {len(scenario.lane_map.lanes)} lanes)", fontsize=9)
+    fig.suptitle(title or f"{scenario.scenario_id}  ({tracks.num_tracks} tracks, {categories} focal, "
+                          f"{len(scenario.lane_map.lanes)} lanes, {len(predictions)} predicted)", fontsize=9)
     fig.tight_layout()
     fig.savefig(out_path)
     plt.close(fig)

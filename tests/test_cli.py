@@ -63,3 +63,14 @@ def test_bad_input_exits_2_with_one_clear_line(tmp_path):
     assert not (tmp_path / "out").exists()
     missing = macformer("plot", tmp_path / "nowhere", "--out", tmp_path / "x.png")
     assert missing.returncode == 2 and "nowhere" in missing.stderr
+
+
+def test_output_folders_are_made_or_refused_before_the_work(tmp_path):
+    result = macformer("schema", "--out", tmp_path / "new" / "deeper" / "schema.json")
+    assert result.returncode == 0, result.stderr
+    assert json.loads((tmp_path / "new" / "deeper" / "schema.json").read_text())["title"]
+    result = macformer("plot", AV2_FIXTURE, "--out", tmp_path / "pictures" / "x.png")
+    assert result.returncode == 0 and (tmp_path / "pictures" / "x.png").stat().st_size > 10_000, result.stderr
+    refused = macformer("convert", AV2_FIXTURE, "/proc/macformer-test.json")
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    assert refused.stderr.startswith("error: destination:") and "/proc" in refused.stderr and len(refused.stderr.splitlines()) == 1

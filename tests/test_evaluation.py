@@ -169,3 +169,19 @@ def test_history_corruption_for_the_robustness_benchmark(av2_scenario):
     noisy = corrupt_history(window, 0.0, 1.0, np.random.default_rng(0))
     moved = np.linalg.norm(noisy.tracks.position - window.tracks.position, axis=-1)  # [N, T]
     assert 0.8 < moved[:, :h][window.tracks.valid[:, :h]].mean() < 1.7 and moved[:, h:].max() == 0.0
+
+
+def test_a_folder_of_json_scenarios_is_evaluated_like_the_av2_folders(tmp_path):
+    """`macformer convert --to json` writes a folder of .json files; eval takes that folder as it is."""
+    from macformer.data import write_json
+    from macformer.evaluation.runner import evaluate, scenario_paths
+
+    sources = scenario_paths([NGSIM_VAL], limit=2)
+    for source in sources:
+        write_json(read_scenario(source), tmp_path / f"{source.name}.json")
+    paths = scenario_paths([tmp_path])
+    assert [p.name for p in paths] == [f"{s.name}.json" for s in sources]
+    from_json = evaluate([ConstantVelocity()], paths, AV1, progress=False)["results"]["baseline:cv"]
+    from_av2 = evaluate([ConstantVelocity()], sources, AV1, progress=False)["results"]["baseline:cv"]
+    assert from_json["agents"] == from_av2["agents"] == 2
+    assert from_json["minFDE6"] == pytest.approx(from_av2["minFDE6"], abs=0.02)  # JSON rounds to the centimetre

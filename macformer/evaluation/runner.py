@@ -86,12 +86,15 @@ def evaluation_targets(window, agents: str) -> list[str]:
 
 def scenario_paths(roots: list[str | Path], limit: int | None = None, split: str | None = None,
                    exclude_split: str | None = None) -> list[Path]:
-    """Scenario folders/files under roots, optionally only those in `split` or not in `exclude_split`
+    """Scenario folders (or .json files) under roots, optionally only those in `split` or not in `exclude_split`
     (macformer.data.splits), then the first `limit`."""
     paths = []
     for root in roots:
         root = Path(root)
-        paths.extend([root] if root.suffix == ".json" else iter_scenario_dirs(root))
+        if root.suffix == ".json":
+            paths.append(root)
+        else:  # AV2 scenario folders, or else the .json scenarios that `macformer convert --to json` writes
+            paths.extend(list(iter_scenario_dirs(root)) or sorted(root.glob("*.json")))
     if not paths:
         raise ScenarioError(", ".join(map(str, roots)), "holds no scenario")
     paths = splits.select(paths, split, exclude_split)
