@@ -133,7 +133,7 @@ class MacFormer(nn.Module):
             extra["anchors"], extra["velocity"] = geometry.kinematic_rollouts(
                 target_state, target_valid, heading, self.config.anchor_modes or ((0.0, 0.0, False),), self.config.future, TIMESTEP_S)
         return {
-            **extra,  # anchors [G, Bt, 1 or K, f, 2] (constant velocity first), velocity [G, Bt, 2]: each target's own, in its frame
+            **extra,  # anchors [G, Bt, 1 or K, f, 2] (the first keeps the speed), velocity [G, Bt, 2]: each target's own, in its frame
             "origin": origin,  # [G, Bt, 2]
             "heading": heading,  # [G, Bt]
             "context_agents": geometry.context_agents(agent_origin, present, origin),  # [G, Bt, A]
