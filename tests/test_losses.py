@@ -64,29 +64,31 @@ def _outputs(capture_error, couple_value):
     }, truth_xy
 
 
+def _truth(truth_xy):
+    """The ground truth of _outputs' target (heading 0, speed 0), every step valid, the target counted."""
+    future = torch.zeros(1, 1, 2, 5)
+    future[..., :2] = truth_xy
+    return future, torch.ones(1, 1, 2, dtype=torch.bool), torch.ones(1, 1, dtype=torch.bool)
+
+
 def test_capture_and_couple_terms_by_hand():
     config = MacFormerConfig(num_modes=1)
     outputs, truth_xy = _outputs(capture_error=0.5, couple_value=0.0)
-    future = torch.zeros(1, 1, 2, 5)
-    future[..., :2] = truth_xy  # heading 0, speed 0
-    valid = torch.ones(1, 1, 2, dtype=torch.bool)
-    terms = mtos_loss(outputs, future, valid, torch.ones(1, 1, dtype=torch.bool), config)
+    future, valid, mask = _truth(truth_xy)
+    terms = mtos_loss(outputs, future, valid, mask, config)
     assert terms["gmm"].item() == pytest.approx(0.0, abs=1e-6)  # the single mode is exact
     assert terms["capture"].item() == pytest.approx(0.5 * 0.5**2)  # smooth L1 below 1: 0.5 e^2
     # R_gt = [2, cos 90deg, sin 90deg] = [2, 0, 1] at both steps; R = 0 -> 4 + 0 + 1.
     assert terms["couple"].item() == pytest.approx(5.0, abs=1e-5)
     assert terms["total"].item() == pytest.approx(terms["primary"].item() + 0.125 + 5.0, abs=1e-5)
     outputs, _ = _outputs(capture_error=3.0, couple_value=0.0)
-    terms = mtos_loss(outputs, future, valid, torch.ones(1, 1, dtype=torch.bool), config)
+    terms = mtos_loss(outputs, future, valid, mask, config)
     assert terms["capture"].item() == pytest.approx(3.0 - 0.5)  # |e| - 0.5 above 1
 
 
 def test_task_switches_remove_their_terms_from_the_total():
     outputs, truth_xy = _outputs(capture_error=3.0, couple_value=1.0)
-    future = torch.zeros(1, 1, 2, 5)
-    future[..., :2] = truth_xy
-    valid = torch.ones(1, 1, 2, dtype=torch.bool)
-    mask = torch.ones(1, 1, dtype=torch.bool)
+    future, valid, mask = _truth(truth_xy)
     base = MacFormerConfig(num_modes=1)
     full = mtos_loss(outputs, future, valid, mask, base)
     only_primary = mtos_loss(outputs, future, valid, mask, base.with_(couple_loss=False, capture_loss=False))
@@ -120,10 +122,7 @@ def test_balanced_primary_terms_by_hand():
 
 def test_balanced_couple_distances_are_in_tens_of_metres():
     outputs, truth_xy = _outputs(capture_error=0.0, couple_value=0.0)
-    future = torch.zeros(1, 1, 2, 5)
-    future[..., :2] = truth_xy
-    valid = torch.ones(1, 1, 2, dtype=torch.bool)
-    mask = torch.ones(1, 1, dtype=torch.bool)
+    future, valid, mask = _truth(truth_xy)
     paper = mtos_loss(outputs, future, valid, mask, MacFormerConfig(num_modes=1))
     balanced = mtos_loss(outputs, future, valid, mask, MacFormerConfig(num_modes=1, losses="balanced"))
     # R = 0 against R_gt = [2 m, cos, sin] of the vector from the segment (2 m to the left: [2, 0, 1]).
