@@ -21,14 +21,19 @@ def _lead(values: Tensor, ndim: int) -> Tensor:
     return values.reshape(values.shape[:2] + (1,) * (ndim - 3) + (values.shape[2],))
 
 
+def latest_state(agent_history: Tensor, agent_valid: Tensor) -> tuple[Tensor, Tensor]:
+    """Each agent's last observed step [G, B] (-1 if never observed) and its state there [G, B, 5]
+    (step 0's if never observed), from agent_history [G, B, h, 5] and agent_valid [G, B, h]."""
+    steps = torch.arange(agent_valid.shape[-1], device=agent_valid.device)
+    last = torch.where(agent_valid, steps, -1).max(dim=-1).values  # [G, B]
+    index = last.clamp(min=0)[..., None, None].expand(-1, -1, 1, agent_history.shape[-1])
+    return last, torch.gather(agent_history, 2, index)[:, :, 0]
+
+
 def agent_frames(agent_history: Tensor, agent_valid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """origin [G, B, 2], heading [G, B], present [G, B] from agent_history [G, B, h, 5], agent_valid [G, B, h]."""
-    h = agent_valid.shape[-1]
-    steps = torch.arange(h, device=agent_valid.device)
-    last = torch.where(agent_valid, steps, -1).max(dim=-1).values  # [G, B], -1 if never observed
+    last, state = latest_state(agent_history, agent_valid)  # [G, B], [G, B, 5]
     present = last >= 0
-    index = last.clamp(min=0)[..., None, None].expand(-1, -1, 1, agent_history.shape[-1])
-    state = torch.gather(agent_history, 2, index)[:, :, 0]  # [G, B, 5]
     origin = state[..., :2].masked_fill(~present[..., None], 0.0)
     heading = state[..., 2].masked_fill(~present, 0.0)
     return origin, heading, present
@@ -153,9 +158,7 @@ def kinematic_rollouts(
     """
     h = target_valid.shape[-1]
     steps = torch.arange(h, device=target_valid.device)
-    last = torch.where(target_valid, steps, -1).max(dim=-1).values  # [G, B]
-    index = last.clamp(min=0)[..., None, None].expand(-1, -1, 1, target_history.shape[-1])
-    state = torch.gather(target_history, 2, index)[:, :, 0]  # [G, B, 5]
+    last, state = latest_state(target_history, target_valid)  # [G, B], [G, B, 5]
     velocity = rotate_into(state[..., 3:5], heading)  # [G, B, 2] in the target's frame
     speed = torch.linalg.vector_norm(velocity, dim=-1)  # [G, B]
     direction = torch.where(speed > MOVING_SPEED_MPS, torch.atan2(velocity[..., 1], velocity[..., 0]), torch.zeros_like(speed))
