@@ -53,6 +53,19 @@ def samples_of_scenario(path: Path, protocol_name: str, targets: str) -> list[di
     return samples
 
 
+def repeated_indices(manifest: dict, repeats: list[int] | None) -> np.ndarray:
+    """The sample indices of one training epoch: every sample of --data folder i, repeats[i] times."""
+    if not repeats:
+        return np.arange(manifest["samples"])
+    counts = manifest.get("samples_per_folder")
+    if counts is None:
+        raise ValueError("this cache predates per-folder sample counts, so --repeat cannot apply; use another --cache folder")
+    if len(repeats) != len(counts):
+        raise ValueError(f"--repeat gives {len(repeats)} counts for {len(counts)} --data folders; give one per folder")
+    folder = np.repeat(np.arange(len(counts)), counts)  # [n] the --data folder of each sample
+    return np.repeat(np.arange(len(folder)), np.asarray(repeats)[folder])
+
+
 def _write_shard(path: Path, samples: list[dict]) -> None:
     arrays = {name: np.concatenate([s[name] for s in samples]) for name in ARRAYS}
     arrays["agent_offsets"] = np.cumsum([0] + [len(s["agent_history"]) for s in samples])
@@ -75,10 +88,14 @@ def build_cache(data: list[str | Path], cache: Path, protocol: str, targets: str
         raise ValueError(f"{cache} holds a cache built with other settings ({manifest['settings']}); use another --cache folder")
     cache.mkdir(parents=True, exist_ok=True)
     paths = scenario_paths(data, limit, exclude_split=exclude_split)
+    folders = [Path(d).resolve() for d in data]
+    folder_of_path = [next(i for i, f in enumerate(folders) if p.resolve().is_relative_to(f)) for p in paths]
+    samples_per_folder = [0] * len(folders)  # samples stay in --data order, so these counts say where each came from
     buffer, shards, count = [], [], 0
     with ProcessPoolExecutor(max_workers=workers) as pool:
         results = pool.map(samples_of_scenario, paths, [protocol] * len(paths), [targets] * len(paths), chunksize=16)
-        for samples in tqdm(results, total=len(paths), desc=f"cache {cache.name}", unit="scenario"):
+        for folder, samples in zip(folder_of_path, tqdm(results, total=len(paths), desc=f"cache {cache.name}", unit="scenario")):
+            samples_per_folder[folder] += len(samples)
             buffer.extend(samples)
             if len(buffer) >= SHARD_SIZE:
                 shards.append(f"shard-{len(shards):04d}.npz")
@@ -89,7 +106,8 @@ def build_cache(data: list[str | Path], cache: Path, protocol: str, targets: str
         shards.append(f"shard-{len(shards):04d}.npz")
         _write_shard(cache / shards[-1], buffer)
         count += len(buffer)
-    manifest = {"settings": settings, "scenarios": len(paths), "samples": count, "shards": shards}
+    manifest = {"settings": settings, "scenarios": len(paths), "samples": count, "samples_per_folder": samples_per_folder,
+                "shards": shards}
     manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
 

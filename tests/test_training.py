@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from conftest import NGSIM_TRAIN, NGSIM_VAL
-from macformer.model.dataset import Augmentation, SampleSet, build_cache, collate, samples_of_scenario
+from macformer.model.dataset import Augmentation, SampleSet, build_cache, collate, repeated_indices, samples_of_scenario
+from macformer.model.train import Trainer, build_parser
 from macformer.model.train import main as train_main
 
 COMMON = ["--data", str(NGSIM_TRAIN), "--val", str(NGSIM_VAL), "--targets", "scored", "--limit", "2", "--dim", "16",
@@ -44,6 +45,34 @@ def test_cache_round_trip(cache):
     assert build_cache([NGSIM_TRAIN], cache / "train", "av1", "scored", workers=1, limit=2)["samples"] == len(samples)
     with pytest.raises(ValueError, match="other settings"):
         build_cache([NGSIM_TRAIN], cache / "train", "av1", "focal", workers=1, limit=2)
+
+
+def test_repeat_weights_each_data_folder(tmp_path):
+    first, second = sorted(NGSIM_TRAIN.iterdir())[:2]  # two scenario folders as two --data folders
+    manifest = build_cache([first, second], tmp_path / "train", "av1", "scored", workers=1)
+    a, b = manifest["samples_per_folder"]
+    assert a == len(samples_of_scenario(first, "av1", "scored")) and a + b == manifest["samples"]
+    epoch = repeated_indices(manifest, [3, 1])
+    np.testing.assert_array_equal(np.bincount(epoch, minlength=a + b), [3] * a + [1] * b)
+    np.testing.assert_array_equal(repeated_indices(manifest, None), np.arange(a + b))
+    with pytest.raises(ValueError, match="one per folder"):
+        repeated_indices(manifest, [2])
+    with pytest.raises(ValueError, match="predates"):
+        repeated_indices({"samples": a + b}, [3, 1])
+
+
+def test_epoch_batches_group_similar_sizes_and_cover_every_sample():
+    """Batches pad to their largest sample: bucketed batches hold few padded agent slots, and the epoch
+    still holds every sample exactly once."""
+    rng = np.random.default_rng(0)
+    agents = rng.integers(1, 40, 3200)  # [n] agents per sample
+    fake_set = SampleSet({}, np.concatenate([[0], np.cumsum(agents)]), np.zeros(3201, np.int64))
+    args = build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", "--batch-size", "32", "--dim", "8"])
+    batches = Trainer(args, fake_set, fake_set, rank=0, world=1)._epoch_batches(0)  # [100, 32]
+    np.testing.assert_array_equal(np.sort(batches.ravel()), np.arange(3200))
+    padded = lambda b: (agents[b].max(1) * b.shape[1]).sum() / agents[b].sum()
+    mixed = np.random.default_rng(0).permutation(3200).reshape(100, 32)
+    assert padded(batches) < 1.1 < 1.5 < padded(mixed)
 
 
 def test_collate_pads_and_augmentation_keeps_targets_observed(cache):
