@@ -29,7 +29,7 @@ from macformer.model.checkpoint import load_checkpoint
 from macformer.model.layers import standard_onnx_attention
 from macformer.model.macformer import MacFormer
 from macformer.runtime.batching import PackedBatch, pack_batches
-from macformer.runtime.contract import AGENT_STATE, POINT_ATTRIBUTES, input_specs, output_specs
+from macformer.runtime.contract import AGENT_STATE, FORMAT, POINT_ATTRIBUTES, input_specs, output_specs
 from macformer.runtime.predictor import weights_sha256
 
 OPSET = 18  # dynamo writes 18 even when asked for 17; 23 emits an Attention op onnxruntime 1.32 rejects
@@ -37,25 +37,36 @@ ATOL = 1e-4
 
 
 class GraphModule(nn.Module):
-    """The exported graph: one 32-agent scene in, joint predictions for all 32 slots out.
+    """The exported graph: one 32-agent scene in, predictions for the slots in target_mask out.
 
-    Only the occupied slots (observed at least once) enter the network, as targets and as
-    context: the answers are exactly those of all 32 slots (empty slots are masked
-    everywhere), and empty slots get zeros. A scene with 18 agents costs about 18/32 of a
-    full one.
+    Only the occupied slots (observed at least once) enter the network as context, and
+    only the occupied targets among them are predicted: each target is its own
+    agent-centric pass, so a target's answer is exactly that of the all-targets call, and
+    one target costs about 1/32 of 32. Other slots get zeros.
     """
 
     def __init__(self, model: MacFormer):
         super().__init__()
         self.model = model
 
-    def forward(self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor) -> tuple[Tensor, Tensor]:
-        first = torch.arange(agent_valid.shape[0], device=agent_valid.device) == 0  # an empty scene still predicts one slot
-        slots = torch.nonzero(agent_valid.any(dim=-1) | first)[:, 0]  # [Bt]: occupied slots, a dynamic size in the graph
-        out = self.model(agent_history[slots][None], agent_valid[slots][None], lane_points[None], lane_valid[None])  # joint, Bt agents
-        trajectories = out["trajectories"].new_zeros((agent_valid.shape[0],) + out["trajectories"].shape[2:])  # [32, K, f, 2]
-        probabilities = out["probabilities"].new_zeros((agent_valid.shape[0], out["probabilities"].shape[-1]))  # [32, K]
-        return trajectories.index_copy(0, slots, out["trajectories"][0]), probabilities.index_copy(0, slots, out["probabilities"][0])
+    def forward(self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor,
+                target_mask: Tensor) -> tuple[Tensor, Tensor]:
+        occupied = agent_valid.any(dim=-1)  # [32]
+        first = torch.arange(occupied.shape[0], device=occupied.device) == 0
+        predicted = target_mask & occupied  # [32]
+        # With no target (an empty scene, or an empty mask) slot 0 still runs, so no tensor is
+        # empty, and its answer is zeroed below.
+        run = predicted | (first & ~predicted.any())  # [32]
+        context = torch.nonzero(occupied | run)[:, 0]  # [Bc]: context slots, a dynamic size in the graph
+        targets = torch.nonzero(run)[:, 0]  # [Bt]
+        position = torch.cumsum((occupied | run).long(), dim=0) - 1  # [32]: each slot's row among the context slots
+        out = self.model(agent_history[context][None], agent_valid[context][None], lane_points[None], lane_valid[None],
+                         target_slots=position[targets][None])
+        keep = predicted[targets].to(out["trajectories"].dtype)  # [Bt]: 0 for the stand-in slot 0
+        trajectories = out["trajectories"].new_zeros((occupied.shape[0],) + out["trajectories"].shape[2:])  # [32, K, f, 2]
+        probabilities = out["probabilities"].new_zeros((occupied.shape[0], out["probabilities"].shape[-1]))  # [32, K]
+        return (trajectories.index_copy(0, targets, out["trajectories"][0] * keep[:, None, None, None]),
+                probabilities.index_copy(0, targets, out["probabilities"][0] * keep[:, None]))
 
 
 def metadata(model: MacFormer, checkpoint: Path, sha256: str, recorded: dict | None = None) -> dict[str, str]:
@@ -65,7 +76,7 @@ def metadata(model: MacFormer, checkpoint: Path, sha256: str, recorded: dict | N
     training = {key: recorded[key] for key in ("step", "best_validation_minFDE", "training") if (recorded or {}).get(key) is not None}
     return {
         "macformer.training": json.dumps(training),
-        "macformer.format": "macformer-onnx/1",
+        "macformer.format": FORMAT,
         "macformer.model_version": f"{checkpoint.stem}@{__version__}",
         "macformer.protocol": protocol.name,
         "macformer.history": str(protocol.history),
@@ -80,7 +91,8 @@ def metadata(model: MacFormer, checkpoint: Path, sha256: str, recorded: dict | N
 
 
 def example_batch(protocol) -> PackedBatch:
-    """A small real-shaped scene for tracing: three agents on a two-lane road."""
+    """A small real-shaped scene for tracing: three agents on a two-lane road, two of them targets
+    (so the trace keeps the number of targets apart from the number of context agents)."""
     from macformer.data.scenario import LaneMap, LaneSegment, Scenario, Tracks
 
     t = protocol.num_timesteps
@@ -92,7 +104,7 @@ def example_batch(protocol) -> PackedBatch:
     lanes = {i: LaneSegment(i, np.array([[-50.0, 3.5 * (i - 1), 0], [150.0, 3.5 * (i - 1), 0]]), np.zeros((0, 3)), np.zeros((0, 3)))
              for i in (1, 2)}
     scenario = Scenario("example", tracks, protocol.history, LaneMap(lanes), "a0")
-    return pack_batches(scenario)[0]
+    return pack_batches(scenario, targets=["a0", "a1"])[0]
 
 
 @contextlib.contextmanager
@@ -182,6 +194,23 @@ def _validate(graph: GraphModule, onnx_path: Path, batches: list[PackedBatch], r
         report.checks.append(f"[{'✓' if close else 'x'}] \"{name}\" values close (atol {ATOL}): max difference {difference:.2e}")
         report.passed &= close
     report.max_difference = worst
+    alone = max(_target_alone_difference(session, batch) for batch in batches)
+    report.checks.append(f"[{'✓' if alone <= ATOL else 'x'}] a target predicted alone gets its answer in the full call "
+                         f"(atol {ATOL}): max difference {alone:.2e}")
+    report.passed &= alone <= ATOL
+
+
+def _target_alone_difference(session, batch: PackedBatch) -> float:
+    """Largest difference between the first target's outputs predicted alone and with every target;
+    also checks that the slots left out of target_mask come back as zeros."""
+    inputs = batch.graph_inputs()
+    together = session.run(None, inputs)
+    mask = np.zeros_like(inputs["target_mask"])
+    mask[0] = True
+    alone = session.run(None, {**inputs, "target_mask": mask})
+    differences = [np.abs(a[0] - b[0]).max() for a, b in zip(alone, together)]
+    differences += [np.abs(a[1:]).max() for a in alone]  # zeros elsewhere
+    return float(max(differences))
 
 
 _TRITON_TYPES = {"float32": "TYPE_FP32", "bool": "TYPE_BOOL"}

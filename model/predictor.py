@@ -27,7 +27,7 @@ class TorchPredictor:
         out = {}
         for batch in pack_batches(window, targets):
             slots = np.flatnonzero(batch.is_target)
-            inputs = [torch.from_numpy(x)[None].to(self.device) for x in batch.graph_inputs().values()]
+            inputs = [torch.from_numpy(x)[None].to(self.device) for x in batch.scene_inputs().values()]
             result = self.model(*inputs, target_slots=torch.from_numpy(slots)[None].to(self.device))
             trajectories = result["trajectories"][0].double().cpu().numpy() + batch.origin  # [Bt, K, f, 2] world
             probabilities = result["probabilities"][0].double().cpu().numpy()

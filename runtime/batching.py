@@ -41,13 +41,18 @@ class PackedBatch:
     is_target: np.ndarray  # [32] bool: slots whose predictions were asked for
     lane_segment_index: np.ndarray  # [S] int64: row in the map's LaneSegments, -1 for empty
 
-    def graph_inputs(self) -> dict[str, np.ndarray]:
+    def scene_inputs(self) -> dict[str, np.ndarray]:
+        """The scene arrays, in the PyTorch model's argument order (it takes target slots apart)."""
         return {
             "agent_history": self.agent_history,
             "agent_valid": self.agent_valid,
             "lane_points": self.lane_points,
             "lane_valid": self.lane_valid,
         }
+
+    def graph_inputs(self) -> dict[str, np.ndarray]:
+        """The contract's inputs: the scene plus which slots to predict (the others are context only)."""
+        return {**self.scene_inputs(), "target_mask": self.is_target}
 
 
 def observed_tracks(window: Scenario) -> np.ndarray:

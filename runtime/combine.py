@@ -42,6 +42,7 @@ class Placement:
 
     agents: slice  # its agent slots in the call
     shift: np.ndarray  # [2] added to its packing-frame x, y
+    targets: np.ndarray  # [agents] bool: which of them are predicted (the other rows are zeros)
 
 
 def _x_extent(batch: PackedBatch) -> tuple[float, float]:
@@ -73,9 +74,10 @@ def combine(batches: list[PackedBatch]) -> tuple[dict[str, np.ndarray], list[Pla
         points[..., :2] += np.where(batch.lane_valid[:lanes, :, None], shift, 0.0).astype(points.dtype)
         inputs["agent_history"][agent_start : agent_start + agents] = history
         inputs["agent_valid"][agent_start : agent_start + agents] = batch.agent_valid[:agents]
+        inputs["target_mask"][agent_start : agent_start + agents] = batch.is_target[:agents]
         inputs["lane_points"][lane_start : lane_start + lanes] = points
         inputs["lane_valid"][lane_start : lane_start + lanes] = batch.lane_valid[:lanes]
-        placements.append(Placement(slice(agent_start, agent_start + agents), shift))
+        placements.append(Placement(slice(agent_start, agent_start + agents), shift, batch.is_target[:agents].copy()))
         agent_start, lane_start = agent_start + agents, lane_start + lanes
     return inputs, placements
 
@@ -88,7 +90,8 @@ def split(outputs: list[np.ndarray], placements: list[Placement]) -> list[list[n
         n = placement.agents.stop - placement.agents.start
         own_trajectories = np.zeros_like(trajectories)
         own_probabilities = np.zeros_like(probabilities)
-        own_trajectories[:n] = trajectories[placement.agents] - placement.shift.astype(trajectories.dtype)
+        moved = trajectories[placement.agents] - placement.shift.astype(trajectories.dtype)  # [n, K, f, 2]
+        own_trajectories[:n] = np.where(placement.targets[:, None, None, None], moved, 0.0)
         own_probabilities[:n] = probabilities[placement.agents]
         scenes.append([own_trajectories, own_probabilities])
     return scenes

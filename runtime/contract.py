@@ -13,6 +13,7 @@ import numpy as np
 
 from macformer.data.protocol import Protocol
 
+FORMAT = "macformer-onnx/2"  # the graph's contract version; 2 added target_mask (graphs of /1 predict every slot)
 NUM_AGENTS = 32  # fixed joint-prediction batch: B = N_a + 1
 NUM_LANE_SLOTS = 512  # S: lane segments in the scene pool, shared by the 32 agents
 SEGMENTS_PER_AGENT = 128  # N_m: nearest segments each agent sees (selected in the graph)
@@ -86,6 +87,8 @@ def input_specs(protocol: Protocol) -> tuple[TensorSpec, ...]:
             "lane-segment pool, POINT_ATTRIBUTES per point, packing frame",
         ),
         TensorSpec("lane_valid", (NUM_LANE_SLOTS, POINTS_PER_SEGMENT), "bool", "point exists; an all-False row is an empty slot"),
+        TensorSpec("target_mask", (NUM_AGENTS,), "bool",
+                   "predict this slot; other occupied slots are context only (their output rows are zeros, and cost nothing)"),
     )
 
 

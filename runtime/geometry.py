@@ -142,7 +142,7 @@ def relative_motions(
 
 
 def agent_centric_features(agent_history: np.ndarray, agent_valid: np.ndarray, lane_points: np.ndarray, lane_valid: np.ndarray) -> dict:
-    """Everything the encoder sees, from the four graph inputs (see contract.input_specs)."""
+    """Everything the encoder sees, from the four scene inputs of the graph (see contract.input_specs)."""
     origin, heading = agent_frames(agent_history, agent_valid)
     present = agent_valid.any(axis=1)  # [B]
     index, selected = select_segments(lane_points, lane_valid, origin, present)

@@ -26,7 +26,7 @@ from macformer.data.prediction import Prediction
 from macformer.data.protocol import cut_window, get_protocol
 from macformer.data.scenario import TIMESTEP_S, Scenario
 from macformer.runtime.batching import PackedBatch, pack_batches
-from macformer.runtime.contract import input_specs, output_specs
+from macformer.runtime.contract import FORMAT, input_specs, output_specs
 from macformer.runtime.lanes import LaneSegments
 
 PROVIDERS = {
@@ -118,6 +118,10 @@ class Predictor:
         missing = [key for key in REQUIRED_METADATA if key not in self.metadata]
         if missing:
             raise ModelError(f"{path}: not a MacFormer export (metadata {missing} missing)")
+        if self.metadata["macformer.format"] != FORMAT:
+            raise ModelError(f"{path}: exported for contract {self.metadata['macformer.format']}, this runtime speaks {FORMAT} "
+                             "(its target_mask input computes only the agents asked for); re-export the checkpoint: "
+                             f"macformer export --checkpoint CHECKPOINT --out {path.name}")
         self.protocol = get_protocol(self.metadata["macformer.protocol"])
         self.num_modes = int(self.metadata["macformer.num_modes"])
         self.name = f"onnx:{path.name}"

@@ -156,6 +156,48 @@ def test_predictor_matches_pytorch_in_world_frame(exported):
     np.testing.assert_allclose(result.predictions["138951"].trajectories, trajectories[0].double().numpy() + batch.origin, atol=1e-3)
 
 
+@pytest.mark.parametrize("scene", ["av2-fixture", "ngsim-dense"])
+def test_targets_alone_get_their_answers_of_the_full_call(exported, scene):
+    """target_mask: each target's outputs are those of the all-targets call; other rows are zeros."""
+    import onnxruntime as ort
+
+    _, report = exported
+    path = AV2_FIXTURE if scene == "av2-fixture" else NGSIM_VAL / "ngsim-lankershim-1_2_t-1-1432-000"
+    window = cut_window(read_scenario(path), AV1)
+    occupied = [window.tracks.ids[i] for i in pack_batches(window)[0].track_index if i >= 0]
+    (batch,) = pack_batches(window, targets=occupied)  # every occupied slot a target
+    assert batch.is_target.sum() == len(occupied) >= 2
+    session = ort.InferenceSession(str(report.path), providers=["CPUExecutionProvider"])
+    full = session.run(None, batch.graph_inputs())
+    assert np.abs(full[0][: len(occupied)]).sum(axis=(1, 2, 3)).min() > 0  # every target answered
+    for chosen in ([0], [1], [0, len(occupied) - 1], list(range(0, len(occupied), 3))):
+        mask = np.zeros(32, bool)
+        mask[chosen] = True
+        subset = session.run(None, {**batch.graph_inputs(), "target_mask": mask})
+        for got, expected in zip(subset, full):
+            np.testing.assert_allclose(got[mask], expected[mask], atol=1e-5)
+            assert not got[~mask].any()
+    nothing = session.run(None, {**batch.graph_inputs(), "target_mask": np.zeros(32, bool)})
+    assert not any(out.any() for out in nothing)
+
+
+def test_predictor_computes_only_the_targets_asked_for(exported):
+    """A focal-only request gets the focal row of the call that predicts its whole packed scene."""
+    from macformer.runtime.predictor import Predictor
+
+    _, report = exported
+    predictor = Predictor(report.path)
+    scenario = read_scenario(NGSIM_VAL / "ngsim-lankershim-1_2_t-1-1432-000")
+    focal = scenario.focal_track_id
+    alone = predictor.predict(scenario, targets=[focal])
+    assert set(alone.predictions) == {focal}
+    (batch,) = pack_batches(cut_window(scenario, AV1), targets=[focal])
+    assert batch.is_target.sum() == 1 and (batch.track_index >= 0).sum() > 20  # context agents, not predicted
+    trajectories, probabilities = predictor.run_inputs({**batch.graph_inputs(), "target_mask": batch.track_index >= 0})
+    np.testing.assert_allclose(alone.predictions[focal].trajectories, trajectories[0] + batch.origin, atol=1e-4)
+    np.testing.assert_allclose(alone.predictions[focal].probabilities, probabilities[0], atol=1e-5)
+
+
 def test_more_than_32_targets(exported):
     from macformer.runtime.predictor import Predictor
 
@@ -186,6 +228,11 @@ def test_bad_model_files_are_refused(exported, tmp_path):
     onnx.save(model, str(tmp_path / "tampered.onnx"))
     with pytest.raises(ModelError, match="sha256"):
         Predictor(tmp_path / "tampered.onnx")
+    older = onnx.load(str(report.path))
+    next(p for p in older.metadata_props if p.key == "macformer.format").value = "macformer-onnx/1"
+    onnx.save(older, str(tmp_path / "older.onnx"))
+    with pytest.raises(ModelError, match="contract macformer-onnx/1.*target_mask.*re-export.*macformer export --checkpoint"):
+        Predictor(tmp_path / "older.onnx")
     del model.metadata_props[:]
     onnx.save(model, str(tmp_path / "plain.onnx"))
     with pytest.raises(ModelError, match="not a MacFormer export"):

@@ -24,7 +24,7 @@ ATTR = {name: i for i, name in enumerate(POINT_ATTRIBUTES)}
 
 def _features(window, dtype=np.float64, targets=None):
     batches = pack_batches(window, targets=targets, dtype=dtype)
-    return batches, [agent_centric_features(**b.graph_inputs()) for b in batches]
+    return batches, [agent_centric_features(**b.scene_inputs()) for b in batches]
 
 
 # --- protocols ------------------------------------------------------------------------

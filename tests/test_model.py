@@ -20,7 +20,7 @@ TINY = MacFormerConfig(dim=16, heads=4, attention_dim=16, ffn_multiplier=2, num_
 
 def _inputs(window, targets=None):
     (batch,) = pack_batches(window, targets=targets)[:1]
-    return batch, [torch.from_numpy(x)[None] for x in batch.graph_inputs().values()]
+    return batch, [torch.from_numpy(x)[None] for x in batch.scene_inputs().values()]
 
 
 @pytest.fixture(scope="module")
@@ -148,9 +148,9 @@ def test_stack_attention_has_two_cross_and_four_self_layers():
 def test_torch_geometry_matches_the_numpy_reference(av2_scenario, source):
     scenario = av2_scenario if source == "av2" else read_scenario(sorted(NGSIM_VAL.iterdir())[3])
     batch = pack_batches(cut_window(scenario, AV1))[0]
-    reference = agent_centric_features(**batch.graph_inputs())
+    reference = agent_centric_features(**batch.scene_inputs())
     model = MacFormer(preset("S"))
-    inputs = [torch.from_numpy(x)[None] for x in batch.graph_inputs().values()]
+    inputs = [torch.from_numpy(x)[None] for x in batch.scene_inputs().values()]
     geo = model.coupled_inputs(*inputs, target_slots=torch.arange(32)[None])
     torch.testing.assert_close(geo["motion"][0], torch.as_tensor(reference["motion"]), atol=1e-4, rtol=1e-5)
     np.testing.assert_array_equal(geo["context_agents"][0].numpy(), reference["context_agents"])
@@ -243,7 +243,7 @@ def test_agents_beyond_the_context_radius_do_not_change_a_prediction(av1_window)
     """A target attends only to agents within MAP_RADIUS_M of it (what training samples hold)."""
     model = MacFormer(TINY).eval()
     batch, inputs = _inputs(av1_window)
-    origin = torch.from_numpy(agent_centric_features(**batch.graph_inputs())["origin"])  # [32, 2]
+    origin = torch.from_numpy(agent_centric_features(**batch.scene_inputs())["origin"])  # [32, 2]
     far = torch.linalg.vector_norm(origin - origin[0], dim=-1) > 50.0  # [32]
     assert far.any() and not far.all()
     with torch.no_grad():
