@@ -38,7 +38,7 @@ from macformer.export.variants import quantize_int8
 from macformer.model.checkpoint import load_checkpoint, save_checkpoint
 from macformer.model.config import preset
 from macformer.model.macformer import MacFormer, count_parameters
-from macformer.runtime.batching import pack_batches
+from macformer.runtime.batching import PackedBatch, pack_batches
 from macformer.runtime.latency import allocator, summarize
 from macformer.runtime.predictor import Predictor
 
@@ -91,13 +91,14 @@ def graph_flops(graph: torch.nn.Module, inputs: tuple) -> int:
     return counter.get_total_flops()
 
 
-def scene_size(model: MacFormer, inputs: dict) -> dict:
-    """What the graph computes for this scene: occupied agent slots and segment slots used (M <= 128)."""
-    tensors = [torch.from_numpy(x)[None] for x in inputs.values()]
-    occupied = int(inputs["agent_valid"].any(-1).sum())
+def scene_size(model: MacFormer, batch: PackedBatch) -> dict:
+    """What the graph computes for this scene: occupied agent slots, targets, and segment slots used (M <= 128)."""
+    tensors = [torch.from_numpy(x)[None] for x in batch.scene_inputs().values()]
+    targets = torch.from_numpy(np.flatnonzero(batch.is_target))[None]
     with torch.no_grad():
-        segments = model.coupled_inputs(*tensors, torch.arange(32)[None])["map_valid"].shape[2]
-    return {"occupied_agent_slots": occupied, "segment_slots_used": segments}
+        segments = model.coupled_inputs(*tensors, targets)["map_valid"].shape[2]
+    return {"occupied_agent_slots": int(batch.agent_valid.any(-1).sum()), "targets": int(batch.is_target.sum()),
+            "segment_slots_used": segments}
 
 
 def measure_model(checkpoint: Path, workdir: Path, batches: dict, runs: int, threads: int, label: str) -> dict:
@@ -123,7 +124,7 @@ def measure_model(checkpoint: Path, workdir: Path, batches: dict, runs: int, thr
         for name, predictor in predictors.items():
             engines[name] = time_call(lambda predictor=predictor, inputs=inputs: predictor.run_inputs(inputs), runs)
         flops = graph_flops(graph, tensors)
-        scenes[scene] = {**scene_size(model, inputs), "engines": engines, "graph_gflop": flops / 1e9,
+        scenes[scene] = {**scene_size(model, batch), "engines": engines, "graph_gflop": flops / 1e9,
                          "onnxruntime_gflops": flops / (engines[best]["p50_ms"] / 1e3) / 1e9,
                          "ratio_onnxruntime_over_torch_p50": engines[best]["p50_ms"] / engines["torch_eager"]["p50_ms"],
                          "ratio_int8_over_fp32_p50": engines[f"int8_{threads}_threads"]["p50_ms"] / engines[best]["p50_ms"]}

@@ -209,30 +209,33 @@ def cmd_bench(args) -> None:
 
     from macformer.runtime.latency import allocator, measure
 
-    predictor = _load_predictor(args)
-    windows = _bench_windows(predictor.protocol)
-    report = {"model": str(predictor.path), "provider": predictor.providers[0], "fallback": predictor.fallback,
-              "threads": args.threads, "runs": args.runs, "scenarios": len(windows),
-              "machine": f"{platform.machine()}, {os.cpu_count()} cores", "allocator": allocator(),
-              "onnxruntime": measure(lambda batch: predictor.run_inputs(batch.graph_inputs()), windows, args.runs)}
-    rows = [("onnxruntime", report["onnxruntime"])]
-    if args.vs == "torch":
-        import torch
-
+    if args.vs == "torch":  # checked before the onnxruntime run, not after it
+        if not args.checkpoint:
+            raise ScenarioError("--checkpoint", "--vs torch needs the PyTorch checkpoint the ONNX file was exported from")
+        try:
+            import torch
+        except ImportError:
+            raise SystemExit("error: --vs torch runs the PyTorch model: pip install 'macformer[train]'") from None
         from macformer.export.onnx_export import GraphModule
         from macformer.model.checkpoint import load_checkpoint
 
         if args.threads:
             torch.set_num_threads(args.threads)
-        if not args.checkpoint:
-            raise ScenarioError("--checkpoint", "--vs torch needs the PyTorch checkpoint the ONNX file was exported from")
         graph = GraphModule(load_checkpoint(args.checkpoint)[0]).eval()
-
+    predictor = _load_predictor(args)
+    windows = _bench_windows(predictor.protocol)
+    report = {"model": str(predictor.path), "provider": predictor.providers[0], "fallback": predictor.fallback,
+              "threads": args.threads, "runs": args.runs, "scenarios": len(windows), "targets": args.targets,
+              "machine": f"{platform.machine()}, {os.cpu_count()} cores", "allocator": allocator(),
+              "onnxruntime": measure(lambda batch: predictor.run_inputs(batch.graph_inputs()), windows, args.runs,
+                                     targets=args.targets)}
+    rows = [("onnxruntime", report["onnxruntime"])]
+    if args.vs == "torch":
         def torch_run(batch):
             with torch.no_grad():
                 return graph(*(torch.from_numpy(x) for x in batch.graph_inputs().values()))
 
-        report["torch"] = measure(torch_run, windows, args.runs)
+        report["torch"] = measure(torch_run, windows, args.runs, targets=args.targets)
         report["inference_p50_ratio_onnxruntime_over_torch"] = report["onnxruntime"]["inference"]["p50_ms"] / report["torch"]["inference"]["p50_ms"]
         rows.append(("torch eager", report["torch"]))
     print("| engine | stage | p50 ms | p90 ms | p95 ms | p99 ms |")
@@ -242,7 +245,8 @@ def cmd_bench(args) -> None:
             r = result[stage]
             print(f"| {engine} | {stage} | {r['p50_ms']:.1f} | {r['p90_ms']:.1f} | {r['p95_ms']:.1f} | {r['p99_ms']:.1f} |")
     for engine, result in rows:
-        print(f"{engine}: {result['throughput_agents_per_s']:.1f} agents/s (32-agent calls)")
+        print(f"{engine}: {result['throughput_targets_per_s']:.1f} predicted agents/s "
+              f"({result['targets_per_call_p50']:.0f} targets per call, p50)")
     if "inference_p50_ratio_onnxruntime_over_torch" in report:
         print(f"onnxruntime / torch inference p50: {report['inference_p50_ratio_onnxruntime_over_torch']:.2f}")
     if args.json:
@@ -367,6 +371,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--runs", type=int, default=20)
     bench.add_argument("--vs", choices=("torch",), help="also time PyTorch eager on the same inputs")
     bench.add_argument("--checkpoint", help="the PyTorch checkpoint for --vs torch")
+    bench.add_argument("--targets", choices=("scored", "focal", "all"), default="scored",
+                       help="agents each call predicts (the others are context): focal + scored (default), the focal "
+                            "agent alone, or every agent in the call")
     bench.add_argument("--json", help="write the report to this JSON file")
     bench.set_defaults(run=cmd_bench)
 

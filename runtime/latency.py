@@ -29,20 +29,33 @@ def summarize(seconds: list[float]) -> dict[str, float]:
     return {f"p{p}_ms": float(np.percentile(values, p)) for p in PERCENTILES} | {"mean_ms": float(values.mean()), "runs": len(values)}
 
 
+def bench_targets(window: Scenario, targets: str) -> list[str] | None:
+    """The targets a benchmark predicts in a window: "scored" (focal + scored, the default), "focal"
+    (the focal agent alone where the window has one) or "all" (every slot of the default call)."""
+    if targets == "focal" and window.focal_track_id is not None:
+        return [window.focal_track_id]
+    if targets == "all":
+        return [window.tracks.ids[i] for i in pack_batches(window)[0].track_index if i >= 0]
+    return None
+
+
 def measure(run: Callable[[PackedBatch], object], windows: list[Scenario], runs: int, warmup: int = 2,
-            postprocess: Callable[[PackedBatch, object], object] | None = None) -> dict:
+            postprocess: Callable[[PackedBatch, object], object] | None = None, targets: str = "scored") -> dict:
     """Time preprocess (map segmentation + packing), inference (`run`) and postprocess per 32-agent call.
 
-    windows are cut to the model's protocol; each timed run takes the next window in turn.
+    windows are cut to the model's protocol; each timed run takes the next window in turn;
+    `targets` says which agents each call predicts (see `bench_targets`).
     """
     stages = {"preprocess": [], "inference": [], "postprocess": []}
-    batches = [pack_batches(w)[0] for w in windows]
+    wanted = [bench_targets(w, targets) for w in windows]
+    batches = [pack_batches(w, t)[0] for w, t in zip(windows, wanted)]
     for i in range(warmup):
         run(batches[i % len(batches)])
+    predicted = []
     for i in range(runs):
         window = windows[i % len(windows)]
         start = time.perf_counter()
-        batch = pack_batches(window, segments=segment_lanes(window.lane_map))[0]
+        batch = pack_batches(window, wanted[i % len(windows)], segments=segment_lanes(window.lane_map))[0]
         packed = time.perf_counter()
         outputs = run(batch)
         inferred = time.perf_counter()
@@ -52,8 +65,11 @@ def measure(run: Callable[[PackedBatch], object], windows: list[Scenario], runs:
         stages["preprocess"].append(packed - start)
         stages["inference"].append(inferred - packed)
         stages["postprocess"].append(done - inferred)
+        predicted.append(int(batch.is_target.sum()))
     report = {stage: summarize(values) for stage, values in stages.items()}
     total = [a + b + c for a, b, c in zip(*stages.values())]
     report["total"] = summarize(total)
-    report["throughput_agents_per_s"] = 32 / float(np.median(total))
+    report["targets"] = targets
+    report["targets_per_call_p50"] = float(np.median(predicted))
+    report["throughput_targets_per_s"] = sum(predicted) / sum(total)
     return report

@@ -96,3 +96,18 @@ def test_speed_changes_times_every_model_on_every_scene(tiny_onnx, tmp_path, mon
     for rows in report["scenes"].values():
         assert set(rows) == {"a", "b"} and rows["a"]["p50_over_first"] == 1.0
         assert rows["b"]["p50_ms"] > 0 and rows["b"]["p50_over_first"] > 0
+
+
+def test_the_targets_benchmark_keeps_the_call_and_moves_only_the_mask():
+    from macformer.benchmarks import targets
+
+    batch = targets.scene_with_every_slot_a_target(AV2_FIXTURE)
+    occupied = batch.track_index >= 0
+    np.testing.assert_array_equal(batch.is_target, occupied)
+    assert occupied.sum() > 8
+    default = pack_batches(cut_window(read_scenario(AV2_FIXTURE), AV1))[0]
+    np.testing.assert_array_equal(batch.track_index, default.track_index)  # the same slots as the default call
+    inputs = targets.with_targets(batch, 3)
+    assert inputs["target_mask"].sum() == 3 and inputs["target_mask"][:3].all()
+    np.testing.assert_array_equal(inputs["agent_history"], batch.agent_history)
+    assert targets.with_targets(batch, 32)["target_mask"].sum() == occupied.sum()

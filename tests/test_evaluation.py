@@ -12,7 +12,6 @@ from conftest import NGSIM_VAL
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.evaluation.baselines import ConstantVelocity, Kinematic, LaneFollowing
 from macformer.evaluation.metrics import agent_metrics, summarise
-from macformer.data.scenario import LaneMap, LaneSegment
 from synthetic import make_scenario, straight_lane
 
 

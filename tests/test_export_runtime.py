@@ -275,27 +275,31 @@ def test_array_files_round_trip(tmp_path):
         np.testing.assert_array_equal(back[spec.name], batch.graph_inputs()[spec.name])
 
 
-def test_node_example_matches_python(exported, tmp_path):
+def test_node_example_runs_as_written_and_matches_python():
+    """The bash block of examples/README.md, as written, from the repository root: Node's outputs
+    of the bundled model equal onnxruntime-python's."""
     import onnxruntime as ort
 
-    node, npm = shutil.which("node"), shutil.which("npm")
-    if not node or not npm:
-        pytest.skip("Node.js or npm is not installed: the Node example cannot run here")
     from conftest import REPO
+    from macformer.runtime.predictor import BUNDLED_MODEL
 
-    example = REPO / "examples" / "node"
-    if not (example / "node_modules" / "onnxruntime-node").is_dir():
-        install = subprocess.run([npm, "install", "--ignore-scripts", "--no-audit", "--no-fund"], cwd=example, capture_output=True,
-                                 text=True, timeout=600)
-        assert install.returncode == 0, install.stderr[-2000:]
-    _, report = exported
+    if not shutil.which("node") or not shutil.which("npm"):
+        pytest.skip("Node.js or npm is not installed: the Node example cannot run here")
+    if not (REPO / ".venv" / "bin" / "python").is_file():
+        pytest.skip("the example calls the README set-up's .venv/bin/python, which this checkout does not have")
+    readme = (REPO / "examples" / "README.md").read_text()
+    (block,) = re.findall(r"## Node.js.*?```bash\n(.*?)```", readme, re.S)
+    out = REPO / "examples" / "node" / "out"
+    shutil.rmtree(out, ignore_errors=True)
+    run = subprocess.run(["bash", "-e", "-c", block], cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "wrote trajectories [32, 6, 30, 2], probabilities [32, 6]" in run.stdout
+    from_node = read_arrays(out)
+    inputs = read_arrays(REPO / "examples" / "node" / "in")
     (batch,) = pack_batches(cut_window(read_scenario(AV2_FIXTURE), AV1))
-    write_arrays(tmp_path / "in", batch.graph_inputs())
-    run = subprocess.run([node, str(example / "predict.mjs"), str(report.path), str(tmp_path / "in"), str(tmp_path / "out")],
-                         capture_output=True, text=True, timeout=300)
-    assert run.returncode == 0, run.stderr[-2000:]
-    from_node = read_arrays(tmp_path / "out")
-    from_python = ort.InferenceSession(str(report.path)).run(None, batch.graph_inputs())
+    for name, value in batch.graph_inputs().items():
+        np.testing.assert_array_equal(inputs[name], value, err_msg=name)
+    from_python = ort.InferenceSession(str(BUNDLED_MODEL)).run(None, batch.graph_inputs())
     for spec, python_values in zip(output_specs(AV1, 6), from_python):
         assert from_node[spec.name].shape == spec.shape
         np.testing.assert_allclose(from_node[spec.name], python_values, atol=1e-4)

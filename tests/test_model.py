@@ -6,7 +6,6 @@ import torch
 
 from conftest import NGSIM_VAL
 from macformer.data import AV1, cut_window, read_scenario
-from macformer.model import geometry
 from macformer.model.config import PAPER_PARAMETERS, MacFormerConfig, preset
 from macformer.model.layers import MLP, Attention, BilateralQuery, MultiScaleNode, StackAttention, attend
 from macformer.model.macformer import MacFormer, count_parameters
