@@ -9,6 +9,7 @@ does (a fresh virtualenv, the serve extra only, no torch) and starts it.
 import asyncio
 import os
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -94,17 +95,26 @@ def test_overload_gets_503_with_retry_after_not_a_hang(tiny_onnx, templates):
 
 @pytest.mark.skipif(os.environ.get("MACFORMER_SKIP_INSTALL_TEST") == "1", reason="MACFORMER_SKIP_INSTALL_TEST=1")
 def test_the_dockerfile_install_serves_the_bundled_model_without_torch(tmp_path, av2_scenario):
-    """What the Dockerfile does (`pip install .[serve]`, then `macformer serve`), in a fresh virtualenv."""
+    """What the Dockerfile does, in a fresh virtualenv: the pinned dependency layer, then the code
+    without dependencies, `pip check`, and `macformer serve` configured by MACFORMER_* variables only."""
     dockerfile = (REPO / "Dockerfile").read_text()
-    assert "pip install --no-cache-dir '.[serve]'" in dockerfile and 'CMD ["macformer", "serve", "--host", "0.0.0.0"]' in dockerfile
+    steps = ["RUN pip install --no-cache-dir -r requirements/serve.txt", "COPY macformer macformer",
+             "RUN pip install --no-cache-dir --no-deps . && pip check"]
+    assert [dockerfile.index(step) for step in steps] == sorted(dockerfile.index(step) for step in steps), "dependencies before code"
+    assert "MACFORMER_HOST=0.0.0.0" in dockerfile and 'CMD ["macformer", "serve"]' in dockerfile  # the host stays a setting
+    assert "${MACFORMER_PORT:-8000}" in dockerfile.split("HEALTHCHECK")[1]  # the health check follows the port
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
-    pip = [str(venv / "bin" / "python"), "-m", "pip", "install", "--quiet", "--disable-pip-version-check"]
-    subprocess.run(pip + [f"{REPO}[serve]"], check=True, cwd=tmp_path)
     python = str(venv / "bin" / "python")
+    pip = [python, "-m", "pip", "install", "--quiet", "--disable-pip-version-check"]
+    subprocess.run(pip + ["-r", str(REPO / "requirements" / "serve.txt")], check=True, cwd=tmp_path)
+    subprocess.run(pip + ["--no-deps", str(REPO)], check=True, cwd=tmp_path)
+    check = subprocess.run([python, "-m", "pip", "check"], capture_output=True, text=True)
+    assert check.returncode == 0, f"requirements/serve.txt misses a dependency: {check.stdout}"
     assert subprocess.run([python, "-c", "import torch"], capture_output=True).returncode != 0, "the serve install must not bring torch"
     port = free_port()
-    server = start_server([str(venv / "bin" / "macformer"), "serve", "--port", str(port), "--log-level", "warning"], {}, port)
+    server = start_server([str(venv / "bin" / "macformer"), "serve", "--log-level", "warning"],
+                          {"MACFORMER_HOST": "127.0.0.1", "MACFORMER_PORT": str(port)}, port)
     try:
         model = httpx.get(f"http://127.0.0.1:{port}/v1/model").json()
         response = httpx.post(f"http://127.0.0.1:{port}/v1/predict", json={"scenario": scenario_to_dict(av2_scenario)}, timeout=120)
@@ -113,3 +123,11 @@ def test_the_dockerfile_install_serves_the_bundled_model_without_torch(tmp_path,
     assert model["name"] == "macformer-s-av1"
     assert response.status_code == 200, response.text
     assert {p["track_id"] for p in response.json()["predictions"]} >= {av2_scenario.focal_track_id}
+
+
+def test_the_docker_image_builds_where_a_daemon_runs():
+    docker = shutil.which("docker")
+    if not docker or subprocess.run([docker, "info"], capture_output=True, timeout=30).returncode != 0:
+        pytest.skip("no Docker daemon here: the image build is not run (the install test above follows the Dockerfile)")
+    build = subprocess.run([docker, "build", "-t", "macformer-test", str(REPO)], capture_output=True, text=True, timeout=1800)
+    assert build.returncode == 0, build.stderr[-3000:]
