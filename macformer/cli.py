@@ -7,6 +7,7 @@ import json
 import os
 import sys
 import tempfile
+import warnings
 from pathlib import Path
 
 from macformer import shared_data_dir
@@ -159,9 +160,14 @@ def _load_predictor(args):
     from macformer.runtime.predictor import ModelError, Predictor
 
     try:
-        return Predictor(args.model, provider=args.provider, threads=args.threads)
+        with warnings.catch_warnings(record=True):  # a provider fallback is one line of its own, below
+            warnings.simplefilter("always")
+            predictor = Predictor(args.model, provider=args.provider, threads=args.threads)
     except ModelError as error:
         raise ScenarioError("--model", str(error)) from None
+    if predictor.fallback:
+        print(f"warning: --provider {args.provider}: {predictor.fallback}", file=sys.stderr)
+    return predictor
 
 
 def cmd_predict(args) -> None:

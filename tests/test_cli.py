@@ -7,7 +7,7 @@ import sys
 import numpy as np
 
 from conftest import AV2_FIXTURE, NGSIM_VAL
-from macformer.data import read_json, read_scenario
+from macformer.data import read_json, read_scenario, scenario_to_dict
 from scenario_equality import assert_scenarios_equal
 
 
@@ -74,3 +74,32 @@ def test_output_folders_are_made_or_refused_before_the_work(tmp_path):
     refused = macformer("convert", AV2_FIXTURE, "/proc/macformer-test.json")
     assert refused.returncode == 2 and "Traceback" not in refused.stderr
     assert refused.stderr.startswith("error: destination:") and "/proc" in refused.stderr and len(refused.stderr.splitlines()) == 1
+
+
+def test_messages_name_the_real_place_and_the_reason(tmp_path):
+    (tmp_path / "empty.parquet").write_bytes(b"")
+    empty = subprocess.run([sys.executable, "-m", "macformer", "predict", "empty.parquet"], cwd=tmp_path, capture_output=True,
+                           text=True, timeout=120)
+    assert empty.returncode == 2 and empty.stderr.startswith(f"error: {tmp_path}: expected one log_map_archive_*.json"), empty.stderr
+    missing = macformer("predict", tmp_path / "nowhere")
+    assert missing.returncode == 2 and missing.stderr.strip() == f"error: {tmp_path / 'nowhere'}: does not exist"
+    fallback = macformer("predict", AV2_FIXTURE, "--provider", "cuda", "--out", tmp_path / "p.json")
+    assert fallback.returncode == 0, fallback.stderr
+    warning = [line for line in fallback.stderr.splitlines() if "CUDAExecutionProvider" in line]
+    assert len(warning) == 1 and warning[0].startswith("warning: --provider cuda:") and "cli.py" not in fallback.stderr
+
+
+def test_eval_refuses_scenes_with_nothing_to_score(tmp_path):
+    """A scene cut at the prediction time (no future) has no agent to score: one clear line, exit 2, no table of nan."""
+    document = scenario_to_dict(read_scenario(AV2_FIXTURE))
+    document["num_timesteps"] = document["num_observed"]
+    for track in document["tracks"]:
+        keep = [i for i, t in enumerate(track["timesteps"]) if t < document["num_observed"]]
+        for key in ("timesteps", "x", "y", "heading", "vx", "vy"):
+            track[key] = [track[key][i] for i in keep]
+    document["tracks"] = [t for t in document["tracks"] if t["timesteps"]]
+    (tmp_path / "now.json").write_text(json.dumps(document))
+    result = macformer("eval", tmp_path / "now.json", "--no-baselines")
+    assert result.returncode == 2 and "nan" not in result.stdout
+    last = result.stderr.strip().splitlines()[-1]  # after the progress bar
+    assert last.startswith("error:") and "nothing to score" in last and "Traceback" not in result.stderr

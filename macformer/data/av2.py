@@ -49,15 +49,18 @@ OPTIONAL_COLUMNS = {"map_id", "slice_id"}
 def scenario_files(path: str | Path) -> tuple[Path, Path]:
     """(parquet, map json) of a scenario folder, or of a parquet file inside one."""
     path = Path(path)
+    if not path.exists():
+        raise ScenarioError(str(path), "does not exist")
     folder = path.parent if path.suffix == ".parquet" else path
     if not folder.is_dir():
         raise ScenarioError(str(path), "is not a scenario folder (expected <id>/scenario_<id>.parquet)")
     parquets = [path] if path.suffix == ".parquet" else sorted(folder.glob("scenario_*.parquet"))
     maps = sorted(folder.glob("log_map_archive_*.json"))
+    where = str(folder.resolve()) if str(folder) == "." else str(folder)  # name the folder, never "."
     if len(parquets) != 1:
-        raise ScenarioError(str(folder), f"expected one scenario_*.parquet, found {len(parquets)}")
+        raise ScenarioError(where, f"expected one scenario_*.parquet, found {len(parquets)}")
     if len(maps) != 1:
-        raise ScenarioError(str(folder), f"expected one log_map_archive_*.json, found {len(maps)}")
+        raise ScenarioError(where, f"expected one log_map_archive_*.json beside {parquets[0].name}, found {len(maps)}")
     return parquets[0], maps[0]
 
 

@@ -109,11 +109,13 @@ def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: st
     per_agent = {p.name: [] for p in predictors}
     seconds = {p.name: 0.0 for p in predictors}
     predictions = {p.name: {} for p in predictors}  # scenario_id -> {track_id: Prediction}
+    scored = 0  # windows with at least one agent to score
     for index, path in enumerate(tqdm(paths, desc="eval", unit="scenario", disable=not progress)):
         window = cut_window(load_scenario(path), protocol)
         targets = evaluation_targets(window, agents)
-        if not targets:
+        if not targets:  # e.g. no ground-truth future: nothing to score in this window
             continue
+        scored += 1
         rows = [window.tracks.index(t) for t in targets]
         truth = window.tracks.position[rows, window.num_observed :]  # [N, f, 2]
         valid = window.tracks.valid[rows, window.num_observed :]
@@ -127,6 +129,11 @@ def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: st
             trajectories = np.stack([predicted[t].trajectories for t in targets])  # [N, K, f, 2]
             probabilities = np.stack([predicted[t].probabilities for t in targets])
             per_agent[predictor.name].append(agent_metrics(trajectories, probabilities, truth, valid))
+    if not scored:
+        where = str(paths[0].parent) if paths else "the data"
+        raise ScenarioError(where, f"none of its {len(paths)} scenario(s) has a {agents} agent observed in the history and at "
+                                   f"the last of the {protocol.future} future steps: there is nothing to score "
+                                   "(`macformer predict` works on scenes without a future)")
     results = {}
     for predictor in predictors:
         results[predictor.name] = summarise(merge(per_agent[predictor.name]), TABLE_MODES) | {
