@@ -110,6 +110,10 @@ def test_map_cache_put_get_predict_delete(client, scenario_doc):
     _assert_error(client.delete("/v1/maps/fixture-map"), 404)
     _assert_error(client.post("/v1/predict", json={"scenario": agents_only, "map_id": "fixture-map"}), 404, "map_id")
     _assert_error(client.put("/v1/maps/bad id!", json={"lanes": []}), 422)
+    for lane_id in (2**63, -(2**63) - 1, 10**30):  # past int64 (AV2 ids are int64): a 422 naming the field, never a 500
+        _assert_error(client.put("/v1/maps/m", json={"lanes": [{"id": lane_id, "centerline": [[0, 0], [5, 0]]}]}), 422, "lanes.0.id")
+        big = {**scenario_doc, "lanes": [{"id": lane_id, "centerline": [[0, 0], [5, 0]]}]}
+        _assert_error(client.post("/v1/predict", json={"scenario": big}), 422, "scenario.lanes.0.id")
 
 
 def test_map_cache_evicts_the_least_recently_used(tiny_predictor, scenario_doc):

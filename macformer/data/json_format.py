@@ -35,6 +35,8 @@ Point = Annotated[list[FiniteFloat], Field(min_length=2, max_length=3, descripti
 ObjectType = Literal[OBJECT_TYPES]  # type: ignore[valid-type]
 LaneType = Literal[LANE_TYPES]  # type: ignore[valid-type]
 MarkType = Literal[LANE_MARK_TYPES]  # type: ignore[valid-type]
+# Map element ids are AV2's 64-bit signed integers; larger ones are refused here, by name, not deep in numpy.
+MapId = Annotated[int, Field(ge=-(2**63), le=2**63 - 1)]
 
 
 class _Strict(BaseModel):
@@ -70,16 +72,16 @@ class TrackJSON(_Strict):
 class LaneJSON(_Strict):
     """One lane segment; boundaries are optional (a default lane width is assumed without them)."""
 
-    id: int
+    id: MapId
     lane_type: LaneType = "VEHICLE"
     is_intersection: bool = False
     centerline: list[Point] = Field(min_length=2, description="points in driving direction")
     left_boundary: list[Point] = Field(default_factory=list)
     right_boundary: list[Point] = Field(default_factory=list)
-    predecessors: list[int] = Field(default_factory=list)
-    successors: list[int] = Field(default_factory=list)
-    left_neighbor_id: int | None = None
-    right_neighbor_id: int | None = None
+    predecessors: list[MapId] = Field(default_factory=list)
+    successors: list[MapId] = Field(default_factory=list)
+    left_neighbor_id: MapId | None = None
+    right_neighbor_id: MapId | None = None
     left_mark_type: MarkType = "UNKNOWN"
     right_mark_type: MarkType = "UNKNOWN"
 
@@ -92,12 +94,12 @@ class LaneJSON(_Strict):
 
 
 class PolygonJSON(_Strict):
-    id: int
+    id: MapId
     points: list[Point]
 
 
 class CrossingJSON(_Strict):
-    id: int
+    id: MapId
     edge1: list[Point]
     edge2: list[Point]
 
