@@ -109,6 +109,14 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
     app.include_router(routes.router, dependencies=protected)
     app.include_router(oip.router, dependencies=protected)
     app.include_router(oip.health)
+    default_openapi = app.openapi
+
+    def openapi() -> dict:  # the OIP infer route reads its body itself (JSON, or JSON + binary tensors)
+        if app.openapi_schema is None:
+            default_openapi().setdefault("components", {}).setdefault("schemas", {}).update(oip.request_schemas())
+        return app.openapi_schema
+
+    app.openapi = openapi
 
     @app.get("/metrics", dependencies=protected, tags=["monitoring"], response_class=Response,
              responses={200: {"content": {CONTENT_TYPE_LATEST: {}}}})

@@ -111,7 +111,8 @@ class InferTensor(_Strict):
     name: str
     shape: list[Annotated[int, Field(ge=0)]]
     datatype: Datatype
-    data: list[float | int | bool] = Field(description="row-major, flattened")
+    data: list[float | int | bool] | None = Field(
+        None, description="row-major, flattened; absent when parameters.binary_data_size says the bytes follow the JSON")
     parameters: dict | None = None
 
 
@@ -131,7 +132,8 @@ class InferOutput(BaseModel):
     name: str
     shape: list[int]
     datatype: str
-    data: list[float | int | bool]
+    data: list[float | int | bool] | None = None  # absent for a binary output (parameters.binary_data_size)
+    parameters: dict | None = None
 
 
 class InferResponse(BaseModel):
