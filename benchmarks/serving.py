@@ -92,8 +92,9 @@ def small_scenes(count: int) -> list[dict]:
     return [small_scene(folder, f"scene-{i}") for i, folder in enumerate(folders)]
 
 
-async def burst(port: int, bodies: list[dict], concurrency: int, token: str | None = None) -> tuple[list, list[float], float]:
-    """POST every body to /v1/predict, `concurrency` at a time: (responses, latencies in s, wall time in s)."""
+async def burst(port: int, bodies: list[dict], concurrency: int, token: str | None = None,
+                path: str = "/v1/predict") -> tuple[list, list[float], float]:
+    """POST every body to `path`, `concurrency` at a time: (responses, latencies in s, wall time in s)."""
     import httpx
 
     limit = asyncio.Semaphore(concurrency)
@@ -102,7 +103,7 @@ async def burst(port: int, bodies: list[dict], concurrency: int, token: str | No
         async def one(body):
             async with limit:
                 started = time.perf_counter()
-                response = await client.post("/v1/predict", json=body)
+                response = await client.post(path, json=body)
                 return response, time.perf_counter() - started
 
         started = time.perf_counter()

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from macformer.runtime.combine import combine, fits, slots_used, split
+from macformer.runtime.combine import combine, fits, split
 from macformer.runtime.contract import NUM_AGENTS
 from macformer.runtime.predictor import PreparedScene, Predictor
 from macformer.server.metrics import Metrics
@@ -30,10 +30,11 @@ class QueueFull(RuntimeError):
 
 @dataclass
 class Job:
-    """One request's scene on its way through the batcher."""
+    """One request's scene (or an OIP v2 request's raw graph inputs) on its way through the batcher."""
 
-    scene: PreparedScene
+    scene: PreparedScene | None
     future: asyncio.Future
+    raw: dict[str, np.ndarray] | None = None  # the contract's inputs as given: one call of its own, never combined
     enqueued: float = field(default_factory=time.perf_counter)
     outputs: list = field(default_factory=list)  # per batch of the scene: [trajectories, probabilities]
     started: float | None = None  # when its first graph call began
@@ -42,7 +43,7 @@ class Job:
     abandoned: bool = False  # the request timed out: skip what is left
 
     def __post_init__(self):
-        self.outputs = [None] * len(self.scene.batches)
+        self.outputs = [None] * (1 if self.scene is None else len(self.scene.batches))
 
 
 @dataclass
@@ -53,6 +54,16 @@ class _Unit:
     @property
     def batch(self):
         return self.job.scene.batches[self.index]
+
+    @property
+    def combinable(self) -> bool:
+        return self.job.raw is None  # raw inputs may leave gaps between occupied slots: they run alone
+
+    def inputs(self) -> dict[str, np.ndarray]:
+        return self.job.raw if self.job.raw is not None else self.batch.graph_inputs()
+
+    def agents(self) -> int:
+        return int(self.inputs()["agent_valid"].any(-1).sum())
 
 
 class Batcher:
@@ -81,16 +92,14 @@ class Batcher:
         self._queue.clear()
         self._executor.shutdown(wait=True)
 
-    async def run_raw(self, inputs: dict[str, np.ndarray]) -> list[np.ndarray]:
-        """A raw graph call (OIP v2 infer) on the same inference thread."""
-        return await asyncio.get_running_loop().run_in_executor(self._executor, self.predictor.run_inputs, inputs)
-
-    def submit(self, scene: PreparedScene) -> Job:
-        if len(self._queue) + len(scene.batches) > self.max_queue:
+    def submit(self, scene: PreparedScene | None = None, raw: dict[str, np.ndarray] | None = None) -> Job:
+        """Queue a scene's batches, or one raw graph call (OIP v2 infer): every inference takes this path."""
+        calls = 1 if scene is None else len(scene.batches)
+        if len(self._queue) + calls > self.max_queue:
             self.metrics.rejected.labels("queue_full").inc()
             raise QueueFull(f"{len(self._queue)} batches are already waiting (limit {self.max_queue})")
-        job = Job(scene, asyncio.get_running_loop().create_future())
-        self._queue.extend(_Unit(job, i) for i in range(len(scene.batches)))
+        job = Job(scene, asyncio.get_running_loop().create_future(), raw)
+        self._queue.extend(_Unit(job, i) for i in range(calls))
         self.metrics.queue_depth.set(len(self._queue))
         self._arrived.set()
         return job
@@ -100,7 +109,7 @@ class Batcher:
         for unit in list(self._queue):
             if unit.job.abandoned:
                 self._queue.remove(unit)
-            elif fits([u.batch for u in group], unit.batch):
+            elif unit.combinable and fits([u.batch for u in group], unit.batch):
                 self._queue.remove(unit)
                 group.append(unit)
 
@@ -110,13 +119,13 @@ class Batcher:
             await self._arrived.wait()
         first = self._queue.popleft()
         group = [first]
-        if not self.batching or first.job.abandoned:
+        if not self.batching or first.job.abandoned or not first.combinable:
             return group
         deadline = time.perf_counter() + self.max_wait_s
         while True:
             self._take_fitting(group)
             left = deadline - time.perf_counter()
-            if sum(slots_used(u.batch)[0] for u in group) >= NUM_AGENTS or left <= 0:
+            if sum(u.agents() for u in group) >= NUM_AGENTS or left <= 0:
                 return group
             self._arrived.clear()
             try:
@@ -138,18 +147,17 @@ class Batcher:
                         unit.job.future.set_exception(error)
 
     async def _run_group(self, group: list[_Unit]) -> None:
-        batches = [u.batch for u in group]
         if len(group) == 1:
-            inputs, placements = batches[0].graph_inputs(), None
+            inputs, placements = group[0].inputs(), None
         else:
-            inputs, placements = combine(batches)
+            inputs, placements = combine([u.batch for u in group])
         started = time.perf_counter()
         for unit in group:
             unit.job.started = unit.job.started or started
         outputs = await asyncio.get_running_loop().run_in_executor(self._executor, self.predictor.run_inputs, inputs)
         elapsed = time.perf_counter() - started
         self.metrics.graph_calls.inc()
-        self.metrics.batch_fill.observe(sum(slots_used(b)[0] for b in batches) / NUM_AGENTS)
+        self.metrics.batch_fill.observe(sum(u.agents() for u in group) / NUM_AGENTS)
         sharing = len({id(u.job) for u in group})  # requests in this call
         self.metrics.batch_requests.observe(sharing)
         per_scene = [outputs] if placements is None else split(outputs, placements)

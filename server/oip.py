@@ -194,8 +194,8 @@ async def infer(model_name: str, raw: Request, service: ServiceDep) -> Response:
     unknown = sorted(set(wanted) - {s.name for s in output_specs_})
     if unknown:
         raise ApiError(400, f"unknown output(s) {unknown}", [{"loc": "outputs", "msg": f"unknown output {n!r}"} for n in unknown])
-    values = dict(zip([s.name for s in output_specs_], await service.batcher.run_raw(inputs)))
-    service.metrics.graph_calls.inc()
+    job = await service.infer(raw=inputs)  # the same queue bound and timeout as /v1/predict
+    values = dict(zip([s.name for s in output_specs_], job.outputs[0]))
     outputs, chunks = [], []
     for name in wanted:
         value = values[name]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 import time
 
@@ -14,7 +13,6 @@ from macformer.data.json_format import lane_map_from_model, scenario_from_model
 from macformer.data.prediction import prediction_entries
 from macformer.runtime.contract import NUM_AGENTS, NUM_LANE_SLOTS, input_specs, output_specs
 from macformer.runtime.predictor import PreparedScene
-from macformer.server.batching import QueueFull
 from macformer.server.limits import check_lanes, check_scenario
 from macformer.server.maps import MapTooLarge
 from macformer.server.schemas import MapId, MapInfo, MapList, MapRequest, PredictRequest, PredictResponse
@@ -57,16 +55,7 @@ def _prepare(request: PredictRequest, service: Service) -> PreparedScene:
 async def predict(request: PredictRequest, service: ServiceDep) -> PredictResponse:
     started = time.perf_counter()
     scene = await run_in_threadpool(_prepare, request, service)
-    try:
-        job = service.batcher.submit(scene)
-    except QueueFull as error:
-        raise ApiError(503, f"the server is busy: {error}", headers={"Retry-After": "1"}) from None
-    try:
-        await asyncio.wait_for(asyncio.shield(job.future), timeout=service.settings.request_timeout_s)
-    except asyncio.TimeoutError:
-        job.abandoned = True
-        service.metrics.rejected.labels("timeout").inc()
-        raise ApiError(504, f"no answer within {service.settings.request_timeout_s} s (MACFORMER_REQUEST_TIMEOUT_S)") from None
+    job = await service.infer(scene)
     answered = time.perf_counter()
     predictions = service.predictor.collect(scene, job.outputs)
     entries = prediction_entries(predictions)

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import asyncio
 from dataclasses import dataclass
 from typing import Annotated
 
+import numpy as np
 from fastapi import Depends, Request
 
-from macformer.runtime.predictor import Predictor
-from macformer.server.batching import Batcher
+from macformer.runtime.predictor import PreparedScene, Predictor
+from macformer.server.batching import Batcher, Job, QueueFull
 from macformer.server.maps import MapCache
 from macformer.server.metrics import Metrics
 from macformer.server.settings import Settings
@@ -37,6 +39,21 @@ class Service:
     @property
     def model_version(self) -> str:
         return self.predictor.metadata.get("macformer.model_version", "1")
+
+    async def infer(self, scene: PreparedScene | None = None, raw: dict[str, np.ndarray] | None = None) -> Job:
+        """The one admission path of every inference route: the bounded queue (503 when full) and the
+        request timeout (504; what is left of the request is dropped)."""
+        try:
+            job = self.batcher.submit(scene, raw)
+        except QueueFull as error:
+            raise ApiError(503, f"the server is busy: {error}", headers={"Retry-After": "1"}) from None
+        try:
+            await asyncio.wait_for(asyncio.shield(job.future), timeout=self.settings.request_timeout_s)
+        except asyncio.TimeoutError:
+            job.abandoned = True
+            self.metrics.rejected.labels("timeout").inc()
+            raise ApiError(504, f"no answer within {self.settings.request_timeout_s} s (MACFORMER_REQUEST_TIMEOUT_S)") from None
+        return job
 
 
 def get_service(request: Request) -> Service:

@@ -175,9 +175,12 @@ def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):
         _assert_error(c.get("/v1/nothing-here"), 404)
 
 
-def test_a_request_that_outlives_its_timeout_gets_504(tiny_predictor, scenario_doc):
+def test_a_request_that_outlives_its_timeout_gets_504(tiny_predictor, scenario_doc, av2_scenario):
+    tensors = [{"name": k, "shape": list(v.shape), "datatype": "BOOL" if v.dtype == bool else "FP32", "data": v.ravel().tolist()}
+               for k, v in pack_batches(cut_window(av2_scenario, AV1))[0].graph_inputs().items()]
     with _client(tiny_predictor, request_timeout_s=1e-4) as c:
         _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc}), 504)
+        _assert_error(c.post("/v2/models/macformer-tiny/infer", json={"inputs": tensors}), 504)  # one admission path
         assert c.get("/v2/health/ready").status_code == 200  # and the server keeps going
 
 
@@ -196,7 +199,7 @@ def test_open_inference_protocol_v2(client, tiny_predictor, av2_scenario):
     assert meta["platform"] == "onnxruntime_onnx"
     assert {t["name"]: (t["datatype"], t["shape"]) for t in meta["inputs"]} == {
         "agent_history": ("FP32", [32, 20, 5]), "agent_valid": ("BOOL", [32, 20]),
-        "lane_points": ("FP32", [512, 31, 15]), "lane_valid": ("BOOL", [512, 31])}
+        "lane_points": ("FP32", [512, 31, 15]), "lane_valid": ("BOOL", [512, 31]), "target_mask": ("BOOL", [32])}
     assert {t["name"]: t["shape"] for t in meta["outputs"]} == {"trajectories": [32, 6, 30, 2], "probabilities": [32, 6]}
     assert client.get("/v2/models/macformer-tiny/ready").json()["ready"] is True
     _assert_error(client.get("/v2/models/other"), 404, "model_name")

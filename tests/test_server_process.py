@@ -41,8 +41,16 @@ def templates(tiny_predictor):
     return scenes, expected
 
 
-def _burst(port: int, bodies: list[dict], concurrency: int) -> list:
-    return asyncio.run(burst(port, bodies, concurrency))[0]
+def _burst(port: int, bodies: list[dict], concurrency: int, path: str = "/v1/predict") -> list:
+    return asyncio.run(burst(port, bodies, concurrency, path=path))[0]
+
+
+def _packed(scene: dict) -> dict:
+    """The graph inputs of a scene's first call, as an OIP v2 client would send them."""
+    from macformer.data import AV1, cut_window
+    from macformer.runtime.batching import pack_batches
+
+    return pack_batches(cut_window(parse_scenario(scene), AV1))[0].graph_inputs()
 
 
 def _metric(text: str, name: str) -> float:
@@ -83,13 +91,18 @@ def test_overload_gets_503_with_retry_after_not_a_hang(tiny_onnx, templates):
         started = time.time()
         responses = _burst(port, [{"scenario": scenes[k % TEMPLATES]} for k in range(40)], concurrency=40)
         elapsed = time.time() - started
+        # OIP v2 infer takes the same bounded queue (it used to run every request at once)
+        tensors = [{"name": k, "shape": list(v.shape), "datatype": "BOOL" if v.dtype == bool else "FP32", "data": v.ravel().tolist()}
+                   for k, v in _packed(scenes[0]).items()]
+        raw = _burst(port, [{"inputs": tensors}] * 40, concurrency=40, path="/v2/models/macformer-tiny/infer")
         assert httpx.get(f"http://127.0.0.1:{port}/v2/health/ready").status_code == 200
     finally:
         stop(server)
-    statuses = [r.status_code for r in responses]
-    assert set(statuses) == {200, 503} and statuses.count(503) >= 10, statuses
-    refused = next(r for r in responses if r.status_code == 503)
-    assert refused.headers["retry-after"] == "1" and "busy" in refused.json()["error"]
+    for answers, at_least in ((responses, 10), (raw, 1)):
+        statuses = [r.status_code for r in answers]
+        assert set(statuses) == {200, 503} and statuses.count(503) >= at_least, statuses
+        refused = next(r for r in answers if r.status_code == 503)
+        assert refused.headers["retry-after"] == "1" and "busy" in refused.json()["error"]
     assert elapsed < 60
 
 
