@@ -112,9 +112,11 @@ def pack_batches(
     target_index = []
     usable_set = set(usable.tolist())
     for track_id in targets:
+        if track_id not in tracks.ids:
+            raise ScenarioError("targets", f"{track_id!r} is not a track of the scenario")
         i = tracks.index(track_id)
         if i not in usable_set:
-            raise ScenarioError(f"targets: {track_id}", "has no observed step in the history window, so it cannot be predicted")
+            raise ScenarioError("targets", f"{track_id!r} has no observed step in the history window, so it cannot be predicted")
         target_index.append(i)
     if len(set(target_index)) != len(target_index):
         raise ScenarioError("targets", "a track id is listed more than once")

@@ -168,7 +168,13 @@ def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):
         broken["tracks"][3]["x"][2] = 0.0
         broken["tracks"][1]["vy"][0] = -5e4
         _assert_error(c.post("/v1/predict", json={"scenario": broken}), 422, "scenario.tracks.1.vy.0")
-        _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "targets": ["no-such-track"]}), 422)
+        unknown = _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "targets": ["no-such-track"]}), 422, "targets")
+        assert "'no-such-track' is not a track" in unknown["error"]
+        late = {"id": "late", "timesteps": [60, 61], "x": [0.0, 1.0], "y": [0.0, 0.0], "heading": [0.0, 0.0], "vx": [10.0, 10.0],
+                "vy": [0.0, 0.0]}  # seen only after the prediction time
+        with_late = {**scenario_doc, "tracks": scenario_doc["tracks"] + [late]}
+        future_only = _assert_error(c.post("/v1/predict", json={"scenario": with_late, "targets": ["late"]}), 422, "targets")
+        assert "'late' has no observed step" in future_only["error"]
         _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "current_step": 10_000}), 422, "current_step")
         _assert_error(c.post("/v1/predict", content=b"{not json", headers={"Content-Type": "application/json"}), 422)
         _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "surprise": 1}), 422, "surprise")
