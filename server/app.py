@@ -9,7 +9,7 @@ import hmac
 import time
 from contextlib import asynccontextmanager
 
-from fastapi import Depends, FastAPI, Request
+from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
@@ -28,6 +28,9 @@ from macformer.server.service import ApiError, Service
 from macformer.server.settings import Settings
 
 ERRORS = {code: {"model": ErrorResponse} for code in (400, 401, 404, 413, 422, 503, 504)}
+
+
+OPEN_PATHS = ("/v2/health/",)  # liveness and readiness probes never need the token
 
 
 def _error(status: int, message: str, detail: list[dict] | None = None, headers: dict | None = None) -> JSONResponse:
@@ -93,21 +96,16 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
             app.state.service = None
             await batcher.stop()
 
-    def authorise(request: Request) -> None:
-        if settings.token is None:
-            return
+    def authorised(request: Request) -> bool:
         scheme, _, token = request.headers.get("authorization", "").partition(" ")
-        if scheme.lower() != "bearer" or not hmac.compare_digest(token.encode(), settings.token.encode()):
-            raise ApiError(401, "a valid bearer token is required (Authorization: Bearer <token>)",
-                           [{"loc": "header.authorization", "msg": "missing or wrong token"}], headers={"WWW-Authenticate": "Bearer"})
+        return scheme.lower() == "bearer" and hmac.compare_digest(token.encode(), settings.token.encode())
 
     app = FastAPI(title="MacFormer trajectory prediction", version=__version__, lifespan=lifespan, responses=ERRORS,
                   description="MacFormer (map-agent coupled transformer) on onnxruntime: scenario JSON in, "
                               "K trajectories with probabilities per agent out.")
     app.state.service = None
-    protected = [Depends(authorise)]
-    app.include_router(routes.router, dependencies=protected)
-    app.include_router(oip.router, dependencies=protected)
+    app.include_router(routes.router)
+    app.include_router(oip.router)
     app.include_router(oip.health)
     default_openapi = app.openapi
 
@@ -118,7 +116,7 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
 
     app.openapi = openapi
 
-    @app.get("/metrics", dependencies=protected, tags=["monitoring"], response_class=Response,
+    @app.get("/metrics", tags=["monitoring"], response_class=Response,
              responses={200: {"content": {CONTENT_TYPE_LATEST: {}}}})
     async def prometheus_metrics() -> Response:
         return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
@@ -142,6 +140,15 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
     @app.exception_handler(Exception)
     async def unexpected(request: Request, error: Exception):  # a bug, not the client's fault: say so, keep serving
         return _error(500, f"internal error ({type(error).__name__}); please report it")
+
+    @app.middleware("http")
+    async def require_token(request: Request, call_next):
+        """With a token set, everything but the health probes needs it, the docs included; checked
+        before any body is read."""
+        if settings.token is None or request.url.path.startswith(OPEN_PATHS) or authorised(request):
+            return await call_next(request)
+        return _error(401, "a valid bearer token is required (Authorization: Bearer <token>)",
+                      [{"loc": "header.authorization", "msg": "missing or wrong token"}], {"WWW-Authenticate": "Bearer"})
 
     @app.middleware("http")
     async def count_requests(request: Request, call_next):

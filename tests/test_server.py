@@ -136,8 +136,11 @@ def test_bearer_token(tiny_predictor, scenario_doc):
         assert c.get("/metrics").status_code == 401
         assert c.get("/v2/models/macformer-tiny").status_code == 401
         assert c.get("/v2/health/ready").status_code == 200  # health stays open for probes
+        assert c.get("/openapi.json").status_code == 401 and c.get("/docs").status_code == 401  # the docs too
+        assert c.post("/v1/predict", content=b"{not json").status_code == 401  # the token comes before the body
         good = {"Authorization": "Bearer s3cret"}
         assert c.post("/v1/predict", json={"scenario": scenario_doc}, headers=good).status_code == 200
+        assert c.get("/openapi.json", headers=good).json()["info"]["title"] and c.get("/docs", headers=good).status_code == 200
 
 
 def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):
