@@ -87,7 +87,8 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         loaded = predictor or Predictor(settings.model, provider=settings.provider, threads=settings.threads, warmup=2)
-        batcher = Batcher(loaded, metrics, settings.batching, settings.max_batch_wait_ms, settings.max_queue)
+        batcher = Batcher(loaded, metrics, settings.batching, settings.max_batch_wait_ms, settings.max_queue,
+                          settings.request_timeout_s)
         await batcher.start()
         app.state.service = Service(settings, loaded, batcher, MapCache(settings.max_maps, settings.max_map_cache_bytes), metrics)
         try:

@@ -25,7 +25,9 @@ from macformer.server.metrics import Metrics
 
 
 class QueueFull(RuntimeError):
-    pass
+    def __init__(self, message: str, retry_after_s: float):
+        super().__init__(message)
+        self.retry_after_s = retry_after_s  # when the backlog in front of it should be done
 
 
 @dataclass
@@ -65,11 +67,22 @@ class _Unit:
     def agents(self) -> int:
         return int(self.inputs()["agent_valid"].any(-1).sum())
 
+    def targets(self) -> int:
+        """The agents this call computes, its cost (at least one: an empty call still runs slot 0)."""
+        inputs = self.inputs()
+        return max(1, int((inputs["target_mask"] & inputs["agent_valid"].any(-1)).sum()))
+
 
 class Batcher:
-    def __init__(self, predictor: Predictor, metrics: Metrics, batching: bool, max_wait_ms: float, max_queue: int):
+    """Admission counts work: a graph call costs about its number of targets times the measured
+    seconds per target (a moving average over the calls run). A request is refused at once when
+    the queue holds max_queue calls, or when the work in front of it would outlast timeout_s."""
+
+    def __init__(self, predictor: Predictor, metrics: Metrics, batching: bool, max_wait_ms: float, max_queue: int,
+                 timeout_s: float | None = None):
         self.predictor, self.metrics = predictor, metrics
-        self.batching, self.max_wait_s, self.max_queue = batching, max_wait_ms / 1e3, max_queue
+        self.batching, self.max_wait_s, self.max_queue, self.timeout_s = batching, max_wait_ms / 1e3, max_queue, timeout_s
+        self.seconds_per_target: float | None = None  # measured; None until the first call
         self._queue: deque[_Unit] = deque()
         self._arrived: asyncio.Event | None = None
         self._worker: asyncio.Task | None = None
@@ -92,14 +105,24 @@ class Batcher:
         self._queue.clear()
         self._executor.shutdown(wait=True)
 
+    def backlog_s(self) -> float:
+        """Estimated seconds of the work waiting (0 before any call was measured)."""
+        return sum(u.targets() for u in self._queue) * (self.seconds_per_target or 0.0)
+
     def submit(self, scene: PreparedScene | None = None, raw: dict[str, np.ndarray] | None = None) -> Job:
         """Queue a scene's batches, or one raw graph call (OIP v2 infer): every inference takes this path."""
-        calls = 1 if scene is None else len(scene.batches)
-        if len(self._queue) + calls > self.max_queue:
-            self.metrics.rejected.labels("queue_full").inc()
-            raise QueueFull(f"{len(self._queue)} batches are already waiting (limit {self.max_queue})")
         job = Job(scene, asyncio.get_running_loop().create_future(), raw)
-        self._queue.extend(_Unit(job, i) for i in range(calls))
+        units = [_Unit(job, i) for i in range(len(job.outputs))]
+        backlog = self.backlog_s()
+        if len(self._queue) + len(units) > self.max_queue:
+            self.metrics.rejected.labels("queue_full").inc()
+            raise QueueFull(f"{len(self._queue)} batches are already waiting (limit {self.max_queue})", backlog)
+        own = sum(u.targets() for u in units) * (self.seconds_per_target or 0.0)
+        if self._queue and self.timeout_s and backlog + own > self.timeout_s:
+            self.metrics.rejected.labels("backlog").inc()
+            raise QueueFull(f"the work waiting (about {backlog:.1f} s) and this request's (about {own:.1f} s) would outlast "
+                            f"the {self.timeout_s:g} s timeout", backlog)
+        self._queue.extend(units)
         self.metrics.queue_depth.set(len(self._queue))
         self._arrived.set()
         return job
@@ -156,6 +179,8 @@ class Batcher:
             unit.job.started = unit.job.started or started
         outputs = await asyncio.get_running_loop().run_in_executor(self._executor, self.predictor.run_inputs, inputs)
         elapsed = time.perf_counter() - started
+        per_target = elapsed / sum(u.targets() for u in group)
+        self.seconds_per_target = per_target if self.seconds_per_target is None else 0.7 * self.seconds_per_target + 0.3 * per_target
         self.metrics.graph_calls.inc()
         self.metrics.batch_fill.observe(sum(u.agents() for u in group) / NUM_AGENTS)
         sharing = len({id(u.job) for u in group})  # requests in this call

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import math
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -46,7 +47,8 @@ class Service:
         try:
             job = self.batcher.submit(scene, raw)
         except QueueFull as error:
-            raise ApiError(503, f"the server is busy: {error}", headers={"Retry-After": "1"}) from None
+            retry = str(max(1, math.ceil(error.retry_after_s)))
+            raise ApiError(503, f"the server is busy: {error}; retry in about {retry} s", headers={"Retry-After": retry}) from None
         try:
             await asyncio.wait_for(asyncio.shield(job.future), timeout=self.settings.request_timeout_s)
         except asyncio.TimeoutError:

@@ -258,3 +258,45 @@ def test_a_failing_graph_call_fails_only_its_request(tiny_predictor, scenario_do
         failed = _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc}), 500)
         assert "RuntimeError" in failed["error"]
         assert c.post("/v1/predict", json={"scenario": scenario_doc}).status_code == 200  # the worker lives on
+
+
+def test_admission_counts_work_and_retry_after_follows_the_backlog(av2_scenario):
+    """With 0.1 s per target measured and a 2 s timeout, calls of 10 targets queue until the work in
+    front of the next one would outlast the timeout; it is refused at once, told to retry when the backlog is done."""
+    import asyncio
+    import threading
+
+    from macformer.server.batching import Batcher, QueueFull
+    from macformer.server.metrics import Metrics
+
+    release = threading.Event()
+
+    class BlockedPredictor:  # the first call holds the inference thread, so the others stay queued
+        def run_inputs(self, inputs):
+            release.wait(30)
+            return [np.zeros((32, 6, 30, 2), np.float32), np.zeros((32, 6), np.float32)]
+
+    batch = pack_batches(cut_window(av2_scenario, AV1))[0]
+    mask = np.zeros(32, bool)
+    mask[:10] = batch.agent_valid.any(-1)[:10]
+    assert mask.sum() == 10
+    raw = {**batch.graph_inputs(), "target_mask": mask}
+
+    async def run():
+        batcher = Batcher(BlockedPredictor(), Metrics(), batching=False, max_wait_ms=0, max_queue=64, timeout_s=2.0)
+        await batcher.start()
+        try:
+            batcher.seconds_per_target = 0.1  # as if measured
+            first = batcher.submit(raw=raw)
+            await asyncio.sleep(0.2)  # the worker takes it and blocks
+            queued = [batcher.submit(raw=raw), batcher.submit(raw=raw)]  # 1 s waiting + 1 s own = the timeout: admitted
+            with pytest.raises(QueueFull, match="would outlast the 2 s timeout") as refused:
+                batcher.submit(raw=raw)
+            assert refused.value.retry_after_s == pytest.approx(2.0)
+            release.set()
+            await asyncio.wait_for(asyncio.gather(first.future, *(job.future for job in queued)), 30)
+        finally:
+            release.set()
+            await batcher.stop()
+
+    asyncio.run(run())

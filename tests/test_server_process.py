@@ -102,7 +102,7 @@ def test_overload_gets_503_with_retry_after_not_a_hang(tiny_onnx, templates):
         statuses = [r.status_code for r in answers]
         assert set(statuses) == {200, 503} and statuses.count(503) >= at_least, statuses
         refused = next(r for r in answers if r.status_code == 503)
-        assert refused.headers["retry-after"] == "1" and "busy" in refused.json()["error"]
+        assert int(refused.headers["retry-after"]) >= 1 and "busy" in refused.json()["error"]
     assert elapsed < 60
 
 
