@@ -1,10 +1,12 @@
-"""The accuracy tables of README.md and MODEL_CARD.md, written from benchmarks/results/accuracy.json.
+"""The accuracy and latency tables of the docs, written from benchmarks/results/*.json.
 
     python -m macformer.benchmarks.tables          # rewrite the tables in place
     python -m macformer.benchmarks.tables --check  # exit 1 if a table differs from the results
 
-A table is the text between `<!-- accuracy: KEY -->` and `<!-- /accuracy -->`, KEY naming
-one evaluated set (SETS). A test runs --check, so the docs cannot drift from the results.
+A table is the text between `<!-- KIND: KEY -->` and `<!-- /KIND -->`: KIND `accuracy`
+(results/accuracy.json, KEY one evaluated set of SETS) or `latency` (results/targets.json,
+KEY a preset: p50 against the number of targets). A test runs --check, so the docs cannot
+drift from the results.
 """
 
 from __future__ import annotations
@@ -16,8 +18,9 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-RESULTS = Path(__file__).resolve().parent / "results" / "accuracy.json"
-DOCUMENTS = (REPO / "README.md", REPO / "MODEL_CARD.md")
+RESULTS = {"accuracy": Path(__file__).resolve().parent / "results" / "accuracy.json",
+           "latency": Path(__file__).resolve().parent / "results" / "targets.json"}
+DOCUMENTS = (REPO / "README.md", REPO / "MODEL_CARD.md", REPO / "benchmarks" / "README.md")
 SETS = {
     "lankershim-focal": "NGSIM Lankershim val (real), focal agents",
     "lankershim-scored": "NGSIM Lankershim val (real), scored agents",
@@ -26,7 +29,7 @@ SETS = {
     "sumo-focal": "SUMO val (unseen seeds), focal agents",
 }
 COLUMNS = ("minADE6", "minFDE6", "MR6", "brier-minFDE6", "minADE1", "minFDE1", "top1-hit", "agents")
-BLOCK = re.compile(r"(<!-- accuracy: (?P<key>[\w-]+) -->\n)(?P<table>.*?)(<!-- /accuracy -->)", re.S)
+BLOCK = re.compile(r"(<!-- (?P<kind>accuracy|latency): (?P<key>[\w-]+) -->\n)(?P<table>.*?)(<!-- /(?P=kind) -->)", re.S)
 
 
 def table(result: dict) -> str:
@@ -49,35 +52,60 @@ def table(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def render(text: str, report: dict) -> str:
+def latency_table(report: dict, preset: str) -> str:
+    """p50 ms of one preset's graph call against the number of targets, per scene and engine."""
+    scenes = report["models"][preset]["scenes"]
+    counts = sorted({int(n) for scene in scenes.values() for row in scene["p50_ms"].values() for n in row})
+    lines = ["| scene (occupied slots) | engine | " + " | ".join(f"{n} target{'s' * (n > 1)}" for n in counts)
+             + " | 1 target / all |", "|---" * (len(counts) + 3) + "|"]
+    for name, scene in scenes.items():
+        for engine, row in scene["p50_ms"].items():
+            by_count = {int(n): ms for n, ms in row.items()}
+            cells = [f"{by_count[n]:,.0f}" if n in by_count else "" for n in counts]
+            share = scene["share_of_all_targets"][engine][str(min(by_count))]  # JSON keys are strings
+            lines.append(f"| {name} ({scene['occupied_agent_slots']}) | {engine} | " + " | ".join(cells) + f" | {share:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def render(text: str, reports: dict[str, dict]) -> str:
+    """`text` with every table rewritten from `reports` (kind -> report)."""
     def replace(match: re.Match) -> str:
-        key = match.group("key")
-        if key not in SETS:
-            raise ValueError(f"unknown accuracy table {key!r}; expected one of {sorted(SETS)}")
-        return match.group(1) + table(report["sets"][SETS[key]]) + match.group(4)
+        kind, key = match.group("kind"), match.group("key")
+        if kind == "accuracy":
+            if key not in SETS:
+                raise ValueError(f"unknown accuracy table {key!r}; expected one of {sorted(SETS)}")
+            body = table(reports["accuracy"]["sets"][SETS[key]])
+        else:
+            if key not in reports["latency"]["models"]:
+                raise ValueError(f"unknown latency table {key!r}; expected one of {sorted(reports['latency']['models'])}")
+            body = latency_table(reports["latency"], key)
+        return match.group(1) + body + match.group(5)
 
     return BLOCK.sub(replace, text)
 
 
-def stale(report: dict) -> list[Path]:
-    """The documents whose tables differ from the report."""
-    return [path for path in DOCUMENTS if render(path.read_text(), report) != path.read_text()]
+def load_reports() -> dict[str, dict]:
+    return {kind: json.loads(path.read_text()) for kind, path in RESULTS.items()}
+
+
+def stale(reports: dict[str, dict]) -> list[Path]:
+    """The documents whose tables differ from the reports."""
+    return [path for path in DOCUMENTS if render(path.read_text(), reports) != path.read_text()]
 
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python -m macformer.benchmarks.tables", description=__doc__.splitlines()[0])
     p.add_argument("--check", action="store_true", help="only report documents whose tables differ; exit 1 if any")
-    p.add_argument("--results", default=str(RESULTS))
     args = p.parse_args(argv)
-    report = json.loads(Path(args.results).read_text())
-    differing = stale(report)
+    reports = load_reports()
+    differing = stale(reports)
     if args.check:
         for path in differing:
-            print(f"{path.name}: accuracy tables differ from {args.results}; run python -m macformer.benchmarks.tables")
+            print(f"{path.relative_to(REPO)}: tables differ from benchmarks/results; run python -m macformer.benchmarks.tables")
         sys.exit(1 if differing else 0)
     for path in differing:
-        path.write_text(render(path.read_text(), report))
-        print(f"rewrote the accuracy tables of {path.name}")
+        path.write_text(render(path.read_text(), reports))
+        print(f"rewrote the tables of {path.relative_to(REPO)}")
 
 
 if __name__ == "__main__":

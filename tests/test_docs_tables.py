@@ -1,4 +1,4 @@
-"""The accuracy tables in README.md and MODEL_CARD.md are the ones benchmarks/results/accuracy.json gives."""
+"""The accuracy and latency tables in the docs are the ones benchmarks/results/*.json give."""
 
 import json
 
@@ -8,23 +8,27 @@ from macformer.benchmarks import tables
 
 
 @pytest.fixture(scope="module")
-def report():
-    return json.loads(tables.RESULTS.read_text())
+def reports():
+    return tables.load_reports()
 
 
-def test_docs_tables_match_the_results(report):
-    assert tables.stale(report) == [], "run python -m macformer.benchmarks.tables"
-    for path in tables.DOCUMENTS:
-        assert tables.BLOCK.search(path.read_text()), f"{path.name} has no accuracy table"
+def test_docs_tables_match_the_results(reports):
+    assert tables.stale(reports) == [], "run python -m macformer.benchmarks.tables"
+    found = {match.group("kind") for path in tables.DOCUMENTS for match in tables.BLOCK.finditer(path.read_text())}
+    assert found == {"accuracy", "latency"}
 
 
-def test_a_changed_result_makes_the_docs_stale(report):
-    changed = json.loads(json.dumps(report))
+def test_a_changed_result_makes_the_docs_stale(reports):
+    changed = json.loads(json.dumps(reports))
     title = tables.SETS["lankershim-focal"]
-    first = next(iter(changed["sets"][title]["results"].values()))
+    first = next(iter(changed["accuracy"]["sets"][title]["results"].values()))
     first["minFDE6"] += 1.0
     assert tables.stale(changed), "a table that ignores its numbers"
     text = "<!-- accuracy: lankershim-focal -->\nold\n<!-- /accuracy -->"
     assert f"{first['minFDE6']:.3f}" in tables.render(text, changed)
     with pytest.raises(ValueError, match="unknown accuracy table 'nope'"):
         tables.render("<!-- accuracy: nope -->\n<!-- /accuracy -->", changed)
+    slower = json.loads(json.dumps(reports))
+    row = slower["latency"]["models"]["S"]["scenes"]["ngsim-dense"]["p50_ms"]["onnxruntime_fp32"]
+    row["1"] += 12345.0
+    assert f"{row['1']:,.0f}" in tables.render("<!-- latency: S -->\nold\n<!-- /latency -->", slower)

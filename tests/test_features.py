@@ -178,9 +178,9 @@ def test_unknown_or_unobserved_target_is_a_clear_error():
     valid = np.ones((2, 6), bool)
     valid[1, :3] = False
     window = make_scenario(np.zeros((2, 6, 2)), valid=valid, num_observed=3)
-    with pytest.raises(ScenarioError, match="no track with id 'ghost'"):
+    with pytest.raises(ScenarioError, match="targets: 'ghost' is not a track of the scenario"):
         pack_batches(window, targets=["ghost"])
-    with pytest.raises(ScenarioError, match="agent1.*no observed step"):
+    with pytest.raises(ScenarioError, match="targets: 'agent1' has no observed step"):
         pack_batches(window, targets=["agent1"])
 
 

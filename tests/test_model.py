@@ -216,7 +216,7 @@ def test_cutting_unused_segment_slots_and_empty_agent_slots_is_exact(av1_window,
     occupied = torch.from_numpy(batch.agent_valid.any(-1))
     with torch.no_grad():
         used = model.coupled_inputs(*inputs, torch.arange(32)[None])["map_valid"].shape[2]
-        trajectories, probabilities = GraphModule(model)(*(x[0] for x in inputs))
+        trajectories, probabilities = GraphModule(model)(*(x[0] for x in inputs), target_mask=occupied)  # every slot a target
         monkeypatch.setattr(macformer_module, "drop_unused_segments", lambda index, selected: (index, selected))
         full = model(*inputs)  # every agent slot, all 128 segment slots
     assert 1 <= used < 128 and 0 < occupied.sum() < 32  # the fixture exercises both cuts
