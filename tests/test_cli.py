@@ -103,3 +103,9 @@ def test_eval_refuses_scenes_with_nothing_to_score(tmp_path):
     assert result.returncode == 2 and "nan" not in result.stdout
     last = result.stderr.strip().splitlines()[-1]  # after the progress bar
     assert last.startswith("error:") and "nothing to score" in last and "Traceback" not in result.stderr
+
+
+def test_bench_vs_torch_checks_its_arguments_before_the_run():
+    result = macformer("bench", "--vs", "torch", "--runs", "50")
+    assert result.returncode == 2 and "--checkpoint" in result.stderr.strip().splitlines()[-1]
+    assert result.stdout == ""  # refused before the onnxruntime run, which prints its table
