@@ -139,8 +139,26 @@ def test_the_dockerfile_install_serves_the_bundled_model_without_torch(tmp_path,
 
 
 def test_the_docker_image_builds_where_a_daemon_runs():
+    """Build the image and run its health check, where a Docker daemon runs and the base image can be had."""
     docker = shutil.which("docker")
     if not docker or subprocess.run([docker, "info"], capture_output=True, timeout=30).returncode != 0:
         pytest.skip("no Docker daemon here: the image build is not run (the install test above follows the Dockerfile)")
+    base = re.search(r"^FROM (\S+)", (REPO / "Dockerfile").read_text(), re.M).group(1)
+    if subprocess.run([docker, "image", "inspect", base], capture_output=True).returncode != 0:
+        pulled = subprocess.run([docker, "pull", base], capture_output=True, text=True, timeout=300)
+        if pulled.returncode != 0:
+            pytest.skip(f"the base image {base} cannot be pulled here: {pulled.stderr.strip().splitlines()[-1][:200]}")
     build = subprocess.run([docker, "build", "-t", "macformer-test", str(REPO)], capture_output=True, text=True, timeout=1800)
     assert build.returncode == 0, build.stderr[-3000:]
+    container = subprocess.run([docker, "run", "-d", "--rm", "macformer-test"], capture_output=True, text=True, check=True).stdout.strip()
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            health = subprocess.run([docker, "inspect", "-f", "{{.State.Health.Status}}", container], capture_output=True,
+                                    text=True).stdout.strip()
+            if health in ("healthy", "unhealthy"):
+                break
+            time.sleep(2)
+        assert health == "healthy", health
+    finally:
+        subprocess.run([docker, "rm", "-f", container], capture_output=True)
