@@ -51,8 +51,11 @@ def check_lanes(doc: LaneMapJSON | ScenarioJSON, settings: Settings, prefix: str
             raise _too_many(f"{prefix}{field}", len(shapes), settings.max_lanes, field.replace("_", " "))
         for i, shape in enumerate(shapes):
             for name in ("points",) if field == "drivable_areas" else ("edge1", "edge2"):
-                if len(getattr(shape, name)) > settings.max_lane_points:
-                    raise _too_many(f"{prefix}{field}.{i}.{name}", len(getattr(shape, name)), settings.max_lane_points, "points")
+                points = getattr(shape, name)
+                if len(points) > settings.max_lane_points:
+                    raise _too_many(f"{prefix}{field}.{i}.{name}", len(points), settings.max_lane_points, "points")
+                _check_range([max(map(abs, point)) for point in points], MAX_COORDINATE_M, f"{prefix}{field}.{i}.{name}",
+                             "coordinates (m)")
 
 
 def check_scenario(doc: ScenarioJSON, targets: list[str] | None, settings: Settings) -> None:

@@ -121,6 +121,8 @@ def _document(**changes):
         ({"tracks.0.heading": [0.0]}, "tracks.0", "heading has 1 values"),
         ({"tracks.0.object_type": "spaceship"}, "tracks.0.object_type", "Input should be"),
         ({"tracks.0.x": ["east", 1.0]}, "tracks.0.x.0", "valid number"),
+        ({"tracks.0.x": [False, 1.0]}, "tracks.0.x.0", "valid number"),  # JSON false is not a number
+        ({"start_timestamp_ns": float("nan")}, "start_timestamp_ns", "finite"),
         ({"lanes.0.centerline": [[0, 0]]}, "lanes.0.centerline", "at least 2"),
         ({"lanes.0.lane_type": "HOVERCRAFT"}, "lanes.0.lane_type", "Input should be"),
         ({"lanes.0.successors": [3]}, "lanes[0].successors", "not in lanes"),

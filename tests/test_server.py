@@ -181,6 +181,10 @@ def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):
         _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "current_step": 10_000}), 422, "current_step")
         _assert_error(c.post("/v1/predict", content=b"{not json", headers={"Content-Type": "application/json"}), 422)
         _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "surprise": 1}), 422, "surprise")
+        far = {**scenario_doc, "drivable_areas": [{"id": 1, "points": [[0, 0], [1e308, 0], [0, 5]]}]}
+        _assert_error(c.post("/v1/predict", json={"scenario": far}), 422, "scenario.drivable_areas.0.points.1")
+        crossing = {**scenario_doc, "pedestrian_crossings": [{"id": 1, "edge1": [[0, 0], [5, 0]], "edge2": [[0, 3], [False, 3]]}]}
+        _assert_error(c.post("/v1/predict", json={"scenario": crossing}), 422, "scenario.pedestrian_crossings.0.edge2.1.0")
         _assert_error(c.get("/v1/nothing-here"), 404)
 
 

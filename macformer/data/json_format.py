@@ -30,7 +30,7 @@ from macformer.data.scenario import (
 
 FORMAT = "macformer.scenario/1"
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False, strict=True)]  # a JSON number: not NaN or Infinity, not true/false or "1"
 Point = Annotated[list[FiniteFloat], Field(min_length=2, max_length=3, description="[x, y] or [x, y, z] in metres")]
 ObjectType = Literal[OBJECT_TYPES]  # type: ignore[valid-type]
 LaneType = Literal[LANE_TYPES]  # type: ignore[valid-type]
@@ -145,7 +145,7 @@ class ScenarioJSON(_Strict):
     city: str = ""
     map_id: int = Field(0, ge=0)
     slice_id: str = ""
-    start_timestamp_ns: float = 0.0
+    start_timestamp_ns: FiniteFloat = 0.0
     tracks: list[TrackJSON] = Field(min_length=1)
     lanes: list[LaneJSON] = Field(default_factory=list)
     drivable_areas: list[PolygonJSON] = Field(default_factory=list)
