@@ -53,6 +53,22 @@ class BodyLimit:
         declared = dict(scope["headers"]).get(b"content-length")
         if declared is not None and (not declared.isdigit() or int(declared) > self.max_bytes):
             return await self._refuse(scope, receive, send)
+        if declared is None:  # chunked: read it here, at most max_bytes, then replay it (an error raised
+            # while the app reads would reach FastAPI wrapped, and come out as a 400)
+            messages, size = [], 0
+            while True:
+                message = await receive()
+                messages.append(message)
+                size += len(message.get("body", b""))
+                if size > self.max_bytes:
+                    return await self._refuse(scope, receive, send)
+                if message["type"] != "http.request" or not message.get("more_body"):
+                    break
+
+            async def replay():
+                return messages.pop(0) if messages else await receive()
+
+            return await self.app(scope, replay, send)
         received = 0
 
         async def counted():
@@ -140,7 +156,8 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
 
     @app.exception_handler(Exception)
     async def unexpected(request: Request, error: Exception):  # a bug, not the client's fault: say so, keep serving
-        return _error(500, f"internal error ({type(error).__name__}); please report it")
+        # Connection: close, so the client does not reuse a connection the server may drop after the error.
+        return _error(500, f"internal error ({type(error).__name__}); please report it", headers={"Connection": "close"})
 
     @app.middleware("http")
     async def require_token(request: Request, call_next):

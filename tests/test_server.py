@@ -151,6 +151,8 @@ def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):
     with _client(tiny_predictor, max_body_bytes=body_limit, max_agents=10, max_lanes=60, max_lane_points=50, max_targets=3,
                  max_timesteps=150) as c:
         _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc}), 413, "body")
+        chunked = iter([json.dumps({"scenario": scenario_doc}).encode()[i : i + 4096] for i in range(0, body_limit * 2, 4096)])
+        _assert_error(c.post("/v1/predict", content=chunked, headers={"Content-Type": "application/json"}), 413, "body")
         _assert_error(c.post("/v1/predict", json={"scenario": few}), 422, "scenario.tracks")
         few["tracks"] = scenario_doc["tracks"][:5]
         _assert_error(c.post("/v1/predict", json={"scenario": few, "targets": [t["id"] for t in few["tracks"]][:4]}), 422, "targets")
@@ -304,3 +306,18 @@ def test_admission_counts_work_and_retry_after_follows_the_backlog(av2_scenario)
             await batcher.stop()
 
     asyncio.run(run())
+
+
+def test_an_internal_error_is_a_json_500_that_closes_the_connection(tiny_predictor):
+    from fastapi.testclient import TestClient
+
+    app = create_app(Settings(), predictor=tiny_predictor)
+
+    @app.get("/v1/broken")
+    async def broken():
+        raise RuntimeError("a bug")
+
+    with TestClient(app, raise_server_exceptions=False) as c:
+        response = c.get("/v1/broken")
+    body = _assert_error(response, 500)
+    assert "RuntimeError" in body["error"] and response.headers["connection"] == "close"
