@@ -30,6 +30,10 @@ from macformer.server.settings import Settings
 ERRORS = {code: {"model": ErrorResponse} for code in (400, 401, 404, 413, 422, 503, 504)}
 
 
+UNDECODABLE = {  # why FastAPI's JSON decoding of a body failed, in words
+    UnicodeDecodeError: "the body is not valid UTF-8",
+    RecursionError: "the JSON is nested too deeply",
+}
 OPEN_PATHS = ("/v2/health/",)  # liveness and readiness probes never need the token
 
 
@@ -152,6 +156,9 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, error: StarletteHTTPException):
+        if error.status_code == 400 and error.__cause__ is not None:  # FastAPI could not decode the body: say why, as a 422
+            reason = UNDECODABLE.get(type(error.__cause__), str(error.__cause__)[:200])
+            return _error(422, f"body: {reason}", [{"loc": "body", "msg": reason}])
         return _error(error.status_code, str(error.detail), headers=getattr(error, "headers", None))
 
     @app.exception_handler(Exception)

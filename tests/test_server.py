@@ -182,6 +182,11 @@ def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):
         assert "'late' has no observed step" in future_only["error"]
         _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "current_step": 10_000}), 422, "current_step")
         _assert_error(c.post("/v1/predict", content=b"{not json", headers={"Content-Type": "application/json"}), 422)
+        undecodable = {b'{"scenario": "\xff\xfe"}': "not valid UTF-8", b"[" * 5000 + b"]" * 5000: "nested too deeply",
+                       b'{"scenario": ' + b"9" * 5000 + b"}": "digits"}
+        for content, reason in undecodable.items():
+            body = _assert_error(c.post("/v1/predict", content=content, headers={"Content-Type": "application/json"}), 422, "body")
+            assert reason in body["error"], body
         _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "surprise": 1}), 422, "surprise")
         far = {**scenario_doc, "drivable_areas": [{"id": 1, "points": [[0, 0], [1e308, 0], [0, 5]]}]}
         _assert_error(c.post("/v1/predict", json={"scenario": far}), 422, "scenario.drivable_areas.0.points.1")
