@@ -9,12 +9,12 @@ scenario and level). Writes benchmarks/results/robustness.json and robustness.pn
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 
 from macformer import shared_data_dir
+from macformer.benchmarks import write_report
 from macformer.data import AV1
 from macformer.evaluation.baselines import BASELINES
 from macformer.evaluation.corruption import corrupt_history
@@ -71,11 +71,7 @@ def main() -> None:
               "drop": {"levels": list(DROP_SHARES), "minFDE6": sweep(predictors, paths, "drop", DROP_SHARES, args.seed)},
               "noise": {"levels": list(NOISE_STDS_M), "minFDE6": sweep(predictors, paths, "noise", NOISE_STDS_M, args.seed)},
               "command": "python -m macformer.benchmarks.robustness" + (f" --model {args.model}" if args.model else "")}
-    out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2) + "\n")
-    plot(report, out.with_suffix(".png"))
-    print(f"wrote {out} and {out.with_suffix('.png')}")
+    write_report(report, args.json, plot)
 
 
 if __name__ == "__main__":

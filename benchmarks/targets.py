@@ -13,8 +13,6 @@ Writes benchmarks/results/targets.json and targets.png.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import os
 import platform
 import sys
@@ -25,20 +23,20 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
+from macformer.benchmarks import write_report
 from macformer.benchmarks.latency import RESULTS, SCENES, benchmark_checkpoint, time_call
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.export.onnx_export import GraphModule, export
 from macformer.export.variants import quantize_int8
 from macformer.model.checkpoint import load_checkpoint
-from macformer.runtime.batching import PackedBatch, pack_batches
-from macformer.runtime.latency import allocator
+from macformer.runtime.batching import PackedBatch
+from macformer.runtime.latency import allocator, bench_batch
 from macformer.runtime.predictor import Predictor
 
 
 def scene_with_every_slot_a_target(path: Path) -> PackedBatch:
     """The scene's default 32-agent call (the same slots) with every occupied slot a target."""
-    batch = pack_batches(cut_window(read_scenario(path), AV1))[0]
-    return dataclasses.replace(batch, is_target=batch.track_index >= 0)
+    return bench_batch(cut_window(read_scenario(path), AV1), "all")
 
 
 def with_targets(batch: PackedBatch, n: int) -> dict[str, np.ndarray]:
@@ -118,11 +116,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.presets:
             report["models"][name] = measure_preset(name, Path(tmp), batches, args.targets, args.runs, args.threads)
-    json_path = Path(args.json)
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(report, indent=2) + "\n")
-    plot(report, json_path.with_suffix(".png"))
-    print(f"wrote {json_path} and {json_path.with_suffix('.png')}")
+    write_report(report, args.json, plot)
 
 
 if __name__ == "__main__":

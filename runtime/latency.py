@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections.abc import Callable
@@ -10,7 +11,7 @@ import numpy as np
 
 from macformer.data.scenario import Scenario
 from macformer.runtime.batching import PackedBatch, pack_batches
-from macformer.runtime.lanes import segment_lanes
+from macformer.runtime.lanes import LaneSegments, segment_lanes
 
 PERCENTILES = (50, 90, 95, 99)
 
@@ -29,14 +30,13 @@ def summarize(seconds: list[float]) -> dict[str, float]:
     return {f"p{p}_ms": float(np.percentile(values, p)) for p in PERCENTILES} | {"mean_ms": float(values.mean()), "runs": len(values)}
 
 
-def bench_targets(window: Scenario, targets: str) -> list[str] | None:
-    """The targets a benchmark predicts in a window: "scored" (focal + scored, the default), "focal"
-    (the focal agent alone where the window has one) or "all" (every slot of the default call)."""
-    if targets == "focal" and window.focal_track_id is not None:
-        return [window.focal_track_id]
-    if targets == "all":
-        return [window.tracks.ids[i] for i in pack_batches(window)[0].track_index if i >= 0]
-    return None
+def bench_batch(window: Scenario, targets: str, segments: LaneSegments | None = None) -> PackedBatch:
+    """The window's first 32-agent call, predicting "scored" (focal + scored, the default), "focal"
+    (the focal agent alone where the window has one) or "all" (every agent of the default call: the
+    same slots, all of them targets)."""
+    focal_only = targets == "focal" and window.focal_track_id is not None
+    batch = pack_batches(window, [window.focal_track_id] if focal_only else None, segments)[0]
+    return dataclasses.replace(batch, is_target=batch.track_index >= 0) if targets == "all" else batch
 
 
 def measure(run: Callable[[PackedBatch], object], windows: list[Scenario], runs: int, warmup: int = 2,
@@ -44,18 +44,17 @@ def measure(run: Callable[[PackedBatch], object], windows: list[Scenario], runs:
     """Time preprocess (map segmentation + packing), inference (`run`) and postprocess per 32-agent call.
 
     windows are cut to the model's protocol; each timed run takes the next window in turn;
-    `targets` says which agents each call predicts (see `bench_targets`).
+    `targets` says which agents each call predicts (see `bench_batch`).
     """
     stages = {"preprocess": [], "inference": [], "postprocess": []}
-    wanted = [bench_targets(w, targets) for w in windows]
-    batches = [pack_batches(w, t)[0] for w, t in zip(windows, wanted)]
+    batches = [bench_batch(w, targets) for w in windows]
     for i in range(warmup):
         run(batches[i % len(batches)])
     predicted = []
     for i in range(runs):
         window = windows[i % len(windows)]
         start = time.perf_counter()
-        batch = pack_batches(window, wanted[i % len(windows)], segments=segment_lanes(window.lane_map))[0]
+        batch = bench_batch(window, targets, segment_lanes(window.lane_map))
         packed = time.perf_counter()
         outputs = run(batch)
         inferred = time.perf_counter()
