@@ -3,8 +3,26 @@
 from __future__ import annotations
 
 import json
+import os
+import platform
+import sys
 from collections.abc import Callable
 from pathlib import Path
+
+
+def environment(module: str) -> dict:
+    """What every result records about how it was measured: the command that reproduces it, the
+    machine, the libraries and the allocator (torch only where the benchmark imported it)."""
+    import onnxruntime as ort
+
+    from macformer.runtime.latency import allocator
+
+    found = {"command": f"python -m macformer.benchmarks.{module} " + " ".join(sys.argv[1:]),
+             "machine": f"{platform.machine()}, {os.cpu_count()} cores", "onnxruntime": ort.__version__,
+             "allocator": allocator(), "malloc_conf": os.environ.get("MALLOC_CONF", "")}
+    if "torch" in sys.modules:
+        found["torch"] = sys.modules["torch"].__version__
+    return found
 
 
 def write_report(report: dict, path: str | Path, plot: Callable[[dict, Path], None] | None = None) -> None:

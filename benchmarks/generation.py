@@ -11,10 +11,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import tempfile
 from pathlib import Path
 
+from macformer.benchmarks import environment
 from macformer.data import get_protocol
 from macformer.sim.generate import generate
 
@@ -35,8 +35,7 @@ def main() -> None:
     summary |= {
         "bytes_per_scenario": size / summary["scenarios"],
         "workers": args.workers,
-        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
-        "command": f"python -m macformer.benchmarks.generation --scenarios {args.scenarios} --workers {args.workers} --protocol {args.protocol}",
+        **environment("generation"),
     }
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")

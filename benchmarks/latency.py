@@ -19,8 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -32,6 +30,7 @@ import torch
 from onnx import helper
 
 from macformer import shared_data_dir
+from macformer.benchmarks import environment
 from macformer.data import cut_window, get_protocol, read_scenario
 from macformer.export.onnx_export import GraphModule, export
 from macformer.export.variants import quantize_int8
@@ -39,7 +38,7 @@ from macformer.model.checkpoint import load_checkpoint, save_checkpoint
 from macformer.model.config import preset
 from macformer.model.macformer import MacFormer, count_parameters
 from macformer.runtime.batching import PackedBatch, pack_batches
-from macformer.runtime.latency import allocator, summarize
+from macformer.runtime.latency import summarize
 from macformer.runtime.predictor import Predictor
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -152,10 +151,7 @@ def main() -> None:
     args = parser.parse_args()
     scenes = {name: read_scenario(path) for name, path in SCENES.items()}
     report = {"gemm": gemm_peak(args.threads), "models": {}, "threads": args.threads, "runs": args.runs,
-              "machine": f"{platform.machine()}, {os.cpu_count()} cores", "onnxruntime": ort.__version__, "torch": torch.__version__,
-              "allocator": allocator(), "malloc_conf": os.environ.get("MALLOC_CONF", ""),
-              "scenes": {name: str(path.relative_to(shared_data_dir())) for name, path in SCENES.items()},
-              "command": "python -m macformer.benchmarks.latency " + " ".join(sys.argv[1:])}
+              "scenes": {name: str(path.relative_to(shared_data_dir())) for name, path in SCENES.items()}, **environment("latency")}
     print(f"GEMM peak: {report['gemm']['peak_gflops']:.1f} GFLOP/s")
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(tmp)

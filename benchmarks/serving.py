@@ -15,7 +15,6 @@ import argparse
 import asyncio
 import json
 import os
-import platform
 import socket
 import subprocess
 import sys
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from macformer import shared_data_dir
+from macformer.benchmarks import environment
 from macformer.data import read_scenario, scenario_to_dict
 from macformer.data.json_format import parse_scenario
 from macformer.runtime.latency import summarize
@@ -160,8 +160,7 @@ def main() -> None:
     report["batching_throughput_gain"] = (report["http"][f"batching/concurrency_{top}"]["requests_per_s"]
                                           / report["http"][f"no_batching/concurrency_{top}"]["requests_per_s"])
     report |= {"model": model.name, "threads": args.threads, "scene": "NGSIM Lankershim val: focal + 2 nearest agents, lanes within 40 m",
-               "machine": f"{platform.machine()}, {os.cpu_count()} cores",
-               "command": "python -m macformer.benchmarks.serving " + " ".join(sys.argv[1:])}
+               **environment("serving")}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
     print(json.dumps({k: v for k, v in report.items() if k != "http"}, indent=2))

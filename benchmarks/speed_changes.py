@@ -13,14 +13,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
+from macformer.benchmarks import environment
 from macformer.benchmarks.latency import SCENES
 from macformer.data import cut_window, read_scenario
 from macformer.runtime.batching import pack_batches
-from macformer.runtime.latency import allocator, summarize
+from macformer.runtime.latency import summarize
 from macformer.runtime.predictor import CPU_DISABLED_OPTIMIZERS, Predictor
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -61,8 +61,7 @@ def main() -> None:
         engines["torch_eager"] = torch_engine(args.checkpoint, args.threads)
     protocol = next(iter(predictors.values())).protocol
     report = {"threads": args.threads, "runs": args.runs, "models": models, "every_rewrite": args.every_rewrite,
-              "cpu_disabled_optimizers": list(CPU_DISABLED_OPTIMIZERS), "allocator": allocator(),
-              "scenes": {}, "command": "python -m macformer.benchmarks.speed_changes " + " ".join(sys.argv[1:])}
+              "cpu_disabled_optimizers": list(CPU_DISABLED_OPTIMIZERS), "scenes": {}, **environment("speed_changes")}
     baseline = next(iter(engines))
     for scene, path in SCENES.items():
         inputs = pack_batches(cut_window(read_scenario(path), protocol))[0].graph_inputs()

@@ -14,23 +14,20 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 import torch
 
-from macformer.benchmarks import write_report
+from macformer.benchmarks import environment, write_report
 from macformer.benchmarks.latency import RESULTS, SCENES, benchmark_checkpoint, time_call
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.export.onnx_export import GraphModule, export
 from macformer.export.variants import quantize_int8
 from macformer.model.checkpoint import load_checkpoint
 from macformer.runtime.batching import PackedBatch
-from macformer.runtime.latency import allocator, bench_batch
+from macformer.runtime.latency import bench_batch
 from macformer.runtime.predictor import Predictor
 
 
@@ -109,10 +106,7 @@ def main() -> None:
     parser.add_argument("--json", default=str(RESULTS / "targets.json"))
     args = parser.parse_args()
     batches = {scene: scene_with_every_slot_a_target(path) for scene, path in SCENES.items()}
-    report = {"command": "python -m macformer.benchmarks.targets " + " ".join(sys.argv[1:]), "threads": args.threads,
-              "runs": args.runs, "machine": f"{platform.machine()}, {os.cpu_count()} cores", "onnxruntime": ort.__version__,
-              "torch": torch.__version__, "allocator": allocator(), "malloc_conf": os.environ.get("MALLOC_CONF", ""),
-              "models": {}}
+    report = {**environment("targets"), "threads": args.threads, "runs": args.runs, "models": {}}
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.presets:
             report["models"][name] = measure_preset(name, Path(tmp), batches, args.targets, args.runs, args.threads)

@@ -16,6 +16,7 @@ from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
+from starlette.routing import Match
 
 from macformer import __version__
 from macformer.runtime.predictor import Predictor
@@ -94,9 +95,28 @@ class BodyLimit:
         await response(scope, receive, send)
 
 
+def _validation_detail(error: dict) -> dict:
+    """A pydantic/FastAPI error as {"loc": dotted field path, "msg"}; JSON that does not parse is at "body"."""
+    parts = error["loc"][1:] if error["loc"][:1] == ("body",) else error["loc"]
+    if error["type"] == "json_invalid":  # FastAPI's location here is a character offset, not a field
+        reason = (error.get("ctx") or {}).get("error")
+        where = f" at character {parts[0]}" if parts and isinstance(parts[0], int) else ""
+        return {"loc": "body", "msg": f"not valid JSON{where}: {reason}" if reason else error["msg"]}
+    return {"loc": ".".join(str(part) for part in parts) or "body", "msg": error["msg"]}
+
+
 def _route_label(request: Request) -> str:
     route = request.scope.get("route")
     return getattr(route, "path", "unmatched")  # templates, not raw paths: bounded label values
+
+
+def _allowed_methods(request: Request) -> list[str]:
+    """Every method some route answers on this path, OPTIONS included (asked of the router method by
+    method: included routers do not expose their routes' paths)."""
+    def answered(method: str) -> bool:
+        return any(route.matches({**request.scope, "method": method})[0] == Match.FULL for route in request.app.router.routes)
+
+    return sorted({"OPTIONS", *(m for m in ("DELETE", "GET", "HEAD", "PATCH", "POST", "PUT") if answered(m))})
 
 
 def create_app(settings: Settings | None = None, predictor: Predictor | None = None) -> FastAPI:
@@ -148,8 +168,7 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, error: RequestValidationError):
-        detail = [{"loc": ".".join(str(part) for part in e["loc"][1:] if part != "body") if e["loc"][:1] == ("body",)
-                   else ".".join(str(part) for part in e["loc"]), "msg": e["msg"]} for e in error.errors()]
+        detail = [_validation_detail(e) for e in error.errors()]
         first = detail[0] if detail else {"loc": "", "msg": "invalid request"}
         more = f" (and {len(detail) - 1} more)" if len(detail) > 1 else ""
         return _error(422, f"{first['loc'] or 'body'}: {first['msg']}{more}", detail)
@@ -159,6 +178,11 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
         if error.status_code == 400 and error.__cause__ is not None:  # FastAPI could not decode the body: say why, as a 422
             reason = UNDECODABLE.get(type(error.__cause__), str(error.__cause__)[:200])
             return _error(422, f"body: {reason}", [{"loc": "body", "msg": reason}])
+        if error.status_code == 405:  # Starlette names only the first route of the path; list every route's methods
+            allowed = ", ".join(_allowed_methods(request))
+            if request.method == "OPTIONS":
+                return Response(status_code=204, headers={"Allow": allowed})
+            return _error(405, f"{request.method} is not allowed here (allowed: {allowed})", headers={"Allow": allowed})
         return _error(error.status_code, str(error.detail), headers=getattr(error, "headers", None))
 
     @app.exception_handler(Exception)

@@ -42,7 +42,7 @@ class Job:
     started: float | None = None  # when its first graph call began
     inference_s: float = 0.0
     shared_calls: int = 0
-    abandoned: bool = False  # the request timed out: skip what is left
+    abandoned: bool = False  # the request timed out or its client hung up: skip what is left
 
     def __post_init__(self):
         self.outputs = [None] * (1 if self.scene is None else len(self.scene.batches))

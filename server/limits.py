@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from macformer.data.json_format import LaneMapJSON, ScenarioJSON
+from macformer.runtime.predictor import PreparedScene
 from macformer.server.service import ApiError
 from macformer.server.settings import Settings
 
@@ -71,3 +72,15 @@ def check_scenario(doc: ScenarioJSON, targets: list[str] | None, settings: Setti
                                   ("heading", MAX_COORDINATE_M, "headings (rad)")):
             _check_range(getattr(track, name), limit, f"scenario.tracks.{i}.{name}", what)
     check_lanes(doc, settings, "scenario.")
+
+
+def check_cost(scene: PreparedScene, defaulted: bool, settings: Settings) -> None:
+    """A request's cost is the agents it predicts: each is its own agent-centric pass through the
+    graph (32-agent calls only group them). Without `targets`, every focal and scored agent (or
+    every observed one) is predicted, so the limit is checked again once the scene is packed."""
+    predicted = sum(int(batch.is_target.sum()) for batch in scene.batches)
+    if predicted > settings.max_targets:
+        why = "no targets were given, so every focal and scored agent (or every observed agent) is predicted: " if defaulted else ""
+        raise ApiError(422, f"targets: this request predicts {predicted} agents, more than MACFORMER_MAX_TARGETS={settings.max_targets}; "
+                       f"{why}name the agents to predict in targets",
+                       [{"loc": "targets", "msg": f"at most {settings.max_targets} agents predicted per request"}])

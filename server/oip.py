@@ -188,13 +188,16 @@ async def infer(model_name: str, raw: Request, service: ServiceDep) -> Response:
     _model(model_name, service)
     json_header, binary = _split_body(await raw.body(), raw.headers.get(HEADER_LENGTH))
     request = _parse(json_header)
+    if request.model_name not in (None, model_name):
+        raise ApiError(400, f"the body names model {request.model_name!r}, the path {model_name!r}",
+                       [{"loc": "model_name", "msg": "differs from the model in the path"}])
     inputs = _decode(request, binary, service)
     output_specs_ = _specs(service)[1]
     wanted = [o.name for o in request.outputs] if request.outputs else [s.name for s in output_specs_]
     unknown = sorted(set(wanted) - {s.name for s in output_specs_})
     if unknown:
         raise ApiError(400, f"unknown output(s) {unknown}", [{"loc": "outputs", "msg": f"unknown output {n!r}"} for n in unknown])
-    job = await service.infer(raw=inputs)  # the same queue bound and timeout as /v1/predict
+    job = await service.infer(raw=inputs, disconnected=raw.is_disconnected)  # the same queue bound and timeout as /v1/predict
     values = dict(zip([s.name for s in output_specs_], job.outputs[0]))
     outputs, chunks = [], []
     for name in wanted:

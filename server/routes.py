@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import time
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from macformer.data.errors import ScenarioError
@@ -13,7 +13,7 @@ from macformer.data.json_format import lane_map_from_model, scenario_from_model
 from macformer.data.prediction import prediction_entries
 from macformer.runtime.contract import NUM_AGENTS, NUM_LANE_SLOTS, input_specs, output_specs
 from macformer.runtime.predictor import PreparedScene
-from macformer.server.limits import check_lanes, check_scenario
+from macformer.server.limits import check_cost, check_lanes, check_scenario
 from macformer.server.maps import MapTooLarge
 from macformer.server.schemas import MapId, MapInfo, MapList, MapRequest, PredictRequest, PredictResponse
 from macformer.server.service import ApiError, Service, ServiceDep
@@ -44,18 +44,20 @@ def _prepare(request: PredictRequest, service: Service) -> PreparedScene:
                                [{"loc": "map_id", "msg": "unknown map id"}])
             scenario = dataclasses.replace(scenario, lane_map=cached.lane_map)
             segments = cached.segments
-        return service.predictor.prepare(scenario, request.targets, request.current_step, segments)
+        scene = service.predictor.prepare(scenario, request.targets, request.current_step, segments)
     except ScenarioError as error:
         if error.where.startswith(("targets", "current_step")):
             raise ApiError(422, str(error), [{"loc": error.where, "msg": error.reason}]) from None
         raise _scenario_error(error) from None
+    check_cost(scene, request.targets is None, service.settings)
+    return scene
 
 
 @router.post("/predict", response_model=PredictResponse, summary="Predict K trajectories per target agent")
-async def predict(request: PredictRequest, service: ServiceDep) -> PredictResponse:
+async def predict(request: PredictRequest, service: ServiceDep, connection: Request) -> PredictResponse:
     started = time.perf_counter()
     scene = await run_in_threadpool(_prepare, request, service)
-    job = await service.infer(scene)
+    job = await service.infer(scene, disconnected=connection.is_disconnected)
     answered = time.perf_counter()
     predictions = service.predictor.collect(scene, job.outputs)
     entries = prediction_entries(predictions)

@@ -123,6 +123,9 @@ class RequestedOutput(_Strict):
 
 class InferRequest(_Strict):
     id: str | None = None
+    # Not in the OIP v2 request body, but the KServe SDK sends them; when given they must name the route's model.
+    model_name: str | None = None
+    model_version: str | None = None
     inputs: list[InferTensor]
     outputs: list[RequestedOutput] | None = None
     parameters: dict | None = None

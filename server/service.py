@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import math
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Awaitable, Callable
 
 import numpy as np
 from fastapi import Depends, Request
@@ -15,6 +15,10 @@ from macformer.server.batching import Batcher, Job, QueueFull
 from macformer.server.maps import MapCache
 from macformer.server.metrics import Metrics
 from macformer.server.settings import Settings
+
+
+DISCONNECT_POLL_S = 0.05  # how often a waiting request checks that its client is still there
+CLIENT_CLOSED = 499  # nginx's status for "client closed request": logged and counted, never seen by the client
 
 
 class ApiError(Exception):
@@ -41,20 +45,31 @@ class Service:
     def model_version(self) -> str:
         return self.predictor.metadata.get("macformer.model_version", "1")
 
-    async def infer(self, scene: PreparedScene | None = None, raw: dict[str, np.ndarray] | None = None) -> Job:
-        """The one admission path of every inference route: the bounded queue (503 when full) and the
-        request timeout (504; what is left of the request is dropped)."""
+    async def infer(self, scene: PreparedScene | None = None, raw: dict[str, np.ndarray] | None = None,
+                    disconnected: Callable[[], Awaitable[bool]] | None = None) -> Job:
+        """The one admission path of every inference route: the bounded queue (503 when full), the
+        request timeout (504), and the client: `disconnected` (Request.is_disconnected) is asked
+        while the request waits. A request that timed out or whose client is gone is marked
+        abandoned, so its graph calls that have not started never run."""
         try:
             job = self.batcher.submit(scene, raw)
         except QueueFull as error:
             retry = str(max(1, math.ceil(error.retry_after_s)))
             raise ApiError(503, f"the server is busy: {error}; retry in about {retry} s", headers={"Retry-After": retry}) from None
-        try:
-            await asyncio.wait_for(asyncio.shield(job.future), timeout=self.settings.request_timeout_s)
-        except asyncio.TimeoutError:
-            job.abandoned = True
-            self.metrics.rejected.labels("timeout").inc()
-            raise ApiError(504, f"no answer within {self.settings.request_timeout_s} s (MACFORMER_REQUEST_TIMEOUT_S)") from None
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.settings.request_timeout_s
+        while not job.future.done():
+            left = deadline - loop.time()
+            if left <= 0:
+                job.abandoned = True
+                self.metrics.rejected.labels("timeout").inc()
+                raise ApiError(504, f"no answer within {self.settings.request_timeout_s} s (MACFORMER_REQUEST_TIMEOUT_S)")
+            await asyncio.wait({job.future}, timeout=min(left, DISCONNECT_POLL_S))
+            if not job.future.done() and disconnected is not None and await disconnected():
+                job.abandoned = True
+                self.metrics.rejected.labels("disconnected").inc()
+                raise ApiError(CLIENT_CLOSED, "the client closed the connection before the answer was ready")
+        job.future.result()  # a failed graph call raises here
         return job
 
 

@@ -26,7 +26,8 @@ class Settings(BaseSettings):
     # Input limits (checked before any work is done).
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024)
     max_agents: int = Field(512, ge=1, description="tracks per scenario")
-    max_targets: int = Field(256, ge=1, description="target ids per request")
+    max_targets: int = Field(256, ge=1, description="agents predicted per request, named in targets or by default "
+                             "(each is one pass through the graph: this bounds a request's cost)")
     max_lanes: int = Field(8192, ge=1, description="lanes per scenario or uploaded map")
     max_lane_points: int = Field(2000, ge=2, description="points per lane centerline or boundary")
     max_lane_km: float = Field(500.0, gt=0, description="total centerline length of a scenario's or uploaded map's lanes "

@@ -156,6 +156,11 @@ def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):
         _assert_error(c.post("/v1/predict", json={"scenario": few}), 422, "scenario.tracks")
         few["tracks"] = scenario_doc["tracks"][:5]
         _assert_error(c.post("/v1/predict", json={"scenario": few, "targets": [t["id"] for t in few["tracks"]][:4]}), 422, "targets")
+        now = [t for t in scenario_doc["tracks"] if few["num_observed"] - 1 in t["timesteps"]][:5]  # observed at the current step
+        scored = {**few, "drivable_areas": [], "tracks": [dict(t, category=max(t["category"], 2)) for t in now]}  # 5 by default
+        refused = _assert_error(c.post("/v1/predict", json={"scenario": scored}), 422, "targets")
+        assert "predicts 5 agents" in refused["error"] and "MACFORMER_MAX_TARGETS=3" in refused["error"]
+        assert c.post("/v1/predict", json={"scenario": scored, "targets": [now[0]["id"]]}).status_code == 200
         _assert_error(c.post("/v1/predict", json={"scenario": {**few, "num_timesteps": 151}}), 422, "scenario.num_timesteps")
         long_lane = {**few["lanes"][0], "centerline": [[float(i), 0.0] for i in range(60)]}
         _assert_error(c.post("/v1/predict", json={"scenario": {**few, "lanes": [long_lane]}}), 422, "scenario.lanes.0.centerline")
@@ -181,7 +186,11 @@ def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):
         future_only = _assert_error(c.post("/v1/predict", json={"scenario": with_late, "targets": ["late"]}), 422, "targets")
         assert "'late' has no observed step" in future_only["error"]
         _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "current_step": 10_000}), 422, "current_step")
-        _assert_error(c.post("/v1/predict", content=b"{not json", headers={"Content-Type": "application/json"}), 422)
+        _assert_error(c.post("/v1/predict", content=b"{not json", headers={"Content-Type": "application/json"}), 422, "body")
+        truncated = _assert_error(c.post("/v1/predict", content=b'{"scenario": {"tracks": ', headers={"Content-Type": "application/json"}),
+                                  422, "body")  # the location is the body, the offset is in the message
+        assert truncated["error"] == "body: not valid JSON at character 24: Expecting value"
+        _assert_error(c.post("/v2/models/macformer-tiny/infer", content=b'{"inputs": ['), 422, "body")
         undecodable = {b'{"scenario": "\xff\xfe"}': "not valid UTF-8", b"[" * 5000 + b"]" * 5000: "nested too deeply",
                        b'{"scenario": ' + b"9" * 5000 + b"}": "digits"}
         for content, reason in undecodable.items():
@@ -193,6 +202,11 @@ def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):
         crossing = {**scenario_doc, "pedestrian_crossings": [{"id": 1, "edge1": [[0, 0], [5, 0]], "edge2": [[0, 3], [False, 3]]}]}
         _assert_error(c.post("/v1/predict", json={"scenario": crossing}), 422, "scenario.pedestrian_crossings.0.edge2.1.0")
         _assert_error(c.get("/v1/nothing-here"), 404)
+        options = c.options("/v1/maps/m")  # every route's methods on the path, not only the first route's
+        assert options.status_code == 204 and options.headers["allow"] == "DELETE, GET, OPTIONS, PUT"
+        wrong = c.post("/v1/maps/m", json={})
+        _assert_error(wrong, 405)
+        assert wrong.headers["allow"] == "DELETE, GET, OPTIONS, PUT" and "POST is not allowed" in wrong.json()["error"]
 
 
 def test_a_request_that_outlives_its_timeout_gets_504(tiny_predictor, scenario_doc, av2_scenario):
@@ -243,6 +257,9 @@ def test_open_inference_protocol_v2(client, tiny_predictor, av2_scenario):
     wrong_type = [dict(t, datatype="FP32") if t["name"] == "agent_valid" else t for t in tensors]
     _assert_error(client.post("/v2/models/macformer-tiny/infer", json={"inputs": wrong_type}), 400, "inputs.1.datatype")
     _assert_error(client.post("/v2/models/macformer-tiny/infer", json={"inputs": tensors, "outputs": [{"name": "x"}]}), 400)
+    named = client.post("/v2/models/macformer-tiny/infer", json={"model_name": "macformer-tiny", "inputs": tensors})
+    assert named.status_code == 200, named.text  # the KServe SDK names the model in the body too
+    _assert_error(client.post("/v2/models/macformer-tiny/infer", json={"model_name": "other", "inputs": tensors}), 400, "model_name")
 
 
 def test_metrics_count_requests_and_batches(client, scenario_doc):
@@ -311,6 +328,63 @@ def test_admission_counts_work_and_retry_after_follows_the_backlog(av2_scenario)
             await batcher.stop()
 
     asyncio.run(run())
+
+
+def test_a_request_whose_client_is_gone_is_dropped_before_its_graph_call(av2_scenario):
+    """While one call holds the inference thread, a queued request's client disconnects: it is
+    answered 499 (logged, counted) and its graph call never runs; a request still wanted does."""
+    import asyncio
+    import threading
+
+    from macformer.server.batching import Batcher
+    from macformer.server.maps import MapCache
+    from macformer.server.metrics import Metrics
+    from macformer.server.service import ApiError, Service
+
+    release, calls = threading.Event(), []
+
+    class BlockedPredictor:
+        def run_inputs(self, inputs):
+            calls.append(int(inputs["target_mask"].sum()))
+            release.wait(30)
+            return [np.zeros((32, 6, 30, 2), np.float32), np.zeros((32, 6), np.float32)]
+
+    batch = pack_batches(cut_window(av2_scenario, AV1))[0]
+    one_target = {**batch.graph_inputs(), "target_mask": np.eye(32, dtype=bool)[0]}
+    two_targets = {**batch.graph_inputs(), "target_mask": np.eye(32, dtype=bool)[0] | np.eye(32, dtype=bool)[1]}
+
+    async def run():
+        metrics = Metrics()
+        batcher = Batcher(BlockedPredictor(), metrics, batching=False, max_wait_ms=0, max_queue=64, timeout_s=30.0)
+        service = Service(Settings(), BlockedPredictor(), batcher, MapCache(4, 1 << 20), metrics)
+        await batcher.start()
+        gone = asyncio.Event()
+
+        async def disconnected():
+            return gone.is_set()
+
+        async def connected():
+            return False
+
+        try:
+            first = asyncio.create_task(service.infer(raw=one_target))
+            await asyncio.sleep(0.2)  # the worker takes it and blocks
+            dropped = asyncio.create_task(service.infer(raw=two_targets, disconnected=disconnected))
+            wanted = asyncio.create_task(service.infer(raw=one_target, disconnected=connected))
+            await asyncio.sleep(0.2)
+            gone.set()  # the second request's client hangs up while it waits
+            with pytest.raises(ApiError) as error:
+                await asyncio.wait_for(dropped, 5)
+            assert error.value.status == 499
+        finally:
+            release.set()
+        await asyncio.wait_for(asyncio.gather(first, wanted), 30)
+        await batcher.stop()
+        return metrics
+
+    metrics = asyncio.run(run())
+    assert calls == [1, 1]  # the first and the third request's calls; the dropped two-target call never ran
+    assert metrics.rejected.labels("disconnected")._value.get() == 1
 
 
 def test_an_internal_error_is_a_json_500_that_closes_the_connection(tiny_predictor):

@@ -107,6 +107,31 @@ def test_overload_gets_503_with_retry_after_not_a_hang(tiny_onnx, templates):
 
 
 @pytest.mark.skipif(os.environ.get("MACFORMER_SKIP_INSTALL_TEST") == "1", reason="MACFORMER_SKIP_INSTALL_TEST=1")
+def test_the_load_and_fault_benchmark_loses_no_accepted_request(tiny_onnx):
+    """The service_load benchmark's phases on the tiny model: whatever the overload, the hang-ups
+    and SIGTERM, every request the server accepted got an answer, and the server exited cleanly."""
+    from macformer.benchmarks import service_load
+    from macformer.data import AV1, cut_window, read_scenario, scenario_to_dict
+    from macformer.runtime.batching import pack_batches
+
+    scenario = read_scenario(service_load.DENSE)
+    dense = {"scenario": scenario_to_dict(scenario)}
+    inputs = pack_batches(cut_window(scenario, AV1))[0].graph_inputs()
+    burst = asyncio.run(service_load.burst_phase(tiny_onnx, 1, dense, 1))
+    assert sum(burst["answers"].values()) == burst["requests"] and set(burst["answers"]) <= {"predict 200", "predict 503", "predict 504"}
+    disconnect = asyncio.run(service_load.disconnect_phase(tiny_onnx, 1, dense, 1))
+    assert disconnect["after"]["answers"] == {"predict after 200": 1}
+    assert disconnect["graph_calls_run_for_them"] <= disconnect["graph_calls_they_would_have_run"]
+    assert disconnect["dropped_as_disconnected"] <= disconnect["clients_that_hung_up"]
+    flood = asyncio.run(service_load.oip_flood_phase(tiny_onnx, 1, inputs, small_scenes(2), 1))
+    assert flood["answers"].get("oip 200", 0) > 0 and flood["answers"].get("predict 200", 0) > 0
+    sigterm = asyncio.run(service_load.sigterm_phase(tiny_onnx, 1, dense, 1))
+    assert sigterm["exit_code"] in (0, -15)  # uvicorn re-raises SIGTERM once its graceful shutdown is done
+    assert sigterm["answers"].get("predict 200", 0) + sigterm["not_accepted"] == sigterm["requests_in_flight"] + 2
+    for outcomes in (burst, disconnect["idle"], disconnect["after"], flood, sigterm):
+        assert outcomes["accepted_not_answered"] == 0
+
+
 def test_the_dockerfile_install_serves_the_bundled_model_without_torch(tmp_path, av2_scenario):
     """What the Dockerfile does, in a fresh virtualenv: the pinned dependency layer, then the code
     without dependencies, `pip check`, and `macformer serve` configured by MACFORMER_* variables only."""

@@ -1,0 +1,38 @@
+"""OIP v2 through the KServe Python SDK's REST client, against `macformer serve` in a real process.
+
+The SDK brings uvloop, httptools and a Kubernetes client, so it lives in a virtualenv of its own
+(requirements/kserve-client.txt) and runs tests/kserve_client.py there; the answers must equal the
+runtime's own."""
+
+import subprocess
+import sys
+
+import numpy as np
+
+from conftest import AV2_FIXTURE, REPO
+from macformer.benchmarks.serving import free_port, serve, stop
+from macformer.data import AV1, cut_window, read_scenario
+from macformer.runtime.batching import pack_batches
+
+
+def test_the_kserve_sdk_infers_with_json_and_binary_tensors(tmp_path, tiny_onnx, tiny_predictor):
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    python = str(venv / "bin" / "python")
+    subprocess.run([python, "-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-r",
+                    str(REPO / "requirements" / "kserve-client.txt")], check=True)
+    inputs = pack_batches(cut_window(read_scenario(AV2_FIXTURE), AV1))[0].graph_inputs()
+    np.savez(tmp_path / "inputs.npz", **inputs)
+    port = free_port()
+    server = serve(tiny_onnx, port, threads=1)
+    try:
+        run = subprocess.run([python, str(REPO / "tests" / "kserve_client.py"), f"http://127.0.0.1:{port}", "macformer-tiny",
+                              str(tmp_path / "inputs.npz"), str(tmp_path)], capture_output=True, text=True, timeout=300)
+    finally:
+        stop(server)
+    assert run.returncode == 0, run.stdout + run.stderr
+    trajectories, probabilities = tiny_predictor.run_inputs(inputs)
+    for encoding in ("json", "binary"):
+        answer = np.load(tmp_path / f"{encoding}.npz")
+        np.testing.assert_allclose(answer["trajectories"], trajectories, atol=1e-5, err_msg=encoding)
+        np.testing.assert_allclose(answer["probabilities"], probabilities, atol=1e-6, err_msg=encoding)
