@@ -36,6 +36,7 @@ UNDECODABLE = {  # why FastAPI's JSON decoding of a body failed, in words
     RecursionError: "the JSON is nested too deeply",
 }
 OPEN_PATHS = ("/v2/health/",)  # liveness and readiness probes never need the token
+DOC_PATHS = ("/openapi.json", "/docs", "/redoc")  # open with a token only when MACFORMER_PUBLIC_DOCS=true
 
 
 def _error(status: int, message: str, detail: list[dict] | None = None, headers: dict | None = None) -> JSONResponse:
@@ -192,9 +193,10 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
 
     @app.middleware("http")
     async def require_token(request: Request, call_next):
-        """With a token set, everything but the health probes needs it, the docs included; checked
-        before any body is read."""
-        if settings.token is None or request.url.path.startswith(OPEN_PATHS) or authorised(request):
+        """With a token set, everything but the health probes needs it, the docs included unless
+        public_docs opens them; checked before any body is read."""
+        open_paths = OPEN_PATHS + DOC_PATHS if settings.public_docs else OPEN_PATHS
+        if settings.token is None or request.url.path.startswith(open_paths) or authorised(request):
             return await call_next(request)
         return _error(401, "a valid bearer token is required (Authorization: Bearer <token>)",
                       [{"loc": "header.authorization", "msg": "missing or wrong token"}], {"WWW-Authenticate": "Bearer"})

@@ -52,6 +52,11 @@ class Job:
 class _Unit:
     job: Job
     index: int  # which of the job's batches
+    targets: int = field(init=False)  # the agents this call computes, its cost (counted once, on arrival)
+
+    def __post_init__(self):
+        inputs = self.inputs()
+        self.targets = max(1, int((inputs["target_mask"] & inputs["agent_valid"].any(-1)).sum()))  # an empty call still runs slot 0
 
     @property
     def batch(self):
@@ -66,11 +71,6 @@ class _Unit:
 
     def agents(self) -> int:
         return int(self.inputs()["agent_valid"].any(-1).sum())
-
-    def targets(self) -> int:
-        """The agents this call computes, its cost (at least one: an empty call still runs slot 0)."""
-        inputs = self.inputs()
-        return max(1, int((inputs["target_mask"] & inputs["agent_valid"].any(-1)).sum()))
 
 
 class Batcher:
@@ -107,7 +107,7 @@ class Batcher:
 
     def backlog_s(self) -> float:
         """Estimated seconds of the work waiting (0 before any call was measured)."""
-        return sum(u.targets() for u in self._queue) * (self.seconds_per_target or 0.0)
+        return sum(u.targets for u in self._queue) * (self.seconds_per_target or 0.0)
 
     def submit(self, scene: PreparedScene | None = None, raw: dict[str, np.ndarray] | None = None) -> Job:
         """Queue a scene's batches, or one raw graph call (OIP v2 infer): every inference takes this path."""
@@ -117,7 +117,7 @@ class Batcher:
         if len(self._queue) + len(units) > self.max_queue:
             self.metrics.rejected.labels("queue_full").inc()
             raise QueueFull(f"{len(self._queue)} batches are already waiting (limit {self.max_queue})", backlog)
-        own = sum(u.targets() for u in units) * (self.seconds_per_target or 0.0)
+        own = sum(u.targets for u in units) * (self.seconds_per_target or 0.0)
         if self._queue and self.timeout_s and backlog + own > self.timeout_s:
             self.metrics.rejected.labels("backlog").inc()
             raise QueueFull(f"the work waiting (about {backlog:.1f} s) and this request's (about {own:.1f} s) would outlast "
@@ -179,7 +179,7 @@ class Batcher:
             unit.job.started = unit.job.started or started
         outputs = await asyncio.get_running_loop().run_in_executor(self._executor, self.predictor.run_inputs, inputs)
         elapsed = time.perf_counter() - started
-        per_target = elapsed / sum(u.targets() for u in group)
+        per_target = elapsed / sum(u.targets for u in group)
         self.seconds_per_target = per_target if self.seconds_per_target is None else 0.7 * self.seconds_per_target + 0.3 * per_target
         self.metrics.graph_calls.inc()
         self.metrics.batch_fill.observe(sum(u.agents() for u in group) / NUM_AGENTS)

@@ -39,4 +39,6 @@ class Settings(BaseSettings):
     max_map_cache_bytes: int = Field(512 * 1024 * 1024, ge=1)
 
     token: str | None = Field(None, description="if set, every route but health needs 'Authorization: Bearer <token>'")
+    public_docs: bool = Field(False, description="with a token, leave /openapi.json, /docs and /redoc open (the API's "
+                              "description, no model or data)")
     cors_origins: list[str] = Field(default_factory=list, description="origins allowed by CORS (none: CORS off)")

@@ -306,15 +306,24 @@ def test_node_example_runs_as_written_and_matches_python():
 
 
 def test_int8_and_fp16_variants_keep_the_contract(exported, tmp_path):
-    from macformer.export.variants import convert_fp16, quantize_int8
+    import onnx
+
+    from macformer.export.variants import calibration_inputs, convert_fp16, quantize_int8, quantize_int8_static
     from macformer.runtime.predictor import Predictor
 
     _, report = exported
     scenario = read_scenario(AV2_FIXTURE)
     reference = Predictor(report.path).predict(scenario).predictions["138951"].trajectories
-    for make, variant in ((quantize_int8, "int8-dynamic"), (convert_fp16, "fp16")):
+    static = lambda source, target: quantize_int8_static(source, target, calibration_inputs([AV2_FIXTURE.parent, NGSIM_VAL], 3))  # noqa: E731
+    for make, variant in ((quantize_int8, "int8-dynamic"), (static, "int8-static-qdq"), (convert_fp16, "fp16")):
         path = make(report.path, tmp_path / f"{variant}.onnx")
         predictor = Predictor(path)  # checks the contract and the recomputed sha256
         assert predictor.metadata["macformer.variant"] == variant
         trajectories = predictor.predict(scenario).predictions["138951"].trajectories
-        assert trajectories.shape == reference.shape and np.abs(trajectories - reference).max() < 0.5
+        assert trajectories.shape == reference.shape and np.isfinite(trajectories).all()
+        if variant == "int8-static-qdq":  # weights and activations quantised, in QDQ form; its accuracy is
+            # measured on the trained model (benchmarks/quantization.py): this random one is no guide
+            ops = {node.op_type for node in onnx.load(str(path)).graph.node}
+            assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+        else:
+            assert np.abs(trajectories - reference).max() < 0.5

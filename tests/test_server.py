@@ -141,6 +141,9 @@ def test_bearer_token(tiny_predictor, scenario_doc):
         good = {"Authorization": "Bearer s3cret"}
         assert c.post("/v1/predict", json={"scenario": scenario_doc}, headers=good).status_code == 200
         assert c.get("/openapi.json", headers=good).json()["info"]["title"] and c.get("/docs", headers=good).status_code == 200
+    with _client(tiny_predictor, token="s3cret", public_docs=True) as c:  # the API's description opened by a setting
+        assert c.get("/openapi.json").status_code == 200 and c.get("/docs").status_code == 200
+        assert c.get("/v1/model").status_code == 401 and c.post("/v1/predict", json={"scenario": scenario_doc}).status_code == 401
 
 
 def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):

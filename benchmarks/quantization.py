@@ -1,0 +1,105 @@
+"""int8 against fp32: accuracy on real validation data and latency, in one run.
+
+    python -m macformer.benchmarks.quantization [--model M.onnx] [--calibration DIR ...] [--runs 5] [--threads 2]
+
+Builds the two int8 variants of an exported model (`export/variants.py`): dynamic (weights
+int8, activations quantised per call) and static QDQ (weights per channel, activation ranges
+calibrated min/max on `--calibration` scenes: by default the NGSIM US-101 training
+recordings, never the validation set). For fp32 and each variant: minFDE6/minFDE1 on NGSIM
+Lankershim val (focal and all scored agents; the issue's bar is minFDE6 within 2 % of fp32),
+how far each endpoint moves from fp32's on two real scenes, and the inference p50 of the
+all-scored-agents call on those scenes (ratios to fp32 measured side by side).
+Writes benchmarks/results/quantization.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from macformer import shared_data_dir
+from macformer.benchmarks import environment, write_report
+from macformer.data import cut_window, read_scenario
+from macformer.evaluation.runner import OnnxPredictor, evaluate, scenario_paths
+from macformer.export.variants import calibration_inputs, quantize_int8, quantize_int8_static
+from macformer.runtime.latency import bench_batch, summarize
+from macformer.runtime.predictor import Predictor, bundled_model
+
+RESULTS = Path(__file__).resolve().parent / "results"
+SCENES = {
+    "av2-fixture": shared_data_dir() / "av2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151",
+    "ngsim-dense": shared_data_dir() / "ngsim" / "val" / "ngsim-lankershim-1_2_t-1-1432-000",
+}
+METRICS = ("minADE6", "minFDE6", "MR6", "minFDE1")
+
+
+def endpoint_shift_m(reference: Predictor, variant: Predictor, scene: Path) -> float:
+    """Mean distance between fp32's and the variant's endpoints, over every predicted agent and mode."""
+    scenario = read_scenario(scene)
+    expected, found = reference.predict(scenario).predictions, variant.predict(scenario).predictions
+    return float(np.mean([np.linalg.norm(expected[k].trajectories[:, -1] - found[k].trajectories[:, -1], axis=-1).mean()
+                          for k in expected]))
+
+
+def latency(predictor: Predictor, runs: int) -> dict:
+    """Inference p50 of each scene's all-scored-agents call."""
+    import time
+
+    found = {}
+    for name, path in SCENES.items():
+        batch = bench_batch(cut_window(read_scenario(path), predictor.protocol), "scored")
+        predictor.run_inputs(batch.graph_inputs())  # warm-up
+        seconds = []
+        for _ in range(runs):
+            started = time.perf_counter()
+            predictor.run_inputs(batch.graph_inputs())
+            seconds.append(time.perf_counter() - started)
+        found[name] = summarize(seconds)
+    return found
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default=None, help="an exported fp32 .onnx (default: the bundled model)")
+    parser.add_argument("--calibration", nargs="+", default=[str(shared_data_dir() / "ngsim" / "train")],
+                        help="scenario folders whose scenes calibrate the static variant")
+    parser.add_argument("--calibration-scenes", type=int, default=32)
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--json", default=str(RESULTS / "quantization.json"))
+    args = parser.parse_args()
+    model = Path(args.model) if args.model else bundled_model()
+    val = scenario_paths([shared_data_dir() / "ngsim" / "val"])
+    report = {**environment("quantization"), "model": model.name, "threads": args.threads, "runs": args.runs,
+              "calibration": args.calibration,
+              "calibration_scenes": args.calibration_scenes, "validation": "ngsim/val (Lankershim)", "variants": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = {"fp32": model, "int8-dynamic": quantize_int8(model, Path(tmp) / "dynamic.onnx"),
+                 "int8-static-qdq": quantize_int8_static(model, Path(tmp) / "static.onnx",
+                                                         calibration_inputs(args.calibration, args.calibration_scenes))}
+        reference = Predictor(model, threads=args.threads)
+        for name, path in paths.items():
+            predictor = Predictor(path, threads=args.threads)
+            result = {"latency": latency(predictor, args.runs)}
+            evaluated = OnnxPredictor(path)
+            for agents in ("focal", "scored"):
+                metrics = evaluate([evaluated], val, predictor.protocol, agents)["results"][evaluated.name]
+                result[agents] = {k: metrics[k] for k in METRICS} | {"agents": metrics["agents"]}
+            result["endpoint_shift_m"] = {scene: endpoint_shift_m(reference, predictor, path_) for scene, path_ in SCENES.items()} \
+                if name != "fp32" else {scene: 0.0 for scene in SCENES}
+            report["variants"][name] = result
+            print(name, {a: result[a]["minFDE6"] for a in ("focal", "scored")}, result["endpoint_shift_m"], flush=True)
+    fp32 = report["variants"]["fp32"]
+    for name, result in report["variants"].items():
+        result["minFDE6_over_fp32"] = {a: result[a]["minFDE6"] / fp32[a]["minFDE6"] for a in ("focal", "scored")}
+        result["p50_over_fp32"] = {s: result["latency"][s]["p50_ms"] / fp32["latency"][s]["p50_ms"] for s in SCENES}
+        result["within_2_percent"] = all(abs(r - 1) <= 0.02 for r in result["minFDE6_over_fp32"].values())
+    write_report(report, args.json)
+
+
+if __name__ == "__main__":
+    main()
