@@ -18,7 +18,7 @@ from pydantic.json_schema import models_json_schema
 from macformer import __version__
 from macformer.runtime.contract import input_specs, output_specs
 from macformer.server.schemas import InferRequest, InferResponse, ModelMetadata, ServerMetadata
-from macformer.server.service import ApiError, Service, ServiceDep
+from macformer.server.service import ApiError, Service, ServiceDep, disconnection
 
 router = APIRouter(prefix="/v2", tags=["open inference protocol v2"])
 health = APIRouter(prefix="/v2/health", tags=["open inference protocol v2"])  # never behind the token
@@ -197,7 +197,7 @@ async def infer(model_name: str, raw: Request, service: ServiceDep) -> Response:
     unknown = sorted(set(wanted) - {s.name for s in output_specs_})
     if unknown:
         raise ApiError(400, f"unknown output(s) {unknown}", [{"loc": "outputs", "msg": f"unknown output {n!r}"} for n in unknown])
-    job = await service.infer(raw=inputs, disconnected=raw.is_disconnected)  # the same queue bound and timeout as /v1/predict
+    job = await service.infer(raw=inputs, client_gone=disconnection(raw))  # the same queue bound and timeout as /v1/predict
     values = dict(zip([s.name for s in output_specs_], job.outputs[0]))
     outputs, chunks = [], []
     for name in wanted:

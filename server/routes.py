@@ -16,7 +16,7 @@ from macformer.runtime.predictor import PreparedScene
 from macformer.server.limits import check_cost, check_lanes, check_scenario
 from macformer.server.maps import MapTooLarge
 from macformer.server.schemas import MapId, MapInfo, MapList, MapRequest, PredictRequest, PredictResponse
-from macformer.server.service import ApiError, Service, ServiceDep
+from macformer.server.service import ApiError, Service, ServiceDep, disconnection
 
 router = APIRouter(prefix="/v1", tags=["predict"])
 
@@ -57,7 +57,7 @@ def _prepare(request: PredictRequest, service: Service) -> PreparedScene:
 async def predict(request: PredictRequest, service: ServiceDep, connection: Request) -> PredictResponse:
     started = time.perf_counter()
     scene = await run_in_threadpool(_prepare, request, service)
-    job = await service.infer(scene, disconnected=connection.is_disconnected)
+    job = await service.infer(scene, client_gone=disconnection(connection))
     answered = time.perf_counter()
     predictions = service.predictor.collect(scene, job.outputs)
     entries = prediction_entries(predictions)

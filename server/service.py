@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import math
 from dataclasses import dataclass
-from typing import Annotated, Awaitable, Callable
+from typing import Annotated, Awaitable
 
 import numpy as np
 from fastapi import Depends, Request
@@ -17,7 +17,6 @@ from macformer.server.metrics import Metrics
 from macformer.server.settings import Settings
 
 
-DISCONNECT_POLL_S = 0.05  # how often a waiting request checks that its client is still there
 CLIENT_CLOSED = 499  # nginx's status for "client closed request": logged and counted, never seen by the client
 
 
@@ -46,31 +45,41 @@ class Service:
         return self.predictor.metadata.get("macformer.model_version", "1")
 
     async def infer(self, scene: PreparedScene | None = None, raw: dict[str, np.ndarray] | None = None,
-                    disconnected: Callable[[], Awaitable[bool]] | None = None) -> Job:
+                    client_gone: Awaitable[None] | None = None) -> Job:
         """The one admission path of every inference route: the bounded queue (503 when full), the
-        request timeout (504), and the client: `disconnected` (Request.is_disconnected) is asked
-        while the request waits. A request that timed out or whose client is gone is marked
-        abandoned, so its graph calls that have not started never run."""
+        request timeout (504), and the client: `client_gone` (see `disconnection`) completes when the
+        connection closes. A request that timed out or whose client is gone is marked abandoned, so
+        its graph calls that have not started never run."""
         try:
             job = self.batcher.submit(scene, raw)
         except QueueFull as error:
+            if client_gone is not None:
+                client_gone.close()
             retry = str(max(1, math.ceil(error.retry_after_s)))
             raise ApiError(503, f"the server is busy: {error}; retry in about {retry} s", headers={"Retry-After": retry}) from None
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + self.settings.request_timeout_s
-        while not job.future.done():
-            left = deadline - loop.time()
-            if left <= 0:
-                job.abandoned = True
-                self.metrics.rejected.labels("timeout").inc()
-                raise ApiError(504, f"no answer within {self.settings.request_timeout_s} s (MACFORMER_REQUEST_TIMEOUT_S)")
-            await asyncio.wait({job.future}, timeout=min(left, DISCONNECT_POLL_S))
-            if not job.future.done() and disconnected is not None and await disconnected():
-                job.abandoned = True
+        watcher = asyncio.ensure_future(client_gone) if client_gone is not None else None
+        try:
+            await asyncio.wait([job.future] + ([watcher] if watcher else []), timeout=self.settings.request_timeout_s,
+                               return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            if watcher is not None:
+                watcher.cancel()
+        if not job.future.done():
+            job.abandoned = True
+            if watcher is not None and watcher.done() and not watcher.cancelled():
                 self.metrics.rejected.labels("disconnected").inc()
                 raise ApiError(CLIENT_CLOSED, "the client closed the connection before the answer was ready")
+            self.metrics.rejected.labels("timeout").inc()
+            raise ApiError(504, f"no answer within {self.settings.request_timeout_s} s (MACFORMER_REQUEST_TIMEOUT_S)")
         job.future.result()  # a failed graph call raises here
         return job
+
+
+async def disconnection(request: Request) -> None:
+    """Completes when the client closes the connection (its body already read, the next ASGI message
+    is the disconnect). Awaited beside the graph calls, so an abandoned request is noticed at once."""
+    while (await request.receive())["type"] != "http.disconnect":
+        pass
 
 
 def get_service(request: Request) -> Service:

@@ -361,19 +361,12 @@ def test_a_request_whose_client_is_gone_is_dropped_before_its_graph_call(av2_sce
         batcher = Batcher(BlockedPredictor(), metrics, batching=False, max_wait_ms=0, max_queue=64, timeout_s=30.0)
         service = Service(Settings(), BlockedPredictor(), batcher, MapCache(4, 1 << 20), metrics)
         await batcher.start()
-        gone = asyncio.Event()
-
-        async def disconnected():
-            return gone.is_set()
-
-        async def connected():
-            return False
-
+        gone, never = asyncio.Event(), asyncio.Event()
         try:
             first = asyncio.create_task(service.infer(raw=one_target))
             await asyncio.sleep(0.2)  # the worker takes it and blocks
-            dropped = asyncio.create_task(service.infer(raw=two_targets, disconnected=disconnected))
-            wanted = asyncio.create_task(service.infer(raw=one_target, disconnected=connected))
+            dropped = asyncio.create_task(service.infer(raw=two_targets, client_gone=gone.wait()))
+            wanted = asyncio.create_task(service.infer(raw=one_target, client_gone=never.wait()))
             await asyncio.sleep(0.2)
             gone.set()  # the second request's client hangs up while it waits
             with pytest.raises(ApiError) as error:

@@ -7,6 +7,7 @@ does (a fresh virtualenv, the serve extra only, no torch) and starts it.
 """
 
 import asyncio
+import json
 import os
 import re
 import shutil
@@ -107,6 +108,35 @@ def test_overload_gets_503_with_retry_after_not_a_hang(tiny_onnx, templates):
 
 
 @pytest.mark.skipif(os.environ.get("MACFORMER_SKIP_INSTALL_TEST") == "1", reason="MACFORMER_SKIP_INSTALL_TEST=1")
+def test_a_client_that_hangs_up_costs_no_graph_call():
+    """Through uvicorn and every middleware: while the bundled model works on one dense scene,
+    three clients send theirs and hang up. Their requests are dropped (counted as disconnected)
+    and none of their graph calls runs."""
+    from macformer.benchmarks.service_load import DENSE, hang_up, metric
+    from macformer.data import read_scenario
+    from macformer.runtime.predictor import bundled_model
+
+    body = json.dumps({"scenario": scenario_to_dict(read_scenario(DENSE))}).encode()
+    port = free_port()
+    server = _serve(bundled_model(), port)
+    try:
+        async def run():
+            async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=120) as client:
+                busy = asyncio.create_task(client.post("/v1/predict", content=body, headers={"Content-Type": "application/json"}))
+                await asyncio.sleep(0.3)  # its first graph call is running
+                await asyncio.gather(*(hang_up(port, body, 0.2) for _ in range(3)))
+                assert (await busy).status_code == 200
+                await asyncio.sleep(0.5)
+                return (await client.get("/metrics")).text
+
+        text = asyncio.run(run())
+    finally:
+        stop(server)
+    assert metric(text, "macformer_rejected_total", 'reason="disconnected"') == 3
+    calls_per_request = 2  # the dense scene's scored agents need two 32-agent calls
+    assert metric(text, "macformer_graph_calls_total") == calls_per_request  # the busy request's own, nothing more
+
+
 def test_the_load_and_fault_benchmark_loses_no_accepted_request(tiny_onnx):
     """The service_load benchmark's phases on the tiny model: whatever the overload, the hang-ups
     and SIGTERM, every request the server accepted got an answer, and the server exited cleanly."""
