@@ -123,7 +123,7 @@ class RequestedOutput(_Strict):
 
 class InferRequest(_Strict):
     id: str | None = None
-    # Not in the OIP v2 request body, but the KServe SDK sends them; when given they must name the route's model.
+    # Not in the OIP v2 request body, but the KServe SDK sends them; a model_name must be the route's model.
     model_name: str | None = None
     model_version: str | None = None
     inputs: list[InferTensor]
