@@ -67,7 +67,7 @@ def main() -> None:
     parser.add_argument("--model", default=None, help="an exported fp32 .onnx (default: the bundled model)")
     parser.add_argument("--calibration", nargs="+", default=[str(shared_data_dir() / "ngsim" / "train")],
                         help="scenario folders whose scenes calibrate the static variant")
-    parser.add_argument("--calibration-scenes", type=int, default=32)
+    parser.add_argument("--calibration-scenes", type=int, default=16, help="onnxruntime keeps every scene's activations: memory grows with this")
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--json", default=str(RESULTS / "quantization.json"))

@@ -78,8 +78,7 @@ def quantize_int8_static(model_path: str | Path, out_path: str | Path, calibrati
         quant_pre_process(str(model_path), str(prepared), skip_optimization=True, skip_symbolic_shape=True)  # ONNX shapes
         quantize_static(str(prepared), str(out_path), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
                         activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, nodes_to_quantize=_weight_products(prepared),
-                        calibrate_method=CalibrationMethod.MinMax,
-                        extra_options={"CalibMaxIntermediateOutputs": 1})  # fold each scene's ranges in at once: bounded memory
+                        calibrate_method=CalibrationMethod.MinMax)  # keeps every calibration scene's activations: a few GiB for 16
     finally:
         prepared.unlink(missing_ok=True)
     _copy_metadata(onnx.load(str(model_path)), out_path, "int8-static-qdq")
