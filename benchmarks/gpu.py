@@ -34,7 +34,8 @@ import onnxruntime as ort
 import torch
 
 from macformer import shared_data_dir
-from macformer.benchmarks.latency import SHIPPED, benchmark_checkpoint, time_call
+from macformer.benchmarks import time_call
+from macformer.benchmarks.latency import SHIPPED, benchmark_checkpoint
 from macformer.data import cut_window, get_protocol, read_scenario
 from macformer.export.onnx_export import GraphModule, export
 from macformer.export.variants import convert_fp16

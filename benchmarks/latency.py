@@ -20,7 +20,6 @@ import argparse
 import json
 import os
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +29,7 @@ import torch
 from onnx import helper
 
 from macformer import shared_data_dir
-from macformer.benchmarks import environment
+from macformer.benchmarks import SCENES, environment, time_call
 from macformer.data import cut_window, get_protocol, read_scenario
 from macformer.export.onnx_export import GraphModule, export
 from macformer.export.variants import quantize_int8
@@ -38,31 +37,11 @@ from macformer.model.checkpoint import load_checkpoint, save_checkpoint
 from macformer.model.config import preset
 from macformer.model.macformer import MacFormer, count_parameters
 from macformer.runtime.batching import PackedBatch, pack_batches
-from macformer.runtime.latency import summarize
 from macformer.runtime.predictor import Predictor
 
 RESULTS = Path(__file__).resolve().parent / "results"
 SHIPPED = Path(__file__).resolve().parents[1] / "model" / "checkpoints" / "macformer-s-av1.pt"
 GEMM_SIZE = 2048
-# Two real scenes: a sparse one (22 occupied agent slots, 53 of 128 segment slots used) and a dense one
-# (32 agents, about 100 segment slots): the graph computes only occupied and used slots.
-SCENES = {
-    "av2-fixture": shared_data_dir() / "av2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151",
-    "ngsim-dense": shared_data_dir() / "ngsim" / "val" / "ngsim-lankershim-1_2_t-1-1432-000",
-}
-
-
-def time_call(run, runs: int, warmup: int = 1) -> dict:
-    for _ in range(warmup):
-        run()
-    seconds = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        run()
-        seconds.append(time.perf_counter() - start)
-    return summarize(seconds)
-
-
 def gemm_peak(threads: int) -> dict:
     """GFLOP/s of a large fp32 MatMul in numpy (BLAS) and in onnxruntime, on `threads` threads."""
     n = GEMM_SIZE

@@ -22,43 +22,30 @@ from pathlib import Path
 import numpy as np
 
 from macformer import shared_data_dir
-from macformer.benchmarks import environment, write_report
+from macformer.benchmarks import SCENES, environment, time_call, write_report
 from macformer.data import cut_window, read_scenario
 from macformer.evaluation.runner import OnnxPredictor, evaluate, scenario_paths
 from macformer.export.variants import calibration_inputs, quantize_int8, quantize_int8_static
-from macformer.runtime.latency import bench_batch, summarize
+from macformer.runtime.latency import bench_batch
 from macformer.runtime.predictor import Predictor, bundled_model
 
 RESULTS = Path(__file__).resolve().parent / "results"
-SCENES = {
-    "av2-fixture": shared_data_dir() / "av2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151",
-    "ngsim-dense": shared_data_dir() / "ngsim" / "val" / "ngsim-lankershim-1_2_t-1-1432-000",
-}
 METRICS = ("minADE6", "minFDE6", "MR6", "minFDE1")
 
 
-def endpoint_shift_m(reference: Predictor, variant: Predictor, scene: Path) -> float:
-    """Mean distance between fp32's and the variant's endpoints, over every predicted agent and mode."""
-    scenario = read_scenario(scene)
-    expected, found = reference.predict(scenario).predictions, variant.predict(scenario).predictions
+def endpoint_shift_m(expected: dict, variant: Predictor, scenario) -> float:
+    """Mean distance between fp32's endpoints (`expected` predictions) and the variant's, over every agent and mode."""
+    found = variant.predict(scenario).predictions
     return float(np.mean([np.linalg.norm(expected[k].trajectories[:, -1] - found[k].trajectories[:, -1], axis=-1).mean()
                           for k in expected]))
 
 
 def latency(predictor: Predictor, runs: int) -> dict:
-    """Inference p50 of each scene's all-scored-agents call."""
-    import time
-
+    """Inference times of each scene's all-scored-agents call."""
     found = {}
     for name, path in SCENES.items():
-        batch = bench_batch(cut_window(read_scenario(path), predictor.protocol), "scored")
-        predictor.run_inputs(batch.graph_inputs())  # warm-up
-        seconds = []
-        for _ in range(runs):
-            started = time.perf_counter()
-            predictor.run_inputs(batch.graph_inputs())
-            seconds.append(time.perf_counter() - started)
-        found[name] = summarize(seconds)
+        inputs = bench_batch(cut_window(read_scenario(path), predictor.protocol), "scored").graph_inputs()
+        found[name] = time_call(lambda: predictor.run_inputs(inputs), runs)
     return found
 
 
@@ -81,16 +68,17 @@ def main() -> None:
         paths = {"fp32": model, "int8-dynamic": quantize_int8(model, Path(tmp) / "dynamic.onnx"),
                  "int8-static-qdq": quantize_int8_static(model, Path(tmp) / "static.onnx",
                                                          calibration_inputs(args.calibration, args.calibration_scenes))}
-        reference = Predictor(model, threads=args.threads)
+        scenarios = {scene: read_scenario(path) for scene, path in SCENES.items()}
+        expected = None  # fp32's predictions on the two scenes, the first variant's
         for name, path in paths.items():
-            predictor = Predictor(path, threads=args.threads)
+            evaluated = OnnxPredictor(path, threads=args.threads)
+            predictor = evaluated.runtime
             result = {"latency": latency(predictor, args.runs)}
-            evaluated = OnnxPredictor(path)
             for agents in ("focal", "scored"):
                 metrics = evaluate([evaluated], val, predictor.protocol, agents)["results"][evaluated.name]
                 result[agents] = {k: metrics[k] for k in METRICS} | {"agents": metrics["agents"]}
-            result["endpoint_shift_m"] = {scene: endpoint_shift_m(reference, predictor, path_) for scene, path_ in SCENES.items()} \
-                if name != "fp32" else {scene: 0.0 for scene in SCENES}
+            expected = expected or {scene: predictor.predict(s).predictions for scene, s in scenarios.items()}
+            result["endpoint_shift_m"] = {scene: endpoint_shift_m(expected[scene], predictor, s) for scene, s in scenarios.items()}
             report["variants"][name] = result
             print(name, {a: result[a]["minFDE6"] for a in ("focal", "scored")}, result["endpoint_shift_m"], flush=True)
     fp32 = report["variants"]["fp32"]

@@ -25,6 +25,7 @@ import argparse
 import asyncio
 import json
 import os
+import re
 import signal
 import time
 from collections import Counter
@@ -32,17 +33,16 @@ from pathlib import Path
 
 import numpy as np
 
-from macformer import shared_data_dir
-from macformer.benchmarks import environment, write_report
+from macformer.benchmarks import SCENES, environment, write_report
 from macformer.benchmarks.serving import free_port, serve, small_scenes, stop
 from macformer.data import AV1, cut_window, read_scenario, scenario_to_dict
 from macformer.runtime.batching import pack_batches
 from macformer.runtime.latency import summarize
 from macformer.runtime.predictor import bundled_model
+from macformer.server.oip import HEADER_LENGTH
 
 RESULTS = Path(__file__).resolve().parent / "results"
-DENSE = shared_data_dir() / "ngsim" / "val" / "ngsim-lankershim-1_2_t-1-1432-000"
-HEADER_LENGTH = "Inference-Header-Content-Length"
+DENSE = SCENES["ngsim-dense"]
 
 
 def rss_mib(pid: int) -> float:
@@ -54,12 +54,9 @@ def rss_mib(pid: int) -> float:
 
 
 def metric(text: str, name: str, label: str = "") -> float:
-    """The sum of a Prometheus counter's samples whose labels contain `label`."""
-    total = 0.0
-    for line in text.splitlines():
-        if line.startswith(name) and not line.startswith("#") and label in line:
-            total += float(line.rsplit(" ", 1)[1])
-    return total
+    """The sum of a Prometheus metric's samples (any labels) whose labels contain `label`."""
+    return sum(float(value) for labels, value in re.findall(rf"^{name}(?:{{([^}}]*)}})? ([0-9.e+-]+)$", text, flags=re.M)
+               if label in labels)
 
 
 def oip_body(inputs: dict[str, np.ndarray]) -> tuple[bytes, dict[str, str]]:

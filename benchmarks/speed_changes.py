@@ -16,8 +16,7 @@ import json
 import time
 from pathlib import Path
 
-from macformer.benchmarks import environment
-from macformer.benchmarks.latency import SCENES
+from macformer.benchmarks import SCENES, environment
 from macformer.data import cut_window, read_scenario
 from macformer.runtime.batching import pack_batches
 from macformer.runtime.latency import summarize

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from macformer.benchmarks import environment, write_report
-from macformer.benchmarks.latency import RESULTS, SCENES, benchmark_checkpoint, time_call
+from macformer.benchmarks import SCENES, environment, time_call, write_report
+from macformer.benchmarks.latency import RESULTS, benchmark_checkpoint
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.export.onnx_export import GraphModule, export
 from macformer.export.variants import quantize_int8

@@ -59,14 +59,14 @@ class Service:
             raise ApiError(503, f"the server is busy: {error}; retry in about {retry} s", headers={"Retry-After": retry}) from None
         watcher = asyncio.ensure_future(client_gone) if client_gone is not None else None
         try:
-            await asyncio.wait([job.future] + ([watcher] if watcher else []), timeout=self.settings.request_timeout_s,
-                               return_when=asyncio.FIRST_COMPLETED)
+            done, _ = await asyncio.wait([job.future] + ([watcher] if watcher else []), timeout=self.settings.request_timeout_s,
+                                         return_when=asyncio.FIRST_COMPLETED)
         finally:
             if watcher is not None:
                 watcher.cancel()
         if not job.future.done():
             job.abandoned = True
-            if watcher is not None and watcher.done() and not watcher.cancelled():
+            if watcher in done:
                 self.metrics.rejected.labels("disconnected").inc()
                 raise ApiError(CLIENT_CLOSED, "the client closed the connection before the answer was ready")
             self.metrics.rejected.labels("timeout").inc()

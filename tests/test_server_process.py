@@ -24,6 +24,7 @@ pytest.importorskip("uvicorn")
 
 from conftest import REPO  # noqa: E402
 from macformer.benchmarks.serving import burst, free_port, serve, small_scenes, start_server, stop  # noqa: E402
+from macformer.benchmarks.service_load import metric  # noqa: E402
 from macformer.data import scenario_to_dict  # noqa: E402
 from macformer.data.json_format import parse_scenario  # noqa: E402
 
@@ -54,10 +55,6 @@ def _packed(scene: dict) -> dict:
     return pack_batches(cut_window(parse_scenario(scene), AV1))[0].graph_inputs()
 
 
-def _metric(text: str, name: str) -> float:
-    return sum(float(v) for v in re.findall(rf"^{name}(?:{{[^}}]*}})? ([0-9.e+-]+)$", text, flags=re.M))
-
-
 def test_a_burst_of_concurrent_requests_is_batched_and_each_gets_its_own_answer(tiny_onnx, templates):
     scenes, expected = templates
     port = free_port()
@@ -79,8 +76,8 @@ def test_a_burst_of_concurrent_requests_is_batched_and_each_gets_its_own_answer(
             np.testing.assert_allclose(entry["trajectories"], answer[entry["track_id"]].trajectories, atol=5e-3)
             np.testing.assert_allclose(entry["probabilities"], answer[entry["track_id"]].probabilities, atol=1e-4)
         shared += body["shared_calls"]
-    calls = _metric(metrics, "macformer_graph_calls_total")
-    requests_per_call = _metric(metrics, "macformer_batch_requests_sum") / _metric(metrics, "macformer_batch_requests_count")
+    calls = metric(metrics, "macformer_graph_calls_total")
+    requests_per_call = metric(metrics, "macformer_batch_requests_sum") / metric(metrics, "macformer_batch_requests_count")
     assert shared > 100 and calls < 150 and requests_per_call > 1.5, (shared, calls, requests_per_call)
 
 
@@ -112,7 +109,7 @@ def test_a_client_that_hangs_up_costs_no_graph_call():
     """Through uvicorn and every middleware: while the bundled model works on one dense scene,
     three clients send theirs and hang up. Their requests are dropped (counted as disconnected)
     and none of their graph calls runs."""
-    from macformer.benchmarks.service_load import DENSE, hang_up, metric
+    from macformer.benchmarks.service_load import DENSE, hang_up
     from macformer.data import read_scenario
     from macformer.runtime.predictor import bundled_model
 

@@ -45,11 +45,11 @@ def load_predictor(spec: str):
 class OnnxPredictor:
     """An exported model on the torch-free runtime, with the evaluation interface."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, threads: int | None = None):
         from macformer.runtime.predictor import ModelError, Predictor
 
         try:
-            self.runtime = Predictor(path)
+            self.runtime = Predictor(path, threads=threads)
         except ModelError as error:
             raise ScenarioError("--model", str(error)) from None
         self.name, self.num_modes, self.protocol = self.runtime.name, self.runtime.num_modes, self.runtime.protocol
