@@ -4,8 +4,9 @@
     python -m macformer.benchmarks.tables --check  # exit 1 if a table differs from the results
 
 A table is the text between `<!-- KIND: KEY -->` and `<!-- /KIND -->`: KIND `accuracy`
-(results/accuracy.json, KEY one evaluated set of SETS) or `latency` (results/targets.json,
-KEY a preset: p50 against the number of targets). A test runs --check, so the docs cannot
+(results/accuracy.json, KEY one evaluated set of SETS), `latency` (results/targets.json,
+KEY a preset: p50 against the number of targets) or `robustness` (results/robustness.json,
+KEY a sweep of SWEEPS: minFDE6 against the corruption level). A test runs --check, so the docs cannot
 drift from the results.
 """
 
@@ -19,7 +20,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = {"accuracy": Path(__file__).resolve().parent / "results" / "accuracy.json",
-           "latency": Path(__file__).resolve().parent / "results" / "targets.json"}
+           "latency": Path(__file__).resolve().parent / "results" / "targets.json",
+           "robustness": Path(__file__).resolve().parent / "results" / "robustness.json"}
 DOCUMENTS = (REPO / "README.md", REPO / "MODEL_CARD.md", REPO / "benchmarks" / "README.md")
 SETS = {
     "lankershim-focal": "NGSIM Lankershim val (real), focal agents",
@@ -28,8 +30,9 @@ SETS = {
     "us101-heldout-scored": "NGSIM US-101 held-out recordings (real), scored agents",
     "sumo-focal": "SUMO val (unseen seeds), focal agents",
 }
+SWEEPS = {"drop": "invalid frames", "noise": "noise std (m)"}  # robustness.json key -> first column's name
 COLUMNS = ("minADE6", "minFDE6", "MR6", "brier-minFDE6", "minADE1", "minFDE1", "top1-hit", "agents")
-BLOCK = re.compile(r"(<!-- (?P<kind>accuracy|latency): (?P<key>[\w-]+) -->\n)(?P<table>.*?)(<!-- /(?P=kind) -->)", re.S)
+BLOCK = re.compile(r"(<!-- (?P<kind>accuracy|latency|robustness): (?P<key>[\w-]+) -->\n)(?P<table>.*?)(<!-- /(?P=kind) -->)", re.S)
 
 
 def table(result: dict) -> str:
@@ -67,6 +70,14 @@ def latency_table(report: dict, preset: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def robustness_table(report: dict, sweep: str) -> str:
+    """minFDE6 of every predictor against one sweep's corruption levels."""
+    levels, rows = report[sweep]["levels"], report[sweep]["minFDE6"]
+    lines = [f"| {SWEEPS[sweep]} | " + " | ".join(f"{level:g}" for level in levels) + " |", "|---" * (len(levels) + 1) + "|"]
+    lines += [f"| {name} | " + " | ".join(f"{value:.3f}" for value in values) + " |" for name, values in rows.items()]
+    return "\n".join(lines) + "\n"
+
+
 def render(text: str, reports: dict[str, dict]) -> str:
     """`text` with every table rewritten from `reports` (kind -> report)."""
     def replace(match: re.Match) -> str:
@@ -75,6 +86,10 @@ def render(text: str, reports: dict[str, dict]) -> str:
             if key not in SETS:
                 raise ValueError(f"unknown accuracy table {key!r}; expected one of {sorted(SETS)}")
             body = table(reports["accuracy"]["sets"][SETS[key]])
+        elif kind == "robustness":
+            if key not in SWEEPS:
+                raise ValueError(f"unknown robustness table {key!r}; expected one of {sorted(SWEEPS)}")
+            body = robustness_table(reports["robustness"], key)
         else:
             if key not in reports["latency"]["models"]:
                 raise ValueError(f"unknown latency table {key!r}; expected one of {sorted(reports['latency']['models'])}")

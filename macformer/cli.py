@@ -131,6 +131,18 @@ def cmd_train(args) -> None:
     train_main(args.arguments)
 
 
+def cmd_average(args) -> None:
+    try:
+        from macformer.model.checkpoint import average_checkpoints
+    except ImportError:
+        raise SystemExit("averaging checkpoints needs torch: pip install 'macformer[train]'") from None
+    try:
+        average_checkpoints(args.checkpoints, args.out)
+    except (FileNotFoundError, ValueError) as error:
+        raise ScenarioError("checkpoints", str(error)) from None
+    print(f"wrote the average of {len(args.checkpoints)} checkpoints: {args.out}")
+
+
 def cmd_export(args) -> None:
     try:
         from macformer.export.onnx_export import OPSET, export, format_report
@@ -344,6 +356,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     commands.add_parser("train", help="train MacFormer (see macformer train --help)", add_help=False)
 
+    average = commands.add_parser("average", help="average the weights of checkpoints fine-tuned from one another (a model soup)")
+    average.add_argument("checkpoints", nargs="+", help="two or more .pt checkpoints of one config")
+    average.add_argument("--out", required=True, help="the averaged .pt checkpoint to write")
+    average.set_defaults(run=cmd_average)
+
     export = commands.add_parser("export", help="export a checkpoint to ONNX (fixed 32-agent batch) and validate it")
     export.add_argument("--checkpoint", required=True, help="a .pt checkpoint from macformer train")
     export.add_argument("--out", required=True, help="the .onnx file (or, with --format triton, the model repository folder)")
@@ -403,7 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # Files each command writes, by argument name: their folders are made before the work, so a
 # folder that cannot be made fails in one line up front, not with a traceback at the end.
-OUTPUT_FILES = {"schema": ("out",), "plot": ("out",), "predict": ("out", "plot"), "eval": ("json", "submission"), "bench": ("json",)}
+OUTPUT_FILES = {"schema": ("out",), "average": ("out",), "plot": ("out",), "predict": ("out", "plot"), "eval": ("json", "submission"), "bench": ("json",)}
 
 
 def prepare_outputs(args) -> None:

@@ -48,6 +48,36 @@ def load_compatible(model: MacFormer, source: MacFormer) -> list[str]:
     return fresh
 
 
+def average_checkpoints(sources: list[str | Path], target: str | Path, **extra) -> None:
+    """Write the uniform average of the weights of `sources` (a "model soup", Wortsman et al. 2022).
+
+    Meant for runs fine-tuned from one another (one loss basin): the average of a model and its
+    continuation keeps what both learned and is less tied to either run's last batches. Every
+    source must have the same config; integer buffers must be equal. The record lists each
+    source's own training record."""
+    if len(sources) < 2:
+        raise ValueError(f"averaging needs at least two checkpoints, got {len(sources)}")
+    loaded = [load_checkpoint(path) for path in sources]
+    first_model, first = loaded[0]
+    for path, (_, checkpoint) in zip(sources[1:], loaded[1:]):
+        if checkpoint["config"] != first["config"]:
+            changed = sorted(k for k in first["config"] if first["config"][k] != checkpoint["config"].get(k))
+            raise ValueError(f"{path}: its config differs from {sources[0]}'s in {', '.join(changed)}; only one architecture can be averaged")
+    states = [model.state_dict() for model, _ in loaded]
+    averaged = {}
+    for name, value in states[0].items():
+        if value.is_floating_point():
+            averaged[name] = (sum(state[name].double() for state in states) / len(states)).to(value.dtype)
+        elif all(torch.equal(state[name], value) for state in states[1:]):
+            averaged[name] = value
+        else:
+            raise ValueError(f"{name}: an integer buffer that differs between the checkpoints cannot be averaged")
+    first_model.load_state_dict(averaged)
+    record = [{"checkpoint": str(path), "step": checkpoint.get("step"), "training": checkpoint.get("training")}
+              for path, (_, checkpoint) in zip(sources, loaded)]
+    save_checkpoint(target, first_model, averaged_from=record, **extra)
+
+
 def release_checkpoint(source: str | Path, target: str | Path, **extra) -> None:
     """Copy only the config and weights of a training checkpoint (no optimizer state), plus `extra`."""
     model, checkpoint = load_checkpoint(source)

@@ -139,31 +139,40 @@ def _onnxruntime_attention(query: Tensor, key: Tensor, value: Tensor, heads: int
     """
     n, lq, _ = query.shape
     lk = key.shape[1]
-
-    def fused(q: Tensor, k: Tensor, v: Tensor) -> Tensor:
-        return torch.onnx.ops.symbolic("com.microsoft::MultiHeadAttention", (q, k, v), {"num_heads": heads}, dtype=q.dtype,
-                                       shape=(n, lq, v.shape[-1]), version=1)
-
     if key_mask is None:
-        return fused(query, key, value)
+        return _multi_head_attention(query, key, value, heads)
     keep = key_mask.to(query.dtype)[..., None]  # [N, Lk, 1]
     hv = value.shape[-1] // heads
     flagged = torch.cat([(value * keep).reshape(n, lk, heads, hv), keep[..., None].expand(n, lk, heads, 1)], dim=-1)  # [N, Lk, H, hv + 1]
-    out = fused(query, key * keep, flagged.reshape(n, lk, heads * (hv + 1))).reshape(n, lq, heads, hv + 1)
+    out = _multi_head_attention(query, key * keep, flagged.reshape(n, lk, heads * (hv + 1)), heads).reshape(n, lq, heads, hv + 1)
     return (out[..., :hv] / out[..., hv:]).reshape(n, lq, heads * hv)
 
 
-class Attention(nn.Module):
-    """Multi-head attention of queries [N, Lq, D] over keys/values [N, Lk, D], inner width E."""
+def _multi_head_attention(query: Tensor, key: Tensor, value: Tensor, heads: int) -> Tensor:
+    """com.microsoft.MultiHeadAttention (export only): [N, Lq, E] over [N, Lk, E], values [N, Lk, Ev] -> [N, Lq, Ev]."""
+    return torch.onnx.ops.symbolic("com.microsoft::MultiHeadAttention", (query, key, value), {"num_heads": heads},
+                                   dtype=query.dtype, shape=(*query.shape[:2], value.shape[-1]), version=1)
 
-    def __init__(self, dim: int, heads: int, inner: int):
+
+class Attention(nn.Module):
+    """Multi-head attention of queries [N, Lq, D] over keys/values [N, Lk, D], inner width E.
+
+    few_queries: the same attention (same parameters) computed without projecting the context,
+    for a few queries over many keys (see _over_unprojected_context)."""
+
+    def __init__(self, dim: int, heads: int, inner: int, few_queries: bool = False):
         super().__init__()
         self.heads = heads
+        self.few_queries = few_queries
         self.q = Linear(dim, inner)
         self.kv = Linear(dim, 2 * inner)
         self.out = Linear(inner, dim)
 
     def forward(self, query: Tensor, context: Tensor, key_mask: Tensor | None = None) -> Tensor:
+        if self.few_queries:
+            return self.out(self._over_unprojected_context(query, context, key_mask))
+        if key_mask is not None and torch.onnx.is_in_onnx_export() and _FUSED_EXPORT.get():
+            return self._onnxruntime_masked(query, context, key_mask)
         e = self.q.out_features
         # Two projections from the halves of one weight: no Split of a [N, Lk, 2E] tensor.
         rows = context.reshape(-1, context.shape[-1])  # 2-D, as in Linear
@@ -171,13 +180,61 @@ class Attention(nn.Module):
         v = F.linear(rows, self.kv.weight[e:], self.kv.bias[e:]).reshape(*context.shape[:-1], e)  # [N, Lk, E]
         return self.out(attend(self.q(query), k, v, self.heads, key_mask))
 
+    def _onnxruntime_masked(self, query: Tensor, context: Tensor, key_mask: Tensor) -> Tensor:
+        """forward() as exported for onnxruntime with a key mask: _onnxruntime_attention's flag
+        channel, with its two full-size copies folded into the weights (measured: about 60 ms of
+        Concat and 40 to 80 ms of Split on the dense scene). The value projection gets a zero
+        weight row and a bias of 1 after each head's rows, so its output carries the flag channel;
+        the output, divided by that channel, goes into an output projection with a zero column for
+        it, so nothing is cut out of it.
+        """
+        n, lq, d = query.shape
+        lk = context.shape[1]
+        e, heads, d_out = self.q.out_features, self.heads, self.out.out_features
+        hd = e // heads
+        keep = _any_key(key_mask).to(query.dtype)[..., None]  # [N, Lk, 1]
+        rows = context.reshape(-1, d)
+        key = F.linear(rows, self.kv.weight[:e], self.kv.bias[:e]).reshape(n, lk, e) * keep  # [N, Lk, E], masked keys at logit 0
+        w_value = torch.cat([self.kv.weight[e:].reshape(heads, hd, d), query.new_zeros(heads, 1, d)], dim=1)  # [H, hd + 1, D]
+        b_value = torch.cat([self.kv.bias[e:].reshape(heads, hd), query.new_ones(heads, 1)], dim=1)  # [H, hd + 1]
+        value = F.linear(rows, w_value.reshape(-1, d), b_value.reshape(-1)).reshape(n, lk, -1) * keep  # [N, Lk, H (hd + 1)]
+        out = _multi_head_attention(self.q(query), key, value, heads).reshape(n, lq, heads, hd + 1)
+        out = out / out[..., hd:]  # the masked softmax's output; the flag channel becomes 1
+        w_out = torch.cat([self.out.weight.reshape(d_out, heads, hd), query.new_zeros(d_out, heads, 1)], dim=-1)  # [D, H, hd + 1]
+        return F.linear(out.reshape(n * lq, -1), w_out.reshape(d_out, -1), self.out.bias).reshape(n, lq, d_out)
+
+    def _over_unprojected_context(self, query: Tensor, context: Tensor, key_mask: Tensor | None) -> Tensor:
+        """attend(q(query), k(context), v(context)) [N, Lq, E] without projecting the context.
+
+        For each head h, q_h . (W_k,h c + b_k,h) = (W_k,h^T q_h) . c + q_h . b_k,h, and the last
+        term is the same for every key, so the softmax drops it; and sum_j p_j (W_v,h c_j + b_v,h)
+        = W_v,h (sum_j p_j c_j) + b_v,h, since the p_j sum to 1. So the queries move into the
+        context's space and the values are projected after reading. In the reference extractor
+        (6 mode tokens over up to 128 segments, at every timestamp of every target: 168,000 key
+        rows on a dense scene) this replaces a [168000, D] x [D, 2E] projection by products with
+        the 6 x H query rows.
+        """
+        n, lq, d = query.shape
+        e, heads = self.q.out_features, self.heads
+        hd = e // heads
+        w_k = self.kv.weight[:e].reshape(heads, hd, d)  # [H, hd, D]
+        w_v = self.kv.weight[e:].reshape(heads, hd, d)  # [H, hd, D]
+        q = self.q(query).reshape(n, lq, heads, hd).transpose(1, 2)  # [N, H, Lq, hd]
+        q_in_context = (q @ w_k / math.sqrt(hd)).reshape(n, heads * lq, d)  # [N, H Lq, D]
+        logits = q_in_context @ context.transpose(1, 2)  # [N, H Lq, Lk]
+        if key_mask is not None:
+            logits = logits + torch.where(_any_key(key_mask), 0.0, float("-inf")).to(logits.dtype)[:, None, :]
+        read = (torch.softmax(logits, dim=-1) @ context).reshape(n, heads, lq, d)  # [N, H, Lq, D]: each head's mean context
+        values = read @ w_v.transpose(1, 2) + self.kv.bias[e:].reshape(heads, 1, hd)  # [N, H, Lq, hd]
+        return values.transpose(1, 2).reshape(n, lq, e)
+
 
 class TransformerLayer(nn.Module):
     """Post-norm transformer layer: x = LN(x + Attn(x, ctx)); x = LN(x + FFN(x))."""
 
-    def __init__(self, dim: int, heads: int, inner: int, ffn_hidden: int, dropout: float = 0.0):
+    def __init__(self, dim: int, heads: int, inner: int, ffn_hidden: int, dropout: float = 0.0, few_queries: bool = False):
         super().__init__()
-        self.attention = Attention(dim, heads, inner)
+        self.attention = Attention(dim, heads, inner, few_queries)
         self.norm1 = nn.LayerNorm(dim)
         self.ffn = feed_forward(dim, ffn_hidden)
         self.norm2 = nn.LayerNorm(dim)

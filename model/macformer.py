@@ -80,7 +80,7 @@ class MacFormer(nn.Module):
             self.mode_tokens = nn.Parameter(torch.randn(config.num_modes, d) * 0.02)
             self.mode_embedding = nn.Parameter(torch.randn(config.num_modes, d) * 0.02)
             self.token_fuse = Linear(2 * d, d)
-            self.reference_cross = TransformerLayer(d, *attention, config.dropout)
+            self.reference_cross = TransformerLayer(d, *attention, config.dropout, few_queries=True)  # K tokens over M segments
             self.reference_self = TransformerLayer(d, *attention, config.dropout)
         else:
             self.direct_modes = MLP(d, d, config.num_modes * d)

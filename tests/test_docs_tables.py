@@ -1,4 +1,4 @@
-"""The accuracy and latency tables in the docs are the ones benchmarks/results/*.json give."""
+"""The accuracy, latency and robustness tables in the docs are the ones benchmarks/results/*.json give."""
 
 import json
 
@@ -15,7 +15,7 @@ def reports():
 def test_docs_tables_match_the_results(reports):
     assert tables.stale(reports) == [], "run python -m macformer.benchmarks.tables"
     found = {match.group("kind") for path in tables.DOCUMENTS for match in tables.BLOCK.finditer(path.read_text())}
-    assert found == {"accuracy", "latency"}
+    assert found == {"accuracy", "latency", "robustness"}
 
 
 def test_a_changed_result_makes_the_docs_stale(reports):
@@ -32,3 +32,8 @@ def test_a_changed_result_makes_the_docs_stale(reports):
     row = slower["latency"]["models"]["S"]["scenes"]["ngsim-dense"]["p50_ms"]["onnxruntime_fp32"]
     row["1"] += 12345.0
     assert f"{row['1']:,.0f}" in tables.render("<!-- latency: S -->\nold\n<!-- /latency -->", slower)
+    noisier = json.loads(json.dumps(reports))
+    noisier["robustness"]["noise"]["minFDE6"]["baseline:cv"][-1] = 9.8765
+    assert "| 9.877 |" in tables.render("<!-- robustness: noise -->\nold\n<!-- /robustness -->", noisier)
+    with pytest.raises(ValueError, match="unknown robustness table 'nope'"):
+        tables.render("<!-- robustness: nope -->\n<!-- /robustness -->", noisier)

@@ -56,6 +56,24 @@ def test_training_and_inference_attention_kernels_agree():
     torch.testing.assert_close(plain, fused, atol=1e-5, rtol=1e-5)
 
 
+def test_attention_over_the_unprojected_context_equals_the_projected_one():
+    """few_queries reads the raw context and projects after reading: the same attention, same parameters."""
+    projected = Attention(16, 4, 32).double()
+    unprojected = Attention(16, 4, 32, few_queries=True).double()
+    unprojected.load_state_dict(projected.state_dict())
+    generator = torch.Generator().manual_seed(0)
+    for parameter in projected.parameters():  # biases away from zero: the key bias must cancel, the value bias must not
+        parameter.data.normal_(generator=generator)
+    unprojected.load_state_dict(projected.state_dict())
+    query, context = torch.randn(3, 6, 16, dtype=torch.float64), torch.randn(3, 9, 16, dtype=torch.float64)
+    mask = torch.rand(3, 9) < 0.6
+    mask[1] = False  # no valid key: all keys, as in attend
+    for key_mask in (mask, None):
+        torch.testing.assert_close(unprojected(query, context, key_mask), projected(query, context, key_mask))
+        with torch.no_grad():  # the fused inference kernel too
+            torch.testing.assert_close(unprojected(query, context, key_mask), projected(query, context, key_mask))
+
+
 def test_multi_scale_node_shapes_and_mask():
     node = MultiScaleNode(16, (3, 5, 7))
     assert len(node.convs) == 3 and [c.kernel_size[0] for c in node.convs] == [3, 5, 7]
@@ -352,6 +370,35 @@ def test_checkpoint_round_trip_and_eval_with_a_checkpoint(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "macformer", "eval", str(NGSIM_VAL), "--model", str(tmp_path / "junk.pt")],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "junk.pt" in bad.stderr
+
+
+def test_averaging_checkpoints_is_the_mean_of_their_weights_and_refuses_other_configs(tmp_path):
+    import subprocess
+    import sys
+
+    from macformer.model.checkpoint import load_checkpoint, save_checkpoint
+
+    paths = []
+    for seed in (0, 1, 2):
+        torch.manual_seed(seed)
+        paths.append(tmp_path / f"run{seed}.pt")
+        save_checkpoint(paths[-1], MacFormer(TINY), step=10 * seed, training={"seed": seed})
+    out = tmp_path / "soup.pt"
+    result = subprocess.run([sys.executable, "-m", "macformer", "average", *map(str, paths), "--out", str(out)],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    soup, record = load_checkpoint(out)
+    states = [load_checkpoint(p)[0].state_dict() for p in paths]
+    for name, value in soup.state_dict().items():
+        torch.testing.assert_close(value, sum(state[name] for state in states) / 3)
+    assert not torch.equal(soup.state_dict()["decoder_out.weight"], states[0]["decoder_out.weight"])
+    assert [source["training"] for source in record["averaged_from"]] == [{"seed": 0}, {"seed": 1}, {"seed": 2}]
+
+    save_checkpoint(tmp_path / "wide.pt", MacFormer(TINY.with_(dim=32)))
+    refused = subprocess.run([sys.executable, "-m", "macformer", "average", str(paths[0]), str(tmp_path / "wide.pt"),
+                              "--out", str(tmp_path / "bad.pt")], capture_output=True, text=True, timeout=300)
+    assert refused.returncode == 2 and "config differs" in refused.stderr and "dim" in refused.stderr
+    assert not (tmp_path / "bad.pt").exists()
 
 
 # --- the deployment recipe ---------------------------------------------------------------
