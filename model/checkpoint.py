@@ -62,7 +62,8 @@ def average_checkpoints(sources: list[str | Path], target: str | Path, **extra) 
     for path, (_, checkpoint) in zip(sources[1:], loaded[1:]):
         if checkpoint["config"] != first["config"]:
             changed = sorted(k for k in first["config"] if first["config"][k] != checkpoint["config"].get(k))
-            raise ValueError(f"{path}: its config differs from {sources[0]}'s in {', '.join(changed)}; only one architecture can be averaged")
+            raise ValueError(f"{path}: its config differs from {sources[0]}'s in {', '.join(changed)}; "
+                             "only one architecture can be averaged")
     states = [model.state_dict() for model, _ in loaded]
     averaged = {}
     for name, value in states[0].items():

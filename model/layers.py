@@ -170,7 +170,7 @@ class Attention(nn.Module):
 
     def forward(self, query: Tensor, context: Tensor, key_mask: Tensor | None = None) -> Tensor:
         if self.few_queries:
-            return self.out(self._over_unprojected_context(query, context, key_mask))
+            return self._over_unprojected_context(query, context, key_mask)
         if key_mask is not None and torch.onnx.is_in_onnx_export() and _FUSED_EXPORT.get():
             return self._onnxruntime_masked(query, context, key_mask)
         e = self.q.out_features
@@ -204,29 +204,32 @@ class Attention(nn.Module):
         return F.linear(out.reshape(n * lq, -1), w_out.reshape(d_out, -1), self.out.bias).reshape(n, lq, d_out)
 
     def _over_unprojected_context(self, query: Tensor, context: Tensor, key_mask: Tensor | None) -> Tensor:
-        """attend(q(query), k(context), v(context)) [N, Lq, E] without projecting the context.
+        """forward() [N, Lq, D] without projecting the context: for a few queries over many keys.
 
         For each head h, q_h . (W_k,h c + b_k,h) = (W_k,h^T q_h) . c + q_h . b_k,h, and the last
         term is the same for every key, so the softmax drops it; and sum_j p_j (W_v,h c_j + b_v,h)
-        = W_v,h (sum_j p_j c_j) + b_v,h, since the p_j sum to 1. So the queries move into the
-        context's space and the values are projected after reading. In the reference extractor
-        (6 mode tokens over up to 128 segments, at every timestamp of every target: 168,000 key
-        rows on a dense scene) this replaces a [168000, D] x [D, 2E] projection by products with
-        the 6 x H query rows.
+        = W_v,h (sum_j p_j c_j) + b_v,h, since the p_j sum to 1. So the key projection folds into
+        the query projection (W_k,h^T W_q,h) and the value projection into the output projection
+        (W_out,h W_v,h), and the raw context is read. In the reference extractor (6 mode tokens
+        over up to 128 segments at every timestamp of every target: 168,000 key rows on a dense
+        scene) that leaves out a [168000, D] x [D, 2E] projection and its output.
         """
         n, lq, d = query.shape
         e, heads = self.q.out_features, self.heads
         hd = e // heads
-        w_k = self.kv.weight[:e].reshape(heads, hd, d)  # [H, hd, D]
-        w_v = self.kv.weight[e:].reshape(heads, hd, d)  # [H, hd, D]
-        q = self.q(query).reshape(n, lq, heads, hd).transpose(1, 2)  # [N, H, Lq, hd]
-        q_in_context = (q @ w_k / math.sqrt(hd)).reshape(n, heads * lq, d)  # [N, H Lq, D]
-        logits = q_in_context @ context.transpose(1, 2)  # [N, H Lq, Lk]
+        w_q, w_k, w_v = (weight.reshape(heads, hd, d) for weight in (self.q.weight, self.kv.weight[:e], self.kv.weight[e:]))
+        scale = 1.0 / math.sqrt(hd)
+        query_weight = (w_k.transpose(1, 2) @ w_q).reshape(heads * d, d) * scale  # [H D, D]
+        query_bias = (w_k.transpose(1, 2) @ self.q.bias.reshape(heads, hd, 1)).reshape(heads * d) * scale  # [H D]
+        w_out = self.out.weight.reshape(-1, heads, hd).transpose(0, 1)  # [H, D, hd]
+        out_weight = (w_out @ w_v).transpose(0, 1).reshape(-1, heads * d)  # [D, H D]
+        out_bias = self.out.weight @ self.kv.bias[e:] + self.out.bias  # [D]
+        queries = F.linear(query.reshape(n * lq, d), query_weight, query_bias).reshape(n, lq * heads, d)  # [N, Lq H, D]
+        logits = queries @ context.transpose(1, 2)  # [N, Lq H, Lk]
         if key_mask is not None:
             logits = logits + torch.where(_any_key(key_mask), 0.0, float("-inf")).to(logits.dtype)[:, None, :]
-        read = (torch.softmax(logits, dim=-1) @ context).reshape(n, heads, lq, d)  # [N, H, Lq, D]: each head's mean context
-        values = read @ w_v.transpose(1, 2) + self.kv.bias[e:].reshape(heads, 1, hd)  # [N, H, Lq, hd]
-        return values.transpose(1, 2).reshape(n, lq, e)
+        read = torch.softmax(logits, dim=-1) @ context  # [N, Lq H, D]: each head's weighted mean of the context
+        return F.linear(read.reshape(n * lq, heads * d), out_weight, out_bias).reshape(n, lq, -1)
 
 
 class TransformerLayer(nn.Module):

@@ -86,7 +86,8 @@ def test_speed_changes_times_every_model_on_every_scene(tiny_onnx, tmp_path, mon
 
     out = tmp_path / "speed.json"
     monkeypatch.setattr(sys, "argv", ["speed_changes", "--models", f"a={tiny_onnx}", f"b={tiny_onnx}", "--runs", "2", "--threads", "1",
-                                      "--every-rewrite", "b", "--json", str(out)])
+                                      "--every-rewrite", "b", "--checkpoint", str(tiny_onnx.parent / "tiny.pt"),
+                                      "--torch-projected-references", "--json", str(out)])
     monkeypatch.setenv("LD_PRELOAD", "/usr/lib/x86_64-linux-gnu/libjemalloc.so.2")  # only read, to be recorded
     speed_changes.main()
     report = json.loads(out.read_text())
@@ -94,8 +95,12 @@ def test_speed_changes_times_every_model_on_every_scene(tiny_onnx, tmp_path, mon
     assert report["allocator"] == "jemalloc"
     assert set(report["scenes"]) == {"av2-fixture", "ngsim-dense"}
     for rows in report["scenes"].values():
-        assert set(rows) == {"a", "b"} and rows["a"]["p50_over_first"] == 1.0
+        assert set(rows) == {"a", "b", "torch_eager", "torch_eager_projected_references"} and rows["a"]["p50_over_first"] == 1.0
         assert rows["b"]["p50_ms"] > 0 and rows["b"]["p50_over_first"] > 0
+        # the same file with other graph rewrites, the export and both PyTorch computations of the
+        # reference extractor: the same trajectories
+        for name in ("b", "torch_eager", "torch_eager_projected_references"):
+            assert rows[name]["max_trajectory_difference_m"] < 1e-3, name
 
 
 def test_the_targets_benchmark_keeps_the_call_and_moves_only_the_mask():

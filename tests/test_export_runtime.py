@@ -46,16 +46,18 @@ def test_export_passes_validation(exported):
 
 
 def test_attention_is_exported_as_fused_kernels(exported):
-    """Every attention is one com.microsoft.MultiHeadAttention: no [N, H, Lq, Lk] logits in the graph."""
+    """Every attention over projected keys is one com.microsoft.MultiHeadAttention: no [N, H, Lq, Lk]
+    logits in the graph. The reference extractor's cross attention reads the raw segments
+    (Attention.few_queries); its logits [N, K H, M] are small, and it has the one other Softmax."""
     import onnx
 
     _, report = exported
     nodes = onnx.load(str(report.path)).graph.node
     fused = [node for node in nodes if node.op_type == "MultiHeadAttention"]
     assert {node.domain for node in fused} == {"com.microsoft"}
-    # agent temporal + social, map social, bilateral (both ways), reference cross + self, coupled motion
-    assert len(fused) == 8
-    assert sum(node.op_type == "Softmax" for node in nodes) == 1  # the mode probabilities only
+    # agent temporal + social, map social, bilateral (both ways), reference self, coupled motion
+    assert len(fused) == 7
+    assert sum(node.op_type == "Softmax" for node in nodes) == 2  # the reference cross attention and the mode probabilities
 
 
 def test_convolutions_read_and_write_channels_last(exported):
