@@ -116,3 +116,18 @@ def test_the_targets_benchmark_keeps_the_call_and_moves_only_the_mask():
     assert inputs["target_mask"].sum() == 3 and inputs["target_mask"][:3].all()
     np.testing.assert_array_equal(inputs["agent_history"], batch.agent_history)
     assert targets.with_targets(batch, 32)["target_mask"].sum() == occupied.sum()
+
+
+def test_profile_gives_kernel_time_by_operator_type(tiny_onnx, tmp_path):
+    import json
+
+    from macformer.benchmarks import profile
+
+    out = tmp_path / "profile.json"
+    profile.main(["--model", str(tiny_onnx), "--scene", "av2-fixture", "--runs", "2", "--threads", "1", "--json", str(out)])
+    report = json.loads(out.read_text())
+    by_op = report["ms_per_call_by_op_type"]
+    assert {"MultiHeadAttention", "Gemm"} <= set(by_op) and all(ms > 0 for ms in by_op.values())
+    assert list(by_op.values()) == sorted(by_op.values(), reverse=True)
+    assert report["kernel_ms_per_call"] == pytest.approx(sum(by_op.values()))
+    assert len(report["call_ms"]) == 2 and report["kernel_ms_per_call"] < 1.5 * max(report["call_ms"])
