@@ -2,9 +2,10 @@
 
     python -m macformer.benchmarks.profile [--model runtime/models/macformer-s-av1.onnx] [--scene ngsim-dense] [--runs 3]
 
-The graph runs as the runtime's CPU predictor runs it (the same disabled rewrites), on the
-scene's all-scored-agents call, once untimed and then `runs` times with onnxruntime's profiler
-on. Reports ms per call for each operator type, largest first, and its share of the call.
+The graph runs in the runtime's own `Predictor` (its session options and rewrites), on the
+scene's all-scored-agents call, once and then `runs` times with onnxruntime's profiler on; the
+first call is left out. Reports ms per call for each operator type, largest first, and its share
+of the kernel time.
 Writes benchmarks/results/profile.json.
 """
 
@@ -16,32 +17,22 @@ import json
 import tempfile
 from pathlib import Path
 
-import onnxruntime as ort
-
 from macformer.benchmarks import SCENES, environment, write_report
 from macformer.data import cut_window, read_scenario
 from macformer.runtime.batching import pack_batches
-from macformer.runtime.predictor import BUNDLED_MODEL, CPU_DISABLED_OPTIMIZERS, Predictor
+from macformer.runtime.predictor import BUNDLED_MODEL, Predictor
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def kernel_ms_by_op_type(model: str | Path, inputs: dict, runs: int, threads: int) -> tuple[dict[str, float], list[float]]:
+def kernel_ms_by_op_type(model: str | Path, scene: Path, runs: int, threads: int) -> tuple[dict[str, float], list[float]]:
     """(ms per call of each operator type, the profiled calls' wall ms), over `runs` profiled calls."""
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    session = ort.InferenceSession(str(model), options, providers=["CPUExecutionProvider"],
-                                   disabled_optimizers=list(CPU_DISABLED_OPTIMIZERS))
-    session.run(None, inputs)  # warm-up: the arena and the kernels' first-call work, not profiled
     with tempfile.TemporaryDirectory() as folder:
-        options.enable_profiling = True
-        options.profile_file_prefix = str(Path(folder) / "profile")
-        session = ort.InferenceSession(str(model), options, providers=["CPUExecutionProvider"],
-                                       disabled_optimizers=list(CPU_DISABLED_OPTIMIZERS))
-        session.run(None, inputs)  # warm-up of the profiled session, dropped below
-        for _ in range(runs):
-            session.run(None, inputs)
-        events = json.loads(Path(session.end_profiling()).read_text())
+        predictor = Predictor(model, threads=threads, warmup=0, profile_prefix=str(Path(folder) / "profile"))
+        inputs = pack_batches(cut_window(read_scenario(scene), predictor.protocol))[0].graph_inputs()
+        for _ in range(runs + 1):  # the first call (the arena and the kernels' first-call work) is dropped below
+            predictor.run_inputs(inputs)
+        events = json.loads(Path(predictor.session.end_profiling()).read_text())
     calls = [event for event in events if event.get("name") == "model_run"]
     first_call_end = calls[0]["ts"] + calls[0]["dur"]
     microseconds = collections.Counter()
@@ -59,9 +50,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--json", default=str(RESULTS / "profile.json"))
     args = parser.parse_args(argv)
-    protocol = Predictor(args.model, verify=False, warmup=0).protocol
-    inputs = pack_batches(cut_window(read_scenario(SCENES[args.scene]), protocol))[0].graph_inputs()
-    by_op, calls_ms = kernel_ms_by_op_type(args.model, inputs, args.runs, args.threads)
+    by_op, calls_ms = kernel_ms_by_op_type(args.model, SCENES[args.scene], args.runs, args.threads)
     kernels = sum(by_op.values())
     for op, ms in list(by_op.items())[:15]:
         print(f"{op:28s} {ms:9.1f} ms per call  {ms / kernels:6.1%}")

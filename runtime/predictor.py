@@ -86,7 +86,8 @@ class PreparedScene:
 
 class Predictor:
     def __init__(self, model: str | Path | None = None, provider: str = "cpu", threads: int | None = None,
-                 warmup: int = 1, verify: bool = True, disabled_optimizers: tuple[str, ...] | None = None):
+                 warmup: int = 1, verify: bool = True, disabled_optimizers: tuple[str, ...] | None = None,
+                 profile_prefix: str | None = None):
         path = Path(model) if model else bundled_model()
         if path is None:
             raise ModelError("no model given and no trained model is bundled with this installation")
@@ -107,6 +108,9 @@ class Predictor:
         if threads:
             options.intra_op_num_threads = threads
             options.inter_op_num_threads = 1
+        if profile_prefix:  # onnxruntime's profiler on every call; session.end_profiling() writes the JSON and returns its path
+            options.enable_profiling = True
+            options.profile_file_prefix = profile_prefix
         try:
             if disabled_optimizers is None:  # the default: what is fastest for the provider
                 disabled_optimizers = CPU_DISABLED_OPTIMIZERS if wanted[0] == "CPUExecutionProvider" else ()
