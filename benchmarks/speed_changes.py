@@ -7,9 +7,9 @@
 Each model runs the latency benchmark's scenes (a sparse AV2 scene and a dense NGSIM one).
 Calls are interleaved round by round (every engine once, then again), so that a slow
 patch of this shared machine hits every engine alike, in a new random order each round (with
-a fixed order, the engine after a large one ran 25 % slower on the sparse scene); p50/p99 per engine and scene, and
-each model's p50 over the first one's, and the largest difference of its trajectories from the
-first one's (the changes are meant to be exact). Writes benchmarks/results/speed_changes.json.
+a fixed order, the engine after a large one ran 25 % slower on the sparse scene). Reports
+p50/p99 per engine and scene, each model's p50 over the first one's, and the largest difference
+of its trajectories from the first one's (the changes are meant to be exact). Writes benchmarks/results/speed_changes.json.
 """
 
 from __future__ import annotations

@@ -420,7 +420,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 # Files each command writes, by argument name: their folders are made before the work, so a
 # folder that cannot be made fails in one line up front, not with a traceback at the end.
-OUTPUT_FILES = {"schema": ("out",), "average": ("out",), "plot": ("out",), "predict": ("out", "plot"), "eval": ("json", "submission"), "bench": ("json",)}
+OUTPUT_FILES = {"schema": ("out",), "average": ("out",), "plot": ("out",), "predict": ("out", "plot"), "eval": ("json", "submission"),
+                "bench": ("json",)}
 
 
 def prepare_outputs(args) -> None:
