@@ -1,9 +1,12 @@
 """Traffic for one simulation: vehicle types with varied drivers, random trips, one SUMO run.
 
 Settings that matter at 10 Hz (measured on this project's machines): step length 0.1 s;
-lane changes take 2 s (`--lanechange.duration 2`; SUMO's default moves a car one lane
-width in one step); EIDM car following (the default Krauss model is jerky at 0.1 s);
-floating-car data written as parquet (about 10x faster to read than XML).
+the sublane model (`--lateral-resolution 0.8`): lane changes are continuous lateral
+motion at most `maxSpeedLat` (1 m/s), and `lcSigma` gives drivers lateral imperfection,
+so cars are not glued to the lane centreline (median distance of moving cars to it: 0.01 m without,
+0.14 m at lcSigma 0.3, 0.23 m at 0.6; real US-101 tracks: 0.39 m, map error included;
+`python -m macformer.benchmarks.realism`); EIDM car following (the default Krauss model
+is jerky at 0.1 s); floating-car data written as parquet (about 10x faster to read than XML).
 """
 
 from __future__ import annotations
@@ -33,13 +36,14 @@ def random_traffic(rng: np.random.Generator, duration_s: float) -> TrafficSpec:
     car_length = round(float(rng.uniform(4.2, 5.0)), 2)
     lengths = {"car": car_length, "aggressive": car_length, "bus": 12.0, "bike": 1.6}
     mean_speed = rng.uniform(0.95, 1.15)
+    lateral = f'lcSigma="{rng.uniform(0.2, 0.6):.2f}"'  # this simulation's drivers' lateral imperfection
     car = (f'<vType id="car" vClass="passenger" carFollowModel="EIDM" length="{car_length}" '
            f'tau="{rng.uniform(0.9, 1.6):.2f}" accel="{rng.uniform(1.8, 3.0):.2f}" decel="4.5" '
            f'speedFactor="normc({mean_speed:.2f},0.10,0.70,1.50)" lcAssertive="{rng.uniform(1.0, 2.0):.2f}" '
-           f'lcSpeedGain="{rng.uniform(1.0, 3.0):.2f}" probability="0.8"/>')
+           f'lcSpeedGain="{rng.uniform(1.0, 3.0):.2f}" {lateral} probability="0.8"/>')
     aggressive = (f'<vType id="aggressive" vClass="passenger" carFollowModel="EIDM" length="{car_length}" '
                   f'tau="{rng.uniform(0.6, 0.9):.2f}" accel="3.5" decel="6.0" speedFactor="normc(1.25,0.10,0.90,1.60)" '
-                  f'lcAssertive="3.0" lcSpeedGain="5.0" lcCooperative="0.3" probability="0.2"/>')
+                  f'lcAssertive="3.0" lcSpeedGain="5.0" lcCooperative="0.3" {lateral} probability="0.2"/>')
     xml = ("<additional>\n"
            f'  <vTypeDistribution id="cars">\n    {car}\n    {aggressive}\n  </vTypeDistribution>\n'
            '  <vType id="bus" vClass="bus" carFollowModel="EIDM" length="12.0" tau="1.5" accel="1.2" decel="4.0"/>\n'
@@ -65,8 +69,8 @@ def simulate(net: Path, spec: TrafficSpec, workdir: Path) -> tuple[Path, Path]:
              str(spec.seed + index), "--end", end, "--min-distance", "200", *options], workdir)
     vehicles, persons = workdir / "fcd.parquet", workdir / "persons.parquet"
     routes = ",".join(name.replace(".trips", ".rou") for name in trips)
-    run([binary("sumo"), "-n", str(net), "-a", "vtypes.add.xml", "-r", routes, "--step-length", "0.1", "--lanechange.duration", "2",
-         "--begin", "0", "--end", end, "--seed", str(spec.seed), "--time-to-teleport", "60", "--ignore-route-errors",
-         "--no-step-log", "--no-warnings", "--duration-log.disable", "--fcd-output", str(vehicles),
+    run([binary("sumo"), "-n", str(net), "-a", "vtypes.add.xml", "-r", routes, "--step-length", "0.1",
+         "--lateral-resolution", "0.8", "--begin", "0", "--end", end, "--seed", str(spec.seed), "--time-to-teleport", "60",
+         "--ignore-route-errors", "--no-step-log", "--no-warnings", "--duration-log.disable", "--fcd-output", str(vehicles),
          "--person-fcd-output", str(persons), "--fcd-output.attributes", "x,y,angle,type,speed,lane,pos"], workdir)
     return vehicles, persons

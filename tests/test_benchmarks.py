@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from conftest import AV2_FIXTURE
+from conftest import AV2_FIXTURE, SHARED_DATA
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.runtime.batching import pack_batches
 
@@ -131,3 +131,29 @@ def test_profile_gives_kernel_time_by_operator_type(tiny_onnx, tmp_path):
     assert list(by_op.values()) == sorted(by_op.values(), reverse=True)
     assert report["kernel_ms_per_call"] == pytest.approx(sum(by_op.values()))
     assert len(report["call_ms"]) == 2 and report["kernel_ms_per_call"] < 1.5 * max(report["call_ms"])
+
+
+def test_distance_to_lane_centerlines_is_exact():
+    from macformer.benchmarks.realism import distance_to_segments
+
+    segments = np.array([[[0.0, 0.0], [10.0, 0.0]], [[10.0, 0.0], [10.0, 10.0]]])  # an L-shaped centerline
+    points = np.array([[5.0, 0.3], [10.4, 5.0], [-3.0, 4.0], [12.0, 12.0]])
+    np.testing.assert_allclose(distance_to_segments(points, segments), [0.3, 0.4, 5.0, np.hypot(2, 2)])
+    assert np.isinf(distance_to_segments(points, np.zeros((0, 2, 2)))).all()
+
+
+def test_realism_compares_sets_side_by_side(tmp_path):
+    import json
+
+    from macformer.benchmarks import realism
+
+    out = tmp_path / "realism.json"
+    realism.main(["real=" + str(SHARED_DATA / "ngsim" / "val"), "fixture=" + str(AV2_FIXTURE.parent), "--limit", "2",
+                  "--json", str(out)])
+    sets = json.loads(out.read_text())["sets"]
+    assert set(sets) == {"real", "fixture"}
+    real = sets["real"]
+    assert real["agents"] > 20 and 0 <= real["standing_share"] <= 1
+    assert 0 < real["lateral_offset_moving_m"]["p50"] < 2 and real["jitter_m"]["p50"] < 0.05
+    with pytest.raises(SystemExit):
+        realism.main(["no-equals-sign", "--json", str(out)])

@@ -74,6 +74,15 @@ def test_focal_tracks_lie_on_centerlines(dataset):
     assert median < 0.5, median
 
 
+def test_drivers_are_not_glued_to_the_centreline(dataset):
+    """The sublane model with lcSigma: moving cars drift off the lane centre like real ones, by decimetres."""
+    from macformer.benchmarks.realism import agent_statistics, summarize
+
+    out, _ = dataset
+    lateral = summarize(agent_statistics(out, AV1.history, AV1.future, limit=8))["lateral_offset_moving_m"]
+    assert 0.05 < lateral["p50"] < 0.5, lateral  # 0.01 m without lcSigma
+
+
 def test_same_seed_gives_byte_identical_files_whatever_the_workers(dataset, tmp_path):
     out, _ = dataset
     again = tmp_path / "again"

@@ -1,0 +1,135 @@
+"""How much scenario sets look alike: motion statistics of their scored vehicles, side by side.
+
+    python -m macformer.benchmarks.realism NAME=DIR [NAME=DIR ...] [--limit 300] [--exclude-split us101-heldout]
+
+For every vehicle present at all steps of a window (the scored agents' rule), at the
+protocol's prediction time: its distance to the nearest vehicle lane's centerline (lateral
+placement), whether it stands, how much its speed changes over the future (stop and go),
+the spread of its acceleration, the high-frequency jitter of its positions (tracker
+noise, from the 4th difference of the positions) and constant velocity's 3 s error split
+into along-track and cross-track parts. Writes benchmarks/results/realism.json. Used to
+make the SUMO generator's traffic look like real traffic (compare against the real
+*training* recordings, not the validation sets).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from macformer.benchmarks import environment, write_report
+from macformer.data import get_protocol
+from macformer.data.av2 import iter_scenario_dirs, read_scenario
+from macformer.data.scenario import LaneMap
+from macformer.data.splits import SPLITS, select
+
+RESULTS = Path(__file__).resolve().parent / "results"
+VEHICLE_TYPES = ("vehicle", "bus")
+STANDING_SPEED_MPS = 0.5
+MOVING_SPEED_MPS = 2.0  # lateral placement is measured on moving vehicles only (standing ones wait anywhere)
+
+
+def centerline_segments(lane_map: LaneMap) -> np.ndarray:
+    """Every straight piece of every vehicle lane's centerline, [S, 2, 2] (start, end; x y)."""
+    pieces = [np.stack([lane.centerline[:-1, :2], lane.centerline[1:, :2]], axis=1)
+              for lane in lane_map.lanes.values() if lane.lane_type in ("VEHICLE", "BUS") and len(lane.centerline) > 1]
+    return np.concatenate(pieces) if pieces else np.zeros((0, 2, 2))
+
+
+def distance_to_segments(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """Distance from each point [A, 2] to the nearest segment [S, 2, 2]; inf without segments."""
+    if len(segments) == 0:
+        return np.full(len(points), np.inf)
+    start, direction = segments[:, 0], segments[:, 1] - segments[:, 0]  # [S, 2]
+    length2 = np.maximum((direction**2).sum(-1), 1e-12)  # [S]
+    along = ((points[:, None] - start[None]) * direction[None]).sum(-1) / length2  # [A, S]
+    nearest = start[None] + np.clip(along, 0.0, 1.0)[..., None] * direction[None]  # [A, S, 2]
+    return np.linalg.norm(points[:, None] - nearest, axis=-1).min(1)
+
+
+def agent_statistics(root: Path, history: int, future: int, limit: int, exclude: str | None = None) -> dict[str, np.ndarray]:
+    """Per-agent statistics of every fully present vehicle of the first `limit` scenarios of `root`."""
+    rows: dict[str, list] = {k: [] for k in ("lateral_m", "speed_mps", "speed_change_mps", "accel_std_mps2", "jitter_m",
+                                             "cv_along_m", "cv_cross_m")}
+    directories = select(list(iter_scenario_dirs(root)), exclude=exclude)[:limit]
+    for directory in tqdm(directories, desc=root.name, unit="scenario"):
+        scenario = read_scenario(directory)
+        tracks, now = scenario.tracks, history - 1
+        window = slice(0, history + future)
+        full = tracks.valid[:, window].all(1) & np.isin(tracks.object_types, VEHICLE_TYPES)
+        if not full.any():
+            continue
+        position = tracks.position[full, window]  # [A, T, 2]
+        speed = np.linalg.norm(tracks.velocity[full, window], axis=-1)  # [A, T]
+        rows["lateral_m"].append(distance_to_segments(position[:, now], centerline_segments(scenario.lane_map)))
+        rows["speed_mps"].append(speed[:, now])
+        rows["speed_change_mps"].append(np.abs(speed[:, -1] - speed[:, now]))
+        rows["accel_std_mps2"].append(np.diff(speed, axis=1).std(1) / 0.1)
+        # The 4th difference cancels any smooth motion up to a cubic (turns, braking); of white noise with
+        # deviation s per axis it leaves a deviation of s * sqrt(70) per axis.
+        fourth = np.diff(position, n=4, axis=1)  # [A, T-4, 2]
+        rows["jitter_m"].append(np.sqrt((fourth**2).mean((1, 2)) / 70))
+        velocity = tracks.velocity[full, now]  # [A, 2]
+        error = position[:, -1] - (position[:, now] + velocity * future * 0.1)  # [A, 2]
+        heading = tracks.heading[full, now]
+        forward = np.stack([np.cos(heading), np.sin(heading)], axis=1)  # [A, 2]
+        rows["cv_along_m"].append(np.abs((error * forward).sum(1)))
+        rows["cv_cross_m"].append(np.abs(error[:, 0] * forward[:, 1] - error[:, 1] * forward[:, 0]))
+    return {k: np.concatenate(v) if v else np.zeros(0) for k, v in rows.items()}
+
+
+def summarize(stats: dict[str, np.ndarray]) -> dict:
+    moving = stats["speed_mps"] > MOVING_SPEED_MPS
+    lateral = stats["lateral_m"][moving & np.isfinite(stats["lateral_m"])]
+
+    def quantiles(values: np.ndarray) -> dict:
+        if len(values) == 0:
+            return {"p50": None, "p90": None}
+        return {"p50": float(np.median(values)), "p90": float(np.quantile(values, 0.9))}
+
+    return {
+        "agents": int(len(stats["speed_mps"])),
+        "standing_share": float(np.mean(stats["speed_mps"] < STANDING_SPEED_MPS)) if len(moving) else None,
+        "speed_mps": quantiles(stats["speed_mps"]),
+        "lateral_offset_moving_m": quantiles(lateral),
+        "speed_change_3s_mps": quantiles(stats["speed_change_mps"]),
+        "accel_std_mps2": quantiles(stats["accel_std_mps2"]),
+        "jitter_m": quantiles(stats["jitter_m"]),
+        "cv_error_along_3s_m": quantiles(stats["cv_along_m"]),
+        "cv_error_cross_3s_m": quantiles(stats["cv_cross_m"]),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("sets", nargs="+", metavar="NAME=DIR", help="scenario sets to compare")
+    parser.add_argument("--limit", type=int, default=300, help="scenarios read per set")
+    parser.add_argument("--protocol", choices=("av1", "av2"), default="av1")
+    parser.add_argument("--exclude-split", choices=sorted(SPLITS), help="leave this split's scenarios out of every set")
+    parser.add_argument("--json", default=str(RESULTS / "realism.json"))
+    args = parser.parse_args(argv)
+    protocol = get_protocol(args.protocol)
+    report = {"protocol": protocol.name, "sets": {}, **environment("realism")}
+    for item in args.sets:
+        name, sep, directory = item.partition("=")
+        if not sep or not Path(directory).is_dir():
+            parser.error(f"set {item!r}: expected NAME=DIR with an existing directory")
+        report["sets"][name] = summarize(agent_statistics(Path(directory), protocol.history, protocol.future, args.limit,
+                                                                   args.exclude_split))
+    write_report(report, args.json)
+    header = ["set", "agents", "standing", "lateral p50/p90", "speed change p50/p90", "accel std p50", "jitter p50",
+              "cv along/cross p50"]
+    print(" | ".join(header))
+    for name, s in report["sets"].items():
+        lateral, change, along, cross = (s[k] for k in ("lateral_offset_moving_m", "speed_change_3s_mps", "cv_error_along_3s_m",
+                                                        "cv_error_cross_3s_m"))
+        print(f"{name} | {s['agents']} | {s['standing_share']:.3f} | {lateral['p50']:.2f}/{lateral['p90']:.2f} | "
+              f"{change['p50']:.2f}/{change['p90']:.2f} | {s['accel_std_mps2']['p50']:.2f} | {s['jitter_m']['p50']:.3f} | "
+              f"{along['p50']:.2f}/{cross['p50']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
