@@ -22,6 +22,7 @@ from macformer.data.av2 import write_scenario
 from macformer.data.protocol import Protocol
 from macformer.sim.convert import lane_map_from_net, tracks_from_fcd
 from macformer.sim.network import build_network, random_spec
+from macformer.sim.tools import SimulatorCrash
 from macformer.sim.traffic import random_traffic, simulate
 from macformer.sim.windows import WARMUP_S, lane_boxes, choose_windows, window_scenario
 
@@ -36,6 +37,7 @@ class SimulationResult:
     turning: int
     seconds: float
     network: str
+    crashed: bool = False
 
 
 def simulation_seconds(protocol: Protocol) -> float:
@@ -56,7 +58,14 @@ def run_simulation(index: int, seed: int, quota: int, protocol: Protocol, out: P
         spec = random_spec(rng)
         net = build_network(spec, rng, workdir)
         traffic = random_traffic(rng, simulation_seconds(protocol))
-        vehicles, persons = simulate(net, traffic, workdir)
+        try:
+            vehicles, persons = simulate(net, traffic, workdir)
+        except SimulatorCrash as crash:
+            # SUMO's sublane model segfaults on a few random networks (1 of the first 30 simulations); that
+            # simulation gives no windows and the next round makes up its quota (the same seed crashes again).
+            tqdm.write(f"simulation {index} skipped: {crash}")
+            cpu = time.process_time() - start + _children_cpu_seconds() - children_start
+            return SimulationResult(index, 0, 0, 0, cpu, spec.kind, crashed=True)
         lane_map, _ = lane_map_from_net(net)
         tracks = tracks_from_fcd(vehicles, persons, traffic.lengths)
     windows = choose_windows(tracks, protocol, quota, rng)
@@ -86,9 +95,12 @@ def generate(out: Path, scenarios: int, seed: int, protocol: Protocol, workers: 
                 bar.update(future.result().written)
             round_results = [f.result() for f in futures]  # in simulation order
             written = sum(r.written for r in round_results)
-            if written == 0:
+            if written == 0 and not any(r.crashed for r in round_results):
                 raise RuntimeError("a whole round of simulations produced no window; check the SUMO installation")
             results.extend(round_results)
+            crashed = sum(r.crashed for r in results)
+            if crashed > len(results) // 2 + 1:  # a few crashes are SUMO's; this many mean a broken installation
+                raise RuntimeError(f"SUMO crashed in {crashed} of {len(results)} simulations; check the SUMO installation")
             remaining -= written
             next_index += count
     bar.close()
@@ -102,6 +114,7 @@ def generate(out: Path, scenarios: int, seed: int, protocol: Protocol, workers: 
         "agents_per_scenario": sum(r.agents for r in results) / max(total, 1),
         "turning_share": sum(r.turning for r in results) / max(total, 1),
         "networks": {kind: sum(r.network == kind for r in results) for kind in ("rand", "grid", "spider")},
+        "crashed_simulations": sum(r.crashed for r in results),
         "cpu_seconds": cpu,
         "wall_seconds": time.perf_counter() - wall,
         "scenarios_per_cpu_minute": total / (cpu / 60) if cpu else float("nan"),

@@ -24,11 +24,17 @@ def tool(name: str) -> list[str]:
     return [sys.executable, str(sumo_home() / "tools" / name)]
 
 
+class SimulatorCrash(RuntimeError):
+    """A SUMO program was killed by a signal (a crash inside SUMO, not an error in its input)."""
+
+
 def run(command: list[str], cwd: Path) -> None:
-    """Run a SUMO program; on failure raise with the end of its output."""
+    """Run a SUMO program; on failure raise with the end of its output (SimulatorCrash if it crashed)."""
     env = dict(os.environ, SUMO_HOME=str(sumo_home()))
     result = subprocess.run(command, cwd=cwd, capture_output=True, text=True, env=env)
     if result.returncode != 0:
         tail = (result.stderr or result.stdout).strip().splitlines()[-5:]
         program = Path(command[1] if command[0] == sys.executable else command[0]).name
+        if result.returncode < 0:
+            raise SimulatorCrash(f"{program} was killed by signal {-result.returncode}: " + " | ".join(tail))
         raise RuntimeError(f"{program} failed: " + " | ".join(tail))

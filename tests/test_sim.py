@@ -97,6 +97,21 @@ def test_same_seed_gives_byte_identical_files_whatever_the_workers(dataset, tmp_
     assert set(digest(other).values()).isdisjoint(digest(out).values())
 
 
+def test_a_crashed_simulation_is_skipped_and_its_quota_made_up(tmp_path, monkeypatch):
+    import macformer.sim.generate as generate_module
+    from macformer.sim.tools import SimulatorCrash
+
+    def simulate_or_crash(net, traffic, workdir):
+        if "sim0-" in str(workdir):  # the first simulation crashes, as SUMO's sublane model sometimes does
+            raise SimulatorCrash("sumo was killed by signal 11")
+        return simulate(net, traffic, workdir)
+
+    monkeypatch.setattr(generate_module, "simulate", simulate_or_crash)
+    summary = generate(tmp_path / "data", 3, seed=11, protocol=AV1, workers=1, progress=False)
+    assert summary["scenarios"] == 3 and summary["crashed_simulations"] == 1 and summary["simulations"] == 2
+    assert not any(path.name.startswith("sumo-11-00000") for path in (tmp_path / "data").iterdir())
+
+
 def test_sumo_angle_and_front_bumper_conversion():
     yaw = yaw_from_sumo_angle(np.array([0.0, 90.0, 180.0, 270.0]))  # north, east, south, west
     np.testing.assert_allclose(np.cos(yaw), [0, 1, 0, -1], atol=1e-12)
