@@ -61,7 +61,7 @@ def run_simulation(index: int, seed: int, quota: int, protocol: Protocol, out: P
         try:
             vehicles, persons = simulate(net, traffic, workdir)
         except SimulatorCrash as crash:
-            # SUMO's sublane model segfaults on a few random networks (1 of the first 30 simulations); that
+            # SUMO's sublane model segfaults on a few random networks (1 of the first 33 simulations); that
             # simulation gives no windows and the next round makes up its quota (the same seed crashes again).
             tqdm.write(f"simulation {index} skipped: {crash}")
             cpu = time.process_time() - start + _children_cpu_seconds() - children_start
