@@ -11,6 +11,7 @@ import pytest
 
 pytest.importorskip("sumo", reason="the sim extra (eclipse-sumo) is not installed")
 
+from macformer.benchmarks.realism import agent_statistics, centerline_segments, distance_to_segments, summarize  # noqa: E402
 from macformer.data import AV1, iter_scenario_dirs, read_scenario  # noqa: E402
 from macformer.sim.convert import front_to_centre, lane_map_from_net, tracks_from_fcd, yaw_from_sumo_angle  # noqa: E402
 from macformer.sim.generate import generate  # noqa: E402
@@ -33,15 +34,6 @@ def simulation(tmp_path_factory):
     traffic = random_traffic(rng, 80.0)
     vehicles, persons = simulate(net, traffic, workdir)
     return net, traffic, vehicles, persons
-
-
-def _point_to_polyline(points, polyline):
-    """Distance of each point [N, 2] to the polyline [P, 2] (exact, segment projection)."""
-    a, b = polyline[:-1], polyline[1:]
-    ab = b - a
-    t = np.clip(((points[:, None] - a[None]) * ab[None]).sum(-1) / np.maximum((ab**2).sum(-1), 1e-12)[None], 0, 1)
-    closest = a[None] + t[..., None] * ab[None]
-    return np.linalg.norm(points[:, None] - closest, axis=-1).min(1)
 
 
 def test_generated_scenarios_round_trip_through_the_av2_reader(dataset):
@@ -68,16 +60,13 @@ def test_focal_tracks_lie_on_centerlines(dataset):
     for folder in iter_scenario_dirs(out):
         scenario = read_scenario(folder)
         focal = scenario.tracks.position[scenario.tracks.index(scenario.focal_track_id)]
-        per_lane = [_point_to_polyline(focal, lane.centerline[:, :2]) for lane in scenario.lane_map.lanes.values()]
-        distances.append(np.min(per_lane, axis=0))
+        distances.append(distance_to_segments(focal, centerline_segments(scenario.lane_map)))
     median = float(np.median(np.concatenate(distances)))
     assert median < 0.5, median
 
 
 def test_drivers_are_not_glued_to_the_centreline(dataset):
     """The sublane model with lcSigma: moving cars drift off the lane centre like real ones, by decimetres."""
-    from macformer.benchmarks.realism import agent_statistics, summarize
-
     out, _ = dataset
     lateral = summarize(agent_statistics(out, AV1.history, AV1.future, limit=8))["lateral_offset_moving_m"]
     assert 0.05 < lateral["p50"] < 0.5, lateral  # 0.01 m without lcSigma
