@@ -21,10 +21,10 @@ import numpy as np
 from tqdm import tqdm
 
 from macformer.benchmarks import environment, write_report
-from macformer.data import get_protocol
-from macformer.data.av2 import iter_scenario_dirs, read_scenario
+from macformer.data import get_protocol, load_scenario
 from macformer.data.scenario import LaneMap
-from macformer.data.splits import SPLITS, select
+from macformer.data.splits import SPLITS
+from macformer.evaluation.runner import scenario_paths
 
 RESULTS = Path(__file__).resolve().parent / "results"
 VEHICLE_TYPES = ("vehicle", "bus")
@@ -54,9 +54,8 @@ def agent_statistics(root: Path, history: int, future: int, limit: int, exclude:
     """Per-agent statistics of every fully present vehicle of the first `limit` scenarios of `root`."""
     rows: dict[str, list] = {k: [] for k in ("lateral_m", "speed_mps", "speed_change_mps", "accel_std_mps2", "jitter_m",
                                              "cv_along_m", "cv_cross_m")}
-    directories = select(list(iter_scenario_dirs(root)), exclude=exclude)[:limit]
-    for directory in tqdm(directories, desc=root.name, unit="scenario"):
-        scenario = read_scenario(directory)
+    for path in tqdm(scenario_paths([root], limit, exclude_split=exclude), desc=root.name, unit="scenario"):
+        scenario = load_scenario(path)
         tracks, now = scenario.tracks, history - 1
         window = slice(0, history + future)
         full = tracks.valid[:, window].all(1) & np.isin(tracks.object_types, VEHICLE_TYPES)
