@@ -37,6 +37,9 @@ class MacFormerConfig:
     anchor: str = "none"  # "none" | "constant_velocity" | "kinematic"
     ranking_head: str = "paper"  # "paper": MLP(mean F_psi) | "mode_state": also the target, each mode's decoder state and endpoint
     losses: str = "paper"  # "paper": GMM + max margin, L_couple in m^2 | "balanced": per-step metres, cross-entropy on the best mode
+    # Balanced losses only: 0 = the ranking target is the mode with the smallest endpoint error; T > 0 (metres) = the
+    # soft target softmax(-endpoint error / T) over the modes, which credits every mode that ends near the truth.
+    ranking_temperature: float = 0.0
 
     def __post_init__(self):
         if self.dim % self.heads or self.attention_dim % self.heads:
@@ -51,6 +54,8 @@ class MacFormerConfig:
             raise ValueError(f"ranking_head must be 'paper' or 'mode_state', not {self.ranking_head!r}")
         if self.losses not in ("paper", "balanced"):
             raise ValueError(f"losses must be 'paper' or 'balanced', not {self.losses!r}")
+        if self.ranking_temperature < 0:
+            raise ValueError(f"ranking_temperature must be >= 0 metres, not {self.ranking_temperature}")
         if self.protocol not in PROTOCOLS:
             raise ValueError(f"protocol must be one of {sorted(PROTOCOLS)}, not {self.protocol!r}")
 

@@ -13,7 +13,8 @@ tasks but put every term in comparable units, so that no term drowns the others 
 shared layers (measured by `python -m macformer.benchmarks.loss_balance`):
   L_regression = smooth-L1 of the best mode's positions (winner takes all, by ADE), metres per step
   L_attributes = smooth-L1 of the best mode's cos a, sin a, v, per step
-  L_ranking    = cross-entropy of the probabilities on the mode with the smallest endpoint error
+  L_ranking    = cross-entropy of the probabilities on the mode with the smallest endpoint error, or
+                 (`ranking_temperature` T > 0) on the soft target softmax(-endpoint error / T)
   L_couple     = the coupled-motion L2 with distances in units of COUPLE_DISTANCE_SCALE_M
   L_capture    = as in the paper (already metres per step)
 Each term is first averaged within a target (over its observed future steps and
@@ -79,10 +80,12 @@ def gmm_and_margin(local_states: Tensor, probabilities: Tensor, target: Tensor, 
 COUPLE_DISTANCE_SCALE_M = 10.0  # balanced L_couple: distances to segments (up to 50 m) in tens of metres
 
 
-def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor, valid: Tensor) -> dict:
+def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor, valid: Tensor,
+                     temperature: float = 0.0) -> dict:
     """Per-target balanced primary terms [...] and the mode each is trained towards.
 
-    local_states [..., K, f, 5], probabilities [..., K], target [..., f, 5], valid [..., f].
+    local_states [..., K, f, 5], probabilities [..., K], target [..., f, 5], valid [..., f];
+    temperature (m): 0 ranks towards the closest endpoint only, T > 0 towards softmax(-endpoint error / T).
     """
     step_mask = valid[..., None, :].expand(local_states.shape[:-1])  # [..., K, f]
     displacement = torch.linalg.vector_norm(local_states[..., :2] - target[..., None, :, :2], dim=-1)  # [..., K, f]
@@ -94,11 +97,15 @@ def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor
     closest = final_error.argmin(dim=-1)
     best_states = torch.gather(local_states, -3, best[..., None, None, None].expand(best.shape + (1,) + local_states.shape[-2:]))[..., 0, :, :]
     error = F.smooth_l1_loss(best_states, target, reduction="none", beta=1.0)  # [..., f, 5]
-    log_p_closest = torch.log(torch.gather(probabilities, -1, closest[..., None])[..., 0].clamp(min=1e-12))
+    if temperature > 0:  # the errors are a target here, not something to shrink: ranking must not bend the trajectories
+        ranking_target = torch.softmax(-final_error.detach() / temperature, dim=-1)  # [..., K]
+    else:
+        ranking_target = F.one_hot(closest, probabilities.shape[-1]).to(probabilities.dtype)  # [..., K]
+    log_p = torch.log(probabilities.clamp(min=1e-12))
     return {
         "regression": _masked_mean(error[..., :2].sum(-1), valid, dims=(-1,)),
         "attributes": _masked_mean(error[..., 2:].sum(-1), valid, dims=(-1,)),
-        "ranking": -log_p_closest,
+        "ranking": -(ranking_target * log_p).sum(-1),
         "best": best,
         "closest": closest,
     }
@@ -109,7 +116,7 @@ def mtos_loss(outputs: dict, agent_future: Tensor, future_valid: Tensor, loss_ma
     target, valid, future_xy = local_future(agent_future, future_valid, outputs)
     counts = loss_mask & valid.any(dim=-1)  # [G, Bt]
     if config.losses == "balanced":
-        primary = winner_takes_all(outputs["local_states"], outputs["probabilities"], target, valid)
+        primary = winner_takes_all(outputs["local_states"], outputs["probabilities"], target, valid, config.ranking_temperature)
         terms = {name: _masked_mean(primary[name], counts) for name in ("regression", "attributes", "ranking")}
         terms["primary"] = terms["regression"] + terms["attributes"] + terms["ranking"]
     else:

@@ -106,6 +106,10 @@ class MacFormer(nn.Module):
         else:
             self.probability_head = MLP(d, d, 1)
 
+    def ranking_head_parameters(self) -> list[nn.Parameter]:
+        """The parameters that only the mode probabilities depend on (`macformer train --trainable ranking_head`)."""
+        return [p for name, p in self.named_parameters() if name.startswith(("probability_head.", "mode_path_embed."))]
+
     # --- geometry ------------------------------------------------------------------
 
     def coupled_inputs(

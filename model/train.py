@@ -74,6 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-every", type=int, default=20)
     p.add_argument("--save-every", type=int, default=200, help="also save last.pt every N steps")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (tests, budgets)")
+    p.add_argument("--ranking-temperature", type=float, default=0.0, metavar="METRES",
+                   help="balanced losses: rank towards softmax(-endpoint error / T) over the modes (0: the closest mode only)")
+    p.add_argument("--trainable", choices=("all", "ranking_head"), default="all",
+                   help="ranking_head: train only the mode probabilities from --init; the trajectories stay exactly the same")
     p.add_argument("--no-couple-loss", action="store_true", help="MTOS ablation: without L_couple")
     p.add_argument("--no-capture-loss", action="store_true", help="MTOS ablation: without L_capture")
     return p
@@ -128,7 +132,7 @@ class Trainer:
         self.out = Path(args.out)
         overrides = {"dim": args.dim} if args.dim else {}
         self.config = preset(args.preset, args.recipe, protocol=args.protocol, couple_loss=not args.no_couple_loss,
-                             capture_loss=not args.no_capture_loss, **overrides)
+                             capture_loss=not args.no_capture_loss, ranking_temperature=args.ranking_temperature, **overrides)
         torch.manual_seed(args.seed)
         self.model = MacFormer(self.config).to(self.device)
         if args.init:
@@ -136,7 +140,14 @@ class Trainer:
             fresh = load_compatible(self.model, initial)
             if rank == 0 and fresh:
                 tqdm.write(f"--init {args.init}: {len(fresh)} parameters start fresh: {', '.join(fresh)}")
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=args.lr)
+        if args.trainable == "ranking_head":
+            if not args.init:
+                raise SystemExit("--trainable ranking_head re-trains the ranking of a trained model: give it --init CHECKPOINT")
+            trained = set(map(id, self.model.ranking_head_parameters()))
+            for parameter in self.model.parameters():
+                parameter.requires_grad_(id(parameter) in trained)
+        self.trained_parameters = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.Adam(self.trained_parameters, lr=args.lr)
         self.steps_per_epoch = len(self.epoch_indices) // args.batch_size
         if self.steps_per_epoch == 0:
             raise SystemExit(f"--batch-size {args.batch_size} is larger than the {len(self.epoch_indices)} training samples")
@@ -203,7 +214,7 @@ class Trainer:
                 terms = _forward_loss(network, batch, self.config)
             self.optimizer.zero_grad(set_to_none=True)
             terms["total"].backward()
-            torch.nn.utils.clip_grad_norm_(self.model.parameters(), 5.0)
+            torch.nn.utils.clip_grad_norm_(self.trained_parameters, 5.0)
             self.optimizer.step()
             self.scheduler.step()
             self.step += 1

@@ -115,6 +115,11 @@ def test_balanced_primary_terms_by_hand():
     assert terms["regression"].item() == pytest.approx(0.5 * 0.9**2 / 3)  # smooth-L1 (beta 1), per step
     assert terms["attributes"].item() == pytest.approx(0.0)
     assert terms["ranking"].item() == pytest.approx(-math.log(0.8))
+    # Soft ranking targets: softmax(-FDE / T) with FDE 0.5 and 0.9 m, T = 0.5 m.
+    soft = winner_takes_all(states, torch.tensor([0.8, 0.2]), target, valid, temperature=0.5)
+    q = torch.softmax(torch.tensor([-1.0, -1.8]), dim=0)
+    assert soft["ranking"].item() == pytest.approx(-(q[0] * math.log(0.8) + q[1] * math.log(0.2)).item())
+    assert soft["regression"].item() == terms["regression"].item()  # only the ranking target changes
     # The end point of a partly observed future is its last observed step.
     terms = winner_takes_all(states, torch.tensor([0.8, 0.2]), target, torch.tensor([True, True, False]))
     assert terms["closest"].item() == 1 and terms["regression"].item() == pytest.approx(0.0)

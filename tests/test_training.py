@@ -148,3 +148,26 @@ def test_deploy_recipe_fine_tunes_a_paper_checkpoint_and_learns_to_rank(tmp_path
     assert {"regression", "attributes", "ranking", "couple", "capture"} <= set(rows[0])
     for term in ("total", "regression", "ranking"):
         assert rows[-1][term] < rows[0][term], (term, [r[term] for r in rows])
+
+
+def test_trainable_ranking_head_changes_only_the_ranking(tmp_path):
+    """`--trainable ranking_head` (here with soft ranking targets) from a deploy checkpoint: the ranking
+    loss falls, the ranking head's weights move and every other weight stays bit for bit what it was."""
+    paper, deploy, ranking = tmp_path / "paper", tmp_path / "deploy", tmp_path / "ranking"
+    args = [a if a != "scored" else "focal" for a in COMMON]
+    args[args.index("--limit") + 1] = "4"
+    args += ["--cache", str(tmp_path / "cache"), "--lr", "3e-3"]
+    train_main(args + ["--out", str(paper), "--epochs", "1"])
+    train_main(args + ["--out", str(deploy), "--recipe", "deploy", "--init", str(paper / "last.pt"), "--epochs", "2"])
+    with pytest.raises(SystemExit, match="--init"):
+        train_main(args + ["--out", str(ranking), "--recipe", "deploy", "--trainable", "ranking_head"])
+    train_main(args + ["--out", str(ranking), "--recipe", "deploy", "--init", str(deploy / "last.pt"), "--epochs", "20",
+                       "--trainable", "ranking_head", "--ranking-temperature", "1.0"])
+    assert json.loads((ranking / "config.json").read_text())["model"]["ranking_temperature"] == 1.0
+    rows = [row for row in _log(ranking) if "total" in row]
+    assert rows[-1]["ranking"] < rows[0]["ranking"], [r["ranking"] for r in rows]
+    before = torch.load(deploy / "last.pt", weights_only=True)["state_dict"]
+    after = torch.load(ranking / "last.pt", weights_only=True)["state_dict"]
+    head = ("probability_head.", "mode_path_embed.")
+    moved = [key for key in before if not torch.equal(before[key], after[key])]
+    assert moved and all(key.startswith(head) for key in moved), moved
