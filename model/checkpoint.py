@@ -58,10 +58,12 @@ def average_checkpoints(sources: list[str | Path], target: str | Path, **extra) 
     if len(sources) < 2:
         raise ValueError(f"averaging needs at least two checkpoints, got {len(sources)}")
     loaded = [load_checkpoint(path) for path in sources]
-    first_model, first = loaded[0]
-    for path, (_, checkpoint) in zip(sources[1:], loaded[1:]):
-        if checkpoint["config"] != first["config"]:
-            changed = sorted(k for k in first["config"] if first["config"][k] != checkpoint["config"].get(k))
+    first_model = loaded[0][0]
+    first = first_model.config.to_dict()  # with defaults filled: a checkpoint older than a config field has its default
+    for path, (model, _) in zip(sources[1:], loaded[1:]):
+        config = model.config.to_dict()
+        if config != first:
+            changed = sorted(k for k in first if first[k] != config[k])
             raise ValueError(f"{path}: its config differs from {sources[0]}'s in {', '.join(changed)}; "
                              "only one architecture can be averaged")
     states = [model.state_dict() for model, _ in loaded]

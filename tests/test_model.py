@@ -383,6 +383,9 @@ def test_averaging_checkpoints_is_the_mean_of_their_weights_and_refuses_other_co
         torch.manual_seed(seed)
         paths.append(tmp_path / f"run{seed}.pt")
         save_checkpoint(paths[-1], MacFormer(TINY), step=10 * seed, training={"seed": seed})
+    older = torch.load(paths[2], weights_only=True)  # written before the config had ranking_temperature: the default holds
+    del older["config"]["ranking_temperature"]
+    torch.save(older, paths[2])
     out = tmp_path / "soup.pt"
     result = subprocess.run([sys.executable, "-m", "macformer", "average", *map(str, paths), "--out", str(out)],
                             capture_output=True, text=True, timeout=300)
