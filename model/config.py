@@ -56,6 +56,9 @@ class MacFormerConfig:
             raise ValueError(f"losses must be 'paper' or 'balanced', not {self.losses!r}")
         if self.ranking_temperature < 0:
             raise ValueError(f"ranking_temperature must be >= 0 metres, not {self.ranking_temperature}")
+        if self.ranking_temperature and self.losses != "balanced":
+            raise ValueError("ranking_temperature applies to the balanced losses (the deploy recipe); "
+                             "the paper's losses rank with a max margin")
         if self.protocol not in PROTOCOLS:
             raise ValueError(f"protocol must be one of {sorted(PROTOCOLS)}, not {self.protocol!r}")
 

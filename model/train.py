@@ -131,8 +131,11 @@ class Trainer:
         self.device = torch.device(args.device)
         self.out = Path(args.out)
         overrides = {"dim": args.dim} if args.dim else {}
-        self.config = preset(args.preset, args.recipe, protocol=args.protocol, couple_loss=not args.no_couple_loss,
-                             capture_loss=not args.no_capture_loss, ranking_temperature=args.ranking_temperature, **overrides)
+        try:
+            self.config = preset(args.preset, args.recipe, protocol=args.protocol, couple_loss=not args.no_couple_loss,
+                                 capture_loss=not args.no_capture_loss, ranking_temperature=args.ranking_temperature, **overrides)
+        except ValueError as error:  # e.g. --ranking-temperature with the paper's losses
+            raise SystemExit(f"error: {error}") from None
         torch.manual_seed(args.seed)
         self.model = MacFormer(self.config).to(self.device)
         if args.init:

@@ -120,6 +120,10 @@ def test_balanced_primary_terms_by_hand():
     q = torch.softmax(torch.tensor([-1.0, -1.8]), dim=0)
     assert soft["ranking"].item() == pytest.approx(-(q[0] * math.log(0.8) + q[1] * math.log(0.2)).item())
     assert soft["regression"].item() == terms["regression"].item()  # only the ranking target changes
+    with pytest.raises(ValueError, match="balanced losses"):
+        MacFormerConfig(ranking_temperature=1.0)  # the paper's losses have no ranking target to soften
+    with pytest.raises(ValueError, match=">= 0 metres"):
+        MacFormerConfig(losses="balanced", ranking_temperature=-1.0)
     # The end point of a partly observed future is its last observed step.
     terms = winner_takes_all(states, torch.tensor([0.8, 0.2]), target, torch.tensor([True, True, False]))
     assert terms["closest"].item() == 1 and terms["regression"].item() == pytest.approx(0.0)

@@ -161,6 +161,8 @@ def test_trainable_ranking_head_changes_only_the_ranking(tmp_path):
     train_main(args + ["--out", str(deploy), "--recipe", "deploy", "--init", str(paper / "last.pt"), "--epochs", "2"])
     with pytest.raises(SystemExit, match="--init"):
         train_main(args + ["--out", str(ranking), "--recipe", "deploy", "--trainable", "ranking_head"])
+    with pytest.raises(SystemExit, match="balanced losses"):
+        train_main(args + ["--out", str(ranking), "--ranking-temperature", "1.0"])  # the paper recipe has no ranking target
     train_main(args + ["--out", str(ranking), "--recipe", "deploy", "--init", str(deploy / "last.pt"), "--epochs", "20",
                        "--trainable", "ranking_head", "--ranking-temperature", "1.0"])
     assert json.loads((ranking / "config.json").read_text())["model"]["ranking_temperature"] == 1.0
