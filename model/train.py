@@ -146,9 +146,9 @@ class Trainer:
         if args.trainable == "ranking_head":
             if not args.init:
                 raise SystemExit("--trainable ranking_head re-trains the ranking of a trained model: give it --init CHECKPOINT")
-            trained = set(map(id, self.model.ranking_head_parameters()))
-            for parameter in self.model.parameters():
-                parameter.requires_grad_(id(parameter) in trained)
+            self.model.requires_grad_(False)
+            for parameter in self.model.ranking_head_parameters():
+                parameter.requires_grad_(True)
         self.trained_parameters = [p for p in self.model.parameters() if p.requires_grad]
         self.optimizer = torch.optim.Adam(self.trained_parameters, lr=args.lr)
         self.steps_per_epoch = len(self.epoch_indices) // args.batch_size
