@@ -4,7 +4,8 @@
 
 For every vehicle present at all steps of a window (the scored agents' rule), at the
 protocol's prediction time: its distance to the nearest vehicle lane's centerline (lateral
-placement), whether it stands, how much its speed changes over the future (stop and go),
+placement), whether it stands and, if it stands, whether it starts within the future
+(queues at signals release, parked cars stay), how much its speed changes over the future (stop and go),
 the spread of its acceleration, the high-frequency jitter of its positions (tracker
 noise, from the 4th difference of the positions) and constant velocity's 3 s error split
 into along-track and cross-track parts. Writes benchmarks/results/realism.json. Used to
@@ -29,6 +30,7 @@ from macformer.evaluation.runner import scenario_paths
 RESULTS = Path(__file__).resolve().parent / "results"
 VEHICLE_TYPES = ("vehicle", "bus")
 STANDING_SPEED_MPS = 0.5
+STARTED_M = 1.0  # a standing vehicle "starts" when it covers this much within the future
 MOVING_SPEED_MPS = 2.0  # lateral placement is measured on moving vehicles only (standing ones wait anywhere)
 
 
@@ -52,8 +54,8 @@ def distance_to_segments(points: np.ndarray, segments: np.ndarray) -> np.ndarray
 
 def agent_statistics(root: Path, history: int, future: int, limit: int, exclude: str | None = None) -> dict[str, np.ndarray]:
     """Per-agent statistics of every fully present vehicle of the first `limit` scenarios of `root`."""
-    rows: dict[str, list] = {k: [] for k in ("lateral_m", "speed_mps", "speed_change_mps", "accel_std_mps2", "jitter_m",
-                                             "cv_along_m", "cv_cross_m")}
+    rows: dict[str, list] = {k: [] for k in ("lateral_m", "speed_mps", "travel_m", "speed_change_mps", "accel_std_mps2",
+                                             "jitter_m", "cv_along_m", "cv_cross_m")}
     for path in tqdm(scenario_paths([root], limit, exclude_split=exclude), desc=root.name, unit="scenario"):
         scenario = load_scenario(path)
         tracks, now = scenario.tracks, history - 1
@@ -65,6 +67,7 @@ def agent_statistics(root: Path, history: int, future: int, limit: int, exclude:
         speed = np.linalg.norm(tracks.velocity[full, window], axis=-1)  # [A, T]
         rows["lateral_m"].append(distance_to_segments(position[:, now], centerline_segments(scenario.lane_map)))
         rows["speed_mps"].append(speed[:, now])
+        rows["travel_m"].append(np.linalg.norm(position[:, -1] - position[:, now], axis=-1))
         rows["speed_change_mps"].append(np.abs(speed[:, -1] - speed[:, now]))
         rows["accel_std_mps2"].append(np.diff(speed, axis=1).std(1) / 0.1)
         # The 4th difference cancels any smooth motion up to a cubic (turns, braking); of white noise with
@@ -82,6 +85,7 @@ def agent_statistics(root: Path, history: int, future: int, limit: int, exclude:
 
 def summarize(stats: dict[str, np.ndarray]) -> dict:
     moving = stats["speed_mps"] > MOVING_SPEED_MPS
+    standing = stats["speed_mps"] < STANDING_SPEED_MPS
     lateral = stats["lateral_m"][moving & np.isfinite(stats["lateral_m"])]
 
     def quantiles(values: np.ndarray) -> dict:
@@ -91,7 +95,8 @@ def summarize(stats: dict[str, np.ndarray]) -> dict:
 
     return {
         "agents": int(len(stats["speed_mps"])),
-        "standing_share": float(np.mean(stats["speed_mps"] < STANDING_SPEED_MPS)) if len(moving) else None,
+        "standing_share": float(np.mean(standing)) if len(moving) else None,
+        "standing_that_start_share": float(np.mean(stats["travel_m"][standing] >= STARTED_M)) if standing.any() else None,
         "speed_mps": quantiles(stats["speed_mps"]),
         "lateral_offset_moving_m": quantiles(lateral),
         "speed_change_3s_mps": quantiles(stats["speed_change_mps"]),
@@ -119,13 +124,14 @@ def main(argv: list[str] | None = None) -> None:
         report["sets"][name] = summarize(agent_statistics(Path(directory), protocol.history, protocol.future, args.limit,
                                                                    args.exclude_split))
     write_report(report, args.json)
-    header = ["set", "agents", "standing", "lateral p50/p90", "speed change p50/p90", "accel std p50", "jitter p50",
-              "cv along/cross p50"]
+    header = ["set", "agents", "standing", "of them start", "lateral p50/p90", "speed change p50/p90", "accel std p50",
+              "jitter p50", "cv along/cross p50"]
     print(" | ".join(header))
     for name, s in report["sets"].items():
         lateral, change, along, cross = (s[k] for k in ("lateral_offset_moving_m", "speed_change_3s_mps", "cv_error_along_3s_m",
                                                         "cv_error_cross_3s_m"))
-        print(f"{name} | {s['agents']} | {s['standing_share']:.3f} | {lateral['p50']:.2f}/{lateral['p90']:.2f} | "
+        starts = "-" if s["standing_that_start_share"] is None else f"{s['standing_that_start_share']:.3f}"
+        print(f"{name} | {s['agents']} | {s['standing_share']:.3f} | {starts} | {lateral['p50']:.2f}/{lateral['p90']:.2f} | "
               f"{change['p50']:.2f}/{change['p90']:.2f} | {s['accel_std_mps2']['p50']:.2f} | {s['jitter_m']['p50']:.3f} | "
               f"{along['p50']:.2f}/{cross['p50']:.2f}")
 

@@ -1,9 +1,12 @@
-"""Random road networks with netgenerate, curved edges, randomised traffic-light offsets.
+"""Random road networks with netgenerate, curved edges, randomised traffic-light plans.
 
-netgenerate makes straight edges and traffic lights whose plans all start together. We
-export the network as plain XML, give long edges a smooth bulge (sin^2 profile: zero
-offset and zero slope at both ends, so junctions stay clean), shift every traffic
-light's offset at random, and rebuild with netconvert.
+netgenerate makes straight edges and traffic lights whose plans all start together, with
+one 90 s cycle everywhere. We export the network as plain XML, give long edges a smooth
+bulge (sin^2 profile: zero offset and zero slope at both ends, so junctions stay clean),
+stretch each network's green phases by one random factor (cycles of 90 to 160 s, as on
+urban arterials: queues wait longer at red, so more vehicles stand and fewer of the standing
+ones start within a 3 s future), shift every traffic light's offset at random, and rebuild
+with netconvert.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from macformer.sim.tools import binary, run
 NETWORK_KINDS = ("rand", "grid", "spider")
 CURVE_MIN_LENGTH_M = 80.0
 CURVE_POINTS = 12
+GREEN_STRETCH = (1.0, 2.0)  # range of the per-network factor on netgenerate's green phase durations
 
 
 @dataclass(frozen=True)
@@ -55,7 +59,7 @@ def build_network(spec: NetworkSpec, rng: np.random.Generator, workdir: Path) ->
          "--no-turnarounds", "true", "-o", str(raw)], workdir)
     run([binary("netconvert"), "--sumo-net-file", str(raw), "--plain-output-prefix", str(workdir / "plain")], workdir)
     _curve_edges(workdir / "plain.edg.xml", workdir / "plain.nod.xml", rng)
-    _shift_tls_offsets(workdir / "plain.tll.xml", rng)
+    _randomise_tls_plans(workdir / "plain.tll.xml", rng)
     net = workdir / "net.net.xml"
     inputs = ["--node-files", "plain.nod.xml", "--edge-files", "plain.edg.xml", "--connection-files", "plain.con.xml"]
     if (workdir / "plain.tll.xml").exists():
@@ -94,11 +98,15 @@ def _curve_edges(edge_file: Path, node_file: Path, rng: np.random.Generator) -> 
     tree.write(edge_file)
 
 
-def _shift_tls_offsets(tll_file: Path, rng: np.random.Generator) -> None:
+def _randomise_tls_plans(tll_file: Path, rng: np.random.Generator) -> None:
     if not tll_file.exists():
         return
     tree = ET.parse(tll_file)
+    stretch = float(rng.uniform(*GREEN_STRETCH))  # one factor per network: its signals share a cycle length
     for logic in tree.getroot().iter("tlLogic"):
+        for phase in logic.iter("phase"):
+            if "y" not in phase.get("state") and "G" in phase.get("state"):  # green phases only; yellow/all-red stay as built
+                phase.set("duration", f"{float(phase.get('duration')) * stretch:.1f}")
         cycle = sum(float(phase.get("duration")) for phase in logic.iter("phase"))
         logic.set("offset", f"{rng.uniform(0, max(cycle, 1.0)):.1f}")
     tree.write(tll_file)

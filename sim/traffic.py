@@ -18,6 +18,10 @@ import numpy as np
 
 from macformer.sim.tools import binary, run, tool
 
+# Cars per hour per km of road, drawn per simulation; up to 200 so that queues at signals hold
+# many standing vehicles, as in urban traffic (benchmarks/README.md, training-data realism).
+CAR_DENSITY = (60.0, 200.0)
+
 # SUMO vehicle type -> AV2 object type.
 OBJECT_TYPE = {"car": "vehicle", "aggressive": "vehicle", "bus": "bus", "bike": "cyclist"}
 
@@ -49,7 +53,7 @@ def random_traffic(rng: np.random.Generator, duration_s: float) -> TrafficSpec:
            '  <vType id="bus" vClass="bus" carFollowModel="EIDM" length="12.0" tau="1.5" accel="1.2" decel="4.0"/>\n'
            '  <vType id="bike" vClass="bicycle" carFollowModel="EIDM" length="1.6" maxSpeed="6.0" tau="1.2"/>\n'
            "</additional>\n")
-    return TrafficSpec(int(rng.integers(1 << 30)), duration_s, float(rng.uniform(40, 110)), lengths, xml)
+    return TrafficSpec(int(rng.integers(1 << 30)), duration_s, float(rng.uniform(*CAR_DENSITY)), lengths, xml)
 
 
 def simulate(net: Path, spec: TrafficSpec, workdir: Path) -> tuple[Path, Path]:

@@ -142,6 +142,19 @@ def test_distance_to_lane_centerlines_is_exact():
     assert np.isinf(distance_to_segments(points, np.zeros((0, 2, 2)))).all()
 
 
+def test_realism_counts_standing_vehicles_that_start():
+    from macformer.benchmarks.realism import summarize
+
+    # four vehicles: two stand and stay, one stands and starts (2 m), one drives
+    speed = np.array([0.0, 0.3, 0.1, 12.0])
+    stats = {"speed_mps": speed, "travel_m": np.array([0.05, 0.9, 2.0, 36.0]), "lateral_m": np.full(4, 0.2)}
+    stats |= {k: np.zeros(4) for k in ("speed_change_mps", "accel_std_mps2", "jitter_m", "cv_along_m", "cv_cross_m")}
+    summary = summarize(stats)
+    assert summary["standing_share"] == 0.75
+    assert summary["standing_that_start_share"] == pytest.approx(1 / 3)
+    assert summarize(stats | {"speed_mps": np.full(4, 10.0)})["standing_that_start_share"] is None
+
+
 def test_realism_compares_sets_side_by_side(tmp_path):
     import json
 

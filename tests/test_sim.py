@@ -4,6 +4,7 @@ import hashlib
 import json
 import subprocess
 import sys
+import xml.etree.ElementTree as ET
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -15,7 +16,7 @@ from macformer.benchmarks.realism import agent_statistics, centerline_segments, 
 from macformer.data import AV1, iter_scenario_dirs, read_scenario  # noqa: E402
 from macformer.sim.convert import front_to_centre, lane_map_from_net, tracks_from_fcd, yaw_from_sumo_angle  # noqa: E402
 from macformer.sim.generate import generate  # noqa: E402
-from macformer.sim.network import build_network, random_spec  # noqa: E402
+from macformer.sim.network import GREEN_STRETCH, _randomise_tls_plans, build_network, random_spec  # noqa: E402
 from macformer.sim.traffic import random_traffic, simulate  # noqa: E402
 
 
@@ -99,6 +100,23 @@ def test_a_crashed_simulation_is_skipped_and_its_quota_made_up(tmp_path, monkeyp
     summary = generate(tmp_path / "data", 3, seed=11, protocol=AV1, workers=1, progress=False)
     assert summary["scenarios"] == 3 and summary["crashed_simulations"] == 1 and summary["simulations"] == 2
     assert not any(path.name.startswith("sumo-11-00000") for path in (tmp_path / "data").iterdir())
+
+
+def test_traffic_light_plans_stretch_green_phases_only(tmp_path):
+    tll = tmp_path / "plain.tll.xml"
+    phases = [("GGrr", 31.0), ("yyrr", 3.0), ("rrGG", 31.0), ("rryy", 3.0), ("rrrr", 2.0)]
+    logics = "".join(f'<tlLogic id="{name}" type="static" programID="0" offset="0">'
+                     + "".join(f'<phase duration="{d}" state="{state}"/>' for state, d in phases) + "</tlLogic>" for name in "ab")
+    tll.write_text(f"<tlLogics>{logics}</tlLogics>")
+    _randomise_tls_plans(tll, np.random.default_rng(3))
+    for logic in ET.parse(tll).getroot().iter("tlLogic"):
+        durations = [float(phase.get("duration")) for phase in logic.iter("phase")]
+        stretch = durations[0] / 31.0
+        assert GREEN_STRETCH[0] <= stretch <= GREEN_STRETCH[1] and stretch != 1.0
+        assert durations == pytest.approx([31.0 * stretch, 3.0, 31.0 * stretch, 3.0, 2.0], abs=0.05)  # yellow, all-red kept
+        assert 0.0 <= float(logic.get("offset")) <= sum(durations)
+    stretches = [float(phase.get("duration")) for phase in ET.parse(tll).getroot().iter("phase") if phase.get("state") == "GGrr"]
+    assert stretches[0] == stretches[1]  # one factor per network: its signals keep a common cycle
 
 
 def test_sumo_angle_and_front_bumper_conversion():
