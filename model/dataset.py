@@ -80,6 +80,8 @@ def build_cache(data: list[str | Path], cache: Path, protocol: str, targets: str
                 "targets": targets, "limit": limit}
     if exclude_split:  # absent otherwise, so caches built before the option still match
         settings["exclude_split"] = exclude_split
+    if limit:  # caches built before limited all folders together: they no longer match
+        settings["limit_per_folder"] = True
     manifest_path = cache / "manifest.json"
     if manifest_path.exists():
         manifest = json.loads(manifest_path.read_text())
@@ -87,10 +89,10 @@ def build_cache(data: list[str | Path], cache: Path, protocol: str, targets: str
             return manifest
         raise ValueError(f"{cache} holds a cache built with other settings ({manifest['settings']}); use another --cache folder")
     cache.mkdir(parents=True, exist_ok=True)
-    paths = scenario_paths(data, limit, exclude_split=exclude_split)
-    folders = [Path(d).resolve() for d in data]
-    folder_of_path = [next(i for i, f in enumerate(folders) if p.resolve().is_relative_to(f)) for p in paths]
-    samples_per_folder = [0] * len(folders)  # samples stay in --data order, so these counts say where each came from
+    per_folder = [scenario_paths([folder], limit, exclude_split=exclude_split) for folder in data]  # limit: per folder
+    paths = [path for folder_paths in per_folder for path in folder_paths]
+    folder_of_path = [i for i, folder_paths in enumerate(per_folder) for _ in folder_paths]
+    samples_per_folder = [0] * len(data)  # samples stay in --data order, so these counts say where each came from
     buffer, shards, count = [], [], 0
     with ProcessPoolExecutor(max_workers=workers) as pool:
         results = pool.map(samples_of_scenario, paths, [protocol] * len(paths), [targets] * len(paths), chunksize=16)

@@ -58,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "geometry, positions and losses stay fp32)")
     p.add_argument("--cache", default=None, help="cache folder (default: <out>/cache)")
     p.add_argument("--cache-workers", type=int, default=os.cpu_count() or 1)
-    p.add_argument("--limit", type=int, default=None, help="use only the first N scenarios of each --data folder set")
+    p.add_argument("--limit", type=int, default=None, help="use only the first N scenarios of each --data folder")
     p.add_argument("--repeat", type=int, nargs="+", default=None, metavar="N",
                    help="one count per --data folder: each epoch sees that folder's samples N times (e.g. weight scarce "
                         "real recordings against plentiful simulation)")

@@ -61,6 +61,16 @@ def test_repeat_weights_each_data_folder(tmp_path):
         repeated_indices({"samples": a + b}, [3, 1])
 
 
+def test_limit_applies_to_each_data_folder(tmp_path):
+    train_folders, val_folders = sorted(NGSIM_TRAIN.iterdir()), sorted(NGSIM_VAL.iterdir())
+    for name, folders in (("train", train_folders[:3]), ("val", val_folders[:3])):
+        (tmp_path / name).mkdir()
+        for folder in folders:
+            (tmp_path / name / folder.name).symlink_to(folder)
+    manifest = build_cache([tmp_path / "train", tmp_path / "val"], tmp_path / "cache", "av1", "focal", workers=1, limit=2)
+    assert manifest["scenarios"] == 4 and manifest["samples_per_folder"] == [2, 2]  # two focal samples from each folder
+
+
 def test_epoch_batches_group_similar_sizes_and_cover_every_sample():
     """Batches pad to their largest sample: bucketed batches hold few padded agent slots, and the epoch
     still holds every sample exactly once."""
