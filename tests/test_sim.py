@@ -128,7 +128,9 @@ def test_sumo_angle_and_front_bumper_conversion():
 
 
 def test_vehicle_centres_sit_half_a_length_behind_sumos_front_position(simulation):
-    """On straight lanes, SUMO's `pos` (front bumper along the lane) = our centre's lane position + length/2."""
+    """On straight lanes, SUMO's `pos` (front bumper along the lane) = our centre's lane position + length/2 along the
+    vehicle's heading: length/2 x cos(heading against the lane) along the lane (a slow vehicle moving sideways in the
+    sublane model points off the lane's direction)."""
     import sumolib
 
     net_path, traffic, vehicles, persons = simulation
@@ -150,7 +152,9 @@ def test_vehicle_centres_sit_half_a_length_behind_sumos_front_position(simulatio
         centre = tracks.position[index[rows["vehicle_id"][k]], step]
         direction = (shape[1] - shape[0]) / np.linalg.norm(shape[1] - shape[0])
         along = float((centre - shape[0]) @ direction) * lane.getLength() / np.linalg.norm(shape[1] - shape[0])
-        assert along == pytest.approx(front - length / 2, abs=0.15)
+        yaw = yaw_from_sumo_angle(rows["vehicle_angle"][k])
+        heading_along_lane = float(np.array([np.cos(yaw), np.sin(yaw)]) @ direction)  # cos of the angle to the lane
+        assert along == pytest.approx(front - length / 2 * heading_along_lane, abs=0.15)
         checked += 1
     assert checked > 20
 
