@@ -25,7 +25,7 @@ from tqdm import tqdm
 from macformer.data.splits import SPLITS
 from macformer.evaluation.metrics import agent_metrics, merge, summarise
 from macformer.model.checkpoint import load_checkpoint, load_compatible, save_checkpoint
-from macformer.model.config import RECIPES, preset
+from macformer.model.config import RECIPES, MacFormerConfig, preset
 from macformer.model.dataset import Augmentation, SampleSet, build_cache, collate, repeated_indices
 from macformer.model.losses import mtos_loss
 from macformer.model.macformer import MacFormer, count_parameters
@@ -123,19 +123,24 @@ def validate(model, samples: SampleSet, device, batch_size: int = 64) -> dict:
     return summarise(merge(per_agent), model.config.num_modes)
 
 
+def model_config(args) -> MacFormerConfig:
+    """The model's config from the command line (main builds it before any cache, so a bad combination fails at once)."""
+    overrides = {"dim": args.dim} if args.dim else {}
+    try:
+        return preset(args.preset, args.recipe, protocol=args.protocol, couple_loss=not args.no_couple_loss,
+                      capture_loss=not args.no_capture_loss, ranking_temperature=args.ranking_temperature, **overrides)
+    except ValueError as error:  # e.g. --ranking-temperature with the paper's losses
+        raise SystemExit(f"error: {error}") from None
+
+
 class Trainer:
-    def __init__(self, args, train_set: SampleSet, val_set: SampleSet, rank: int, world: int,
+    def __init__(self, args, config: MacFormerConfig, train_set: SampleSet, val_set: SampleSet, rank: int, world: int,
                  epoch_indices: np.ndarray | None = None):
-        self.args, self.train_set, self.val_set, self.rank, self.world = args, train_set, val_set, rank, world
+        self.args, self.config, self.train_set, self.val_set = args, config, train_set, val_set
+        self.rank, self.world = rank, world
         self.epoch_indices = np.arange(len(train_set)) if epoch_indices is None else epoch_indices  # [samples per epoch]
         self.device = torch.device(args.device)
         self.out = Path(args.out)
-        overrides = {"dim": args.dim} if args.dim else {}
-        try:
-            self.config = preset(args.preset, args.recipe, protocol=args.protocol, couple_loss=not args.no_couple_loss,
-                                 capture_loss=not args.no_capture_loss, ranking_temperature=args.ranking_temperature, **overrides)
-        except ValueError as error:  # e.g. --ranking-temperature with the paper's losses
-            raise SystemExit(f"error: {error}") from None
         torch.manual_seed(args.seed)
         self.model = MacFormer(self.config).to(self.device)
         if args.init:
@@ -144,8 +149,6 @@ class Trainer:
             if rank == 0 and fresh:
                 tqdm.write(f"--init {args.init}: {len(fresh)} parameters start fresh: {', '.join(fresh)}")
         if args.trainable == "ranking_head":
-            if not args.init:
-                raise SystemExit("--trainable ranking_head re-trains the ranking of a trained model: give it --init CHECKPOINT")
             self.model.requires_grad_(False)
             for parameter in self.model.ranking_head_parameters():
                 parameter.requires_grad_(True)
@@ -270,6 +273,9 @@ class Trainer:
 
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
+    config = model_config(args)  # argument errors before the caches, which can take minutes to build
+    if args.trainable == "ranking_head" and not args.init:
+        raise SystemExit("--trainable ranking_head re-trains the ranking of a trained model: give it --init CHECKPOINT")
     if args.threads:
         torch.set_num_threads(args.threads)
     rank, world = _distributed(args.device)
@@ -288,7 +294,7 @@ def main(argv: list[str] | None = None) -> None:
     val_set = SampleSet.load(cache / "val")
     if args.val_limit:
         val_set = val_set.head(args.val_limit)
-    trainer = Trainer(args, SampleSet.load(cache / "train"), val_set, rank, world, epoch_indices)
+    trainer = Trainer(args, config, SampleSet.load(cache / "train"), val_set, rank, world, epoch_indices)
     final = trainer.train()
     if rank == 0:
         print(json.dumps({"step": trainer.step, "final_loss": final, "best_val_minFDE": trainer.best}))

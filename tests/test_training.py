@@ -11,7 +11,7 @@ import torch
 
 from conftest import NGSIM_TRAIN, NGSIM_VAL
 from macformer.model.dataset import Augmentation, SampleSet, build_cache, collate, repeated_indices, samples_of_scenario
-from macformer.model.train import Trainer, build_parser
+from macformer.model.train import Trainer, build_parser, model_config
 from macformer.model.train import main as train_main
 
 COMMON = ["--data", str(NGSIM_TRAIN), "--val", str(NGSIM_VAL), "--targets", "scored", "--limit", "2", "--dim", "16",
@@ -78,7 +78,7 @@ def test_epoch_batches_group_similar_sizes_and_cover_every_sample():
     agents = rng.integers(1, 40, 3200)  # [n] agents per sample
     fake_set = SampleSet({}, np.concatenate([[0], np.cumsum(agents)]), np.zeros(3201, np.int64))
     args = build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", "--batch-size", "32", "--dim", "8"])
-    batches = Trainer(args, fake_set, fake_set, rank=0, world=1)._epoch_batches(0)  # [100, 32]
+    batches = Trainer(args, model_config(args), fake_set, fake_set, rank=0, world=1)._epoch_batches(0)  # [100, 32]
     np.testing.assert_array_equal(np.sort(batches.ravel()), np.arange(3200))
     padded = lambda b: (agents[b].max(1) * b.shape[1]).sum() / agents[b].sum()
     mixed = np.random.default_rng(0).permutation(3200).reshape(100, 32)
@@ -169,10 +169,12 @@ def test_trainable_ranking_head_changes_only_the_ranking(tmp_path):
     args += ["--cache", str(tmp_path / "cache"), "--lr", "3e-3"]
     train_main(args + ["--out", str(paper), "--epochs", "1"])
     train_main(args + ["--out", str(deploy), "--recipe", "deploy", "--init", str(paper / "last.pt"), "--epochs", "2"])
+    unbuilt = ["--cache", str(tmp_path / "unbuilt")]  # argument errors come before any cache is built
     with pytest.raises(SystemExit, match="--init"):
-        train_main(args + ["--out", str(ranking), "--recipe", "deploy", "--trainable", "ranking_head"])
+        train_main(args + ["--out", str(ranking), "--recipe", "deploy", "--trainable", "ranking_head", *unbuilt])
     with pytest.raises(SystemExit, match="balanced losses"):
-        train_main(args + ["--out", str(ranking), "--ranking-temperature", "1.0"])  # the paper recipe has no ranking target
+        train_main(args + ["--out", str(ranking), "--ranking-temperature", "1.0", *unbuilt])  # paper recipe: no ranking target
+    assert not (tmp_path / "unbuilt").exists()
     train_main(args + ["--out", str(ranking), "--recipe", "deploy", "--init", str(deploy / "last.pt"), "--epochs", "20",
                        "--trainable", "ranking_head", "--ranking-temperature", "1.0"])
     assert json.loads((ranking / "config.json").read_text())["model"]["ranking_temperature"] == 1.0
