@@ -9,7 +9,11 @@ on its own, and the gradient norm is reported per parameter group: the shared en
 the shared layers is orders of magnitude below another's barely shapes the features.
 Beside it: the probability head's entropy (uniform: ln K), the probability it gives the
 mode closest to the truth, and its top-1 hit rate (how often its most probable mode is
-the one minFDE scores; uniform: 1/K).
+the one minFDE scores; uniform: 1/K). Last, the regression term by the targets' current
+speed, under each regression loss the balanced recipe offers: how far the best mode is, and
+how hard the term pulls it (the norm of its gradient at the best mode's positions, summed
+over the steps: 1 = a unit pull at every step). Under smooth-L1 (beta 1 m) a target whose
+best mode is 5 cm off pulls 20x less than one a metre off, which is most standing agents.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import torch
 from macformer import shared_data_dir
 from macformer.evaluation.runner import scenario_paths
 from macformer.model.checkpoint import load_checkpoint
-from macformer.model.config import RECIPES, preset
+from macformer.model.config import RECIPES, REGRESSION_LOSSES, preset
 from macformer.model.dataset import collate, samples_of_scenario
 from macformer.model.losses import local_future, mtos_loss, winner_takes_all
 from macformer.model.macformer import MacFormer
@@ -42,6 +46,7 @@ GROUPS = {
     "couple": ("couple_attention", "couple_head"),
     "capture": ("capture_head",),
 }
+SPEED_BUCKETS_MPS = (0.0, 0.5, 3.0, 8.0)  # lower bounds: standing, creeping or starting, slow urban, fast
 TERMS = {"paper": ("gmm", "margin", "couple", "capture"), "balanced": ("regression", "attributes", "ranking", "couple", "capture")}
 
 
@@ -79,6 +84,33 @@ def ranking_stats(outputs: dict, batch: dict) -> dict[str, float]:
             "top1_mode_share": torch.bincount(p.argmax(-1), minlength=p.shape[-1]).double().div(len(p)).tolist()}
 
 
+def regression_by_speed(outputs: dict, batch: dict, regression: str) -> list[dict]:
+    """Per bucket of the targets' current speed: their share, the best mode's ADE and the pull of the regression term."""
+    target, valid, _ = local_future(batch["agent_future"], batch["future_valid"], outputs)
+    local_states = outputs["local_states"]  # [G, 1, K, f, 5]
+    terms = winner_takes_all(local_states, outputs["probabilities"], target, valid, regression=regression)
+    keep = valid.any(-1)  # [G, 1]
+    # Each target's own term, summed rather than averaged: every target's gradient at its own outputs.
+    gradient = torch.autograd.grad((terms["regression"] * keep).sum(), local_states, retain_graph=True)[0][..., :2]
+    pull = torch.linalg.vector_norm(gradient, dim=-1).sum(dim=(-1, -2))[keep]  # [N]: summed over modes (the best only) and steps
+    displacement = torch.linalg.vector_norm(local_states[..., :2] - target[..., None, :, :2], dim=-1).detach()  # [G, 1, K, f]
+    step_mask = valid[..., None, :].expand(displacement.shape)
+    ade = ((displacement * step_mask).sum(-1) / step_mask.sum(-1).clamp(min=1)).amin(-1)[keep]  # [N]
+    h = batch["agent_valid"].shape[-1]
+    speed = torch.linalg.vector_norm(batch["agent_history"][:, 0, h - 1, 3:5], dim=-1)[keep[:, 0]]  # [N] m/s, the target's now
+    bucket = torch.bucketize(speed, torch.tensor(SPEED_BUCKETS_MPS[1:], dtype=speed.dtype), right=True)
+    rows = []
+    for i, low in enumerate(SPEED_BUCKETS_MPS):
+        inside = bucket == i
+        high = f"{SPEED_BUCKETS_MPS[i + 1]:g}" if i + 1 < len(SPEED_BUCKETS_MPS) else ""
+        n = int(inside.sum())
+        rows.append({"speed_mps": f"{low:g}-{high}", "targets": n, "share_of_targets": n / max(len(speed), 1),
+                     "best_mode_ade_m": float(ade[inside].mean()) if n else None,
+                     "pull_per_target": float(pull[inside].mean()) if n else None,
+                     "share_of_pull": float(pull[inside].sum() / pull.sum().clamp(min=1e-12))})
+    return rows
+
+
 def probe(model: MacFormer, batch: dict) -> dict:
     model.train()
     outputs = _predict_targets(model, batch)
@@ -87,7 +119,8 @@ def probe(model: MacFormer, batch: dict) -> dict:
     names = TERMS[model.config.losses]
     return {"config": {k: model.config.to_dict()[k] for k in ("dim", "anchor", "ranking_head", "losses")},
             "loss": {name: float(terms[name].detach()) for name in (*names, "total")},
-            "gradient_norm": gradient_norms(model, terms, names), "ranking": ranking_stats(outputs, batch)}
+            "gradient_norm": gradient_norms(model, terms, names), "ranking": ranking_stats(outputs, batch),
+            "regression_by_speed": {loss: regression_by_speed(outputs, batch, loss) for loss in REGRESSION_LOSSES}}
 
 
 def format_report(report: dict) -> str:
@@ -98,6 +131,14 @@ def format_report(report: dict) -> str:
     r = report["ranking"]
     lines.append(f"\nentropy {r['entropy']:.3f} (uniform {r['uniform_entropy']:.3f}), p(closest mode) {r['p_closest']:.3f}, "
                  f"top-1 hit rate {r['top1_hit_rate']:.3f}, share of each mode as top-1 {[round(x, 2) for x in r['top1_mode_share']]}")
+    lines.append("\nregression term by the target's current speed (pull: gradient norm at the best mode, summed over steps)")
+    lines.append("| loss | speed (m/s) | targets | best-mode ADE (m) | pull per target | share of pull |")
+    lines.append("|---|---|---|---|---|---|")
+    for loss, rows in report["regression_by_speed"].items():
+        for row in rows:
+            if row["targets"]:
+                lines.append(f"| {loss} | {row['speed_mps']} | {row['targets']} ({row['share_of_targets']:.0%}) | "
+                             f"{row['best_mode_ade_m']:.3f} | {row['pull_per_target']:.3f} | {row['share_of_pull']:.0%} |")
     return "\n".join(lines)
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import torch
 
-from macformer.model.config import MacFormerConfig
+from macformer.model.config import TRAINING_ONLY_FIELDS, MacFormerConfig
 from macformer.model.macformer import MacFormer
 
 FORMAT = "macformer-checkpoint/1"
@@ -53,15 +53,19 @@ def average_checkpoints(sources: list[str | Path], target: str | Path, **extra) 
 
     Meant for runs fine-tuned from one another (one loss basin): the average of a model and its
     continuation keeps what both learned and is less tied to either run's last batches. Every
-    source must have the same config; integer buffers must be equal. The record lists each
-    source's own training record."""
+    source must have the same network (config fields that only change the training loss may
+    differ; the average keeps the first's); integer buffers must be equal. The record lists
+    each source's own training record."""
     if len(sources) < 2:
         raise ValueError(f"averaging needs at least two checkpoints, got {len(sources)}")
     loaded = [load_checkpoint(path) for path in sources]
     first_model = loaded[0][0]
-    first = first_model.config.to_dict()  # with defaults filled: a checkpoint older than a config field has its default
+    def network(model: MacFormer) -> dict:  # with defaults filled: a checkpoint older than a config field has its default
+        return {k: v for k, v in model.config.to_dict().items() if k not in TRAINING_ONLY_FIELDS}
+
+    first = network(first_model)
     for path, (model, _) in zip(sources[1:], loaded[1:]):
-        config = model.config.to_dict()
+        config = network(model)
         if config != first:
             changed = sorted(k for k in first if first[k] != config[k])
             raise ValueError(f"{path}: its config differs from {sources[0]}'s in {', '.join(changed)}; "

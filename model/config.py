@@ -10,6 +10,9 @@ from macformer.runtime.contract import NUM_POINT_ATTRIBUTES, POINTS_PER_SEGMENT,
 
 
 ANCHORS = ("none", "constant_velocity", "kinematic")
+REGRESSION_LOSSES = ("smooth_l1", "distance")
+# Fields that only change the training loss, not the network: checkpoints that differ only in these can be averaged.
+TRAINING_ONLY_FIELDS = ("couple_loss", "capture_loss", "losses", "ranking_temperature", "regression_loss")
 
 
 @dataclass(frozen=True)
@@ -40,6 +43,10 @@ class MacFormerConfig:
     # Balanced losses only: 0 = the ranking target is the mode with the smallest endpoint error; T > 0 (metres) = the
     # soft target softmax(-endpoint error / T) over the modes, which credits every mode that ends near the truth.
     ranking_temperature: float = 0.0
+    # Balanced losses only: how the best mode's position error is charged. "smooth_l1" (per coordinate, beta 1 m: squared
+    # below a metre, so a 5 cm error pulls 20x less than a metre's) | "distance" (Euclidean metres per step, what minADE and
+    # minFDE score: every error pulls alike, so a standing agent's prediction is pulled to the centimetre).
+    regression_loss: str = "smooth_l1"
 
     def __post_init__(self):
         if self.dim % self.heads or self.attention_dim % self.heads:
@@ -59,6 +66,10 @@ class MacFormerConfig:
         if self.ranking_temperature and self.losses != "balanced":
             raise ValueError("ranking_temperature applies to the balanced losses (the deploy recipe); "
                              "the paper's losses rank with a max margin")
+        if self.regression_loss not in REGRESSION_LOSSES:
+            raise ValueError(f"regression_loss must be one of {REGRESSION_LOSSES}, not {self.regression_loss!r}")
+        if self.regression_loss != "smooth_l1" and self.losses != "balanced":
+            raise ValueError("regression_loss applies to the balanced losses (the deploy recipe); the paper's losses use a GMM")
         if self.protocol not in PROTOCOLS:
             raise ValueError(f"protocol must be one of {sorted(PROTOCOLS)}, not {self.protocol!r}")
 

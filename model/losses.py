@@ -11,7 +11,8 @@ L = L_primary + L_couple + L_capture, with
 The "balanced" losses of the deployment recipe (`MacFormerConfig.losses`) keep the three
 tasks but put every term in comparable units, so that no term drowns the others in the
 shared layers (measured by `python -m macformer.benchmarks.loss_balance`):
-  L_regression = smooth-L1 of the best mode's positions (winner takes all, by ADE), metres per step
+  L_regression = smooth-L1 of the best mode's positions (winner takes all, by ADE), metres per step, or
+                 (`regression_loss="distance"`) the best mode's Euclidean error per step, its ADE
   L_attributes = smooth-L1 of the best mode's cos a, sin a, v, per step
   L_ranking    = cross-entropy of the probabilities on the mode with the smallest endpoint error, or
                  (`ranking_temperature` T > 0) on the soft target softmax(-endpoint error / T)
@@ -81,11 +82,12 @@ COUPLE_DISTANCE_SCALE_M = 10.0  # balanced L_couple: distances to segments (up t
 
 
 def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor, valid: Tensor,
-                     temperature: float = 0.0) -> dict:
+                     temperature: float = 0.0, regression: str = "smooth_l1") -> dict:
     """Per-target balanced primary terms [...] and the mode each is trained towards.
 
     local_states [..., K, f, 5], probabilities [..., K], target [..., f, 5], valid [..., f];
-    temperature (m): 0 ranks towards the closest endpoint only, T > 0 towards softmax(-endpoint error / T).
+    temperature (m): 0 ranks towards the closest endpoint only, T > 0 towards softmax(-endpoint error / T);
+    regression: "smooth_l1" per coordinate (beta 1 m) or "distance" (Euclidean, metres per step).
     """
     step_mask = valid[..., None, :].expand(local_states.shape[:-1])  # [..., K, f]
     displacement = torch.linalg.vector_norm(local_states[..., :2] - target[..., None, :, :2], dim=-1)  # [..., K, f]
@@ -97,13 +99,17 @@ def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor
     closest = final_error.argmin(dim=-1)
     best_states = torch.gather(local_states, -3, best[..., None, None, None].expand(best.shape + (1,) + local_states.shape[-2:]))[..., 0, :, :]
     error = F.smooth_l1_loss(best_states, target, reduction="none", beta=1.0)  # [..., f, 5]
+    if regression == "distance":
+        position_error = torch.gather(displacement, -2, best[..., None, None].expand(best.shape + (1, displacement.shape[-1])))[..., 0, :]
+    else:
+        position_error = error[..., :2].sum(-1)  # [..., f]
     if temperature > 0:  # the errors are a target here, not something to shrink: ranking must not bend the trajectories
         ranking_target = torch.softmax(-final_error.detach() / temperature, dim=-1)  # [..., K]
     else:
         ranking_target = F.one_hot(closest, probabilities.shape[-1]).to(probabilities.dtype)  # [..., K]
     log_p = torch.log(probabilities.clamp(min=1e-12))
     return {
-        "regression": _masked_mean(error[..., :2].sum(-1), valid, dims=(-1,)),
+        "regression": _masked_mean(position_error, valid, dims=(-1,)),
         "attributes": _masked_mean(error[..., 2:].sum(-1), valid, dims=(-1,)),
         "ranking": -(ranking_target * log_p).sum(-1),
         "best": best,
@@ -116,7 +122,8 @@ def mtos_loss(outputs: dict, agent_future: Tensor, future_valid: Tensor, loss_ma
     target, valid, future_xy = local_future(agent_future, future_valid, outputs)
     counts = loss_mask & valid.any(dim=-1)  # [G, Bt]
     if config.losses == "balanced":
-        primary = winner_takes_all(outputs["local_states"], outputs["probabilities"], target, valid, config.ranking_temperature)
+        primary = winner_takes_all(outputs["local_states"], outputs["probabilities"], target, valid, config.ranking_temperature,
+                                   config.regression_loss)
         terms = {name: _masked_mean(primary[name], counts) for name in ("regression", "attributes", "ranking")}
         terms["primary"] = terms["regression"] + terms["attributes"] + terms["ranking"]
     else:

@@ -25,7 +25,7 @@ from tqdm import tqdm
 from macformer.data.splits import SPLITS
 from macformer.evaluation.metrics import agent_metrics, merge, summarise
 from macformer.model.checkpoint import load_checkpoint, load_compatible, save_checkpoint
-from macformer.model.config import RECIPES, MacFormerConfig, preset
+from macformer.model.config import RECIPES, REGRESSION_LOSSES, MacFormerConfig, preset
 from macformer.model.dataset import Augmentation, SampleSet, build_cache, collate, repeated_indices
 from macformer.model.losses import mtos_loss
 from macformer.model.macformer import MacFormer, count_parameters
@@ -76,6 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (tests, budgets)")
     p.add_argument("--ranking-temperature", type=float, default=0.0, metavar="METRES",
                    help="balanced losses: rank towards softmax(-endpoint error / T) over the modes (0: the closest mode only)")
+    p.add_argument("--regression-loss", choices=REGRESSION_LOSSES, default="smooth_l1",
+                   help="balanced losses: the best mode's position error as smooth-L1 (beta 1 m) or as Euclidean metres per step")
     p.add_argument("--trainable", choices=("all", "ranking_head"), default="all",
                    help="ranking_head: train only the mode probabilities from --init; the trajectories stay exactly the same")
     p.add_argument("--no-couple-loss", action="store_true", help="MTOS ablation: without L_couple")
@@ -128,7 +130,8 @@ def model_config(args) -> MacFormerConfig:
     overrides = {"dim": args.dim} if args.dim else {}
     try:
         return preset(args.preset, args.recipe, protocol=args.protocol, couple_loss=not args.no_couple_loss,
-                      capture_loss=not args.no_capture_loss, ranking_temperature=args.ranking_temperature, **overrides)
+                      capture_loss=not args.no_capture_loss, ranking_temperature=args.ranking_temperature,
+                      regression_loss=args.regression_loss, **overrides)
     except ValueError as error:  # e.g. --ranking-temperature with the paper's losses
         raise SystemExit(f"error: {error}") from None
 

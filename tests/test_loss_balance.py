@@ -25,6 +25,15 @@ def test_balanced_terms_reach_their_heads_and_the_shared_encoder(tmp_path):
     ranking = report["ranking"]
     assert 0 <= ranking["top1_hit_rate"] <= 1 and ranking["entropy"] <= ranking["uniform_entropy"] + 1e-9
     assert sum(ranking["top1_mode_share"]) == pytest.approx(1.0)
+    by_speed = report["regression_by_speed"]
+    assert set(by_speed) == {"smooth_l1", "distance"}
+    for rows in by_speed.values():
+        assert sum(row["targets"] for row in rows) == report["samples"]
+        assert sum(row["share_of_pull"] for row in rows) == pytest.approx(1.0)
+    # The Euclidean error's gradient is a unit vector at each step, averaged over the steps: a pull of exactly 1.
+    assert all(row["pull_per_target"] == pytest.approx(1.0) for row in by_speed["distance"] if row["targets"])
+    # Smooth-L1 (beta 1 m) pulls with min(|error|, 1 m) per coordinate: never more than the best mode's ADE (in metres).
+    assert all(row["pull_per_target"] <= row["best_mode_ade_m"] + 1e-6 for row in by_speed["smooth_l1"] if row["targets"])
 
 
 def test_paper_terms(tmp_path):

@@ -120,6 +120,14 @@ def test_balanced_primary_terms_by_hand():
     q = torch.softmax(torch.tensor([-1.0, -1.8]), dim=0)
     assert soft["ranking"].item() == pytest.approx(-(q[0] * math.log(0.8) + q[1] * math.log(0.2)).item())
     assert soft["regression"].item() == terms["regression"].item()  # only the ranking target changes
+    # Euclidean distance per step: the best mode's ADE, 0.3 m, where smooth-L1 charges its 0.9 m end 0.135.
+    distance = winner_takes_all(states, torch.tensor([0.8, 0.2]), target, valid, regression="distance")
+    assert distance["regression"].item() == pytest.approx(0.9 / 3)
+    assert distance["best"].item() == 1 and distance["ranking"].item() == terms["ranking"].item()
+    with pytest.raises(ValueError, match="balanced losses"):
+        MacFormerConfig(regression_loss="distance")
+    with pytest.raises(ValueError, match="regression_loss must be one of"):
+        MacFormerConfig(losses="balanced", regression_loss="l2")
     with pytest.raises(ValueError, match="balanced losses"):
         MacFormerConfig(ranking_temperature=1.0)  # the paper's losses have no ranking target to soften
     with pytest.raises(ValueError, match=">= 0 metres"):

@@ -382,7 +382,9 @@ def test_averaging_checkpoints_is_the_mean_of_their_weights_and_refuses_other_co
     for seed in (0, 1, 2):
         torch.manual_seed(seed)
         paths.append(tmp_path / f"run{seed}.pt")
-        save_checkpoint(paths[-1], MacFormer(TINY), step=10 * seed, training={"seed": seed})
+        # Runs may differ in what only their training loss reads (here the second's): the network is the same.
+        config = TINY.with_(losses="balanced", regression_loss="distance") if seed == 1 else TINY
+        save_checkpoint(paths[-1], MacFormer(config), step=10 * seed, training={"seed": seed})
     older = torch.load(paths[2], weights_only=True)  # written before the config had ranking_temperature: the default holds
     del older["config"]["ranking_temperature"]
     torch.save(older, paths[2])
@@ -396,6 +398,7 @@ def test_averaging_checkpoints_is_the_mean_of_their_weights_and_refuses_other_co
         torch.testing.assert_close(value, sum(state[name] for state in states) / 3)
     assert not torch.equal(soup.state_dict()["decoder_out.weight"], states[0]["decoder_out.weight"])
     assert [source["training"] for source in record["averaged_from"]] == [{"seed": 0}, {"seed": 1}, {"seed": 2}]
+    assert soup.config == TINY  # the first's config
 
     save_checkpoint(tmp_path / "wide.pt", MacFormer(TINY.with_(dim=32)))
     refused = subprocess.run([sys.executable, "-m", "macformer", "average", str(paths[0]), str(tmp_path / "wide.pt"),
