@@ -42,7 +42,7 @@ GROUPS = {
                "agent_temporal", "agent_social", "map_social", "fusion"),
     "reference": ("mode_tokens", "mode_embedding", "token_fuse", "reference_cross", "reference_self", "direct_modes"),
     "decoder": ("z_couple", "z_capture", "decoder_in", "decoder_lstm", "decoder_out"),
-    "ranking": ("probability_head", "mode_path_embed"),
+    "ranking": ("probability_head", "mode_path_embed", "lead_embed"),
     "couple": ("couple_attention", "couple_head"),
     "capture": ("capture_head",),
 }

@@ -39,6 +39,9 @@ class MacFormerConfig:
     # constant-velocity rollout for every mode, or one kinematic rollout per mode (baseline:cv6's six).
     anchor: str = "none"  # "none" | "constant_velocity" | "kinematic"
     ranking_head: str = "paper"  # "paper": MLP(mean F_psi) | "mode_state": also the target, each mode's decoder state and endpoint
+    # mode_state ranking only: the head also sees the nearest agent ahead in the target's lane (gap, its speed), the
+    # queue state that decides whether a standing car starts or a moving one brakes.
+    lead_vehicle: bool = False
     losses: str = "paper"  # "paper": GMM + max margin, L_couple in m^2 | "balanced": per-step metres, cross-entropy on the best mode
     # Balanced losses only: 0 = the ranking target is the mode with the smallest endpoint error; T > 0 (metres) = the
     # soft target softmax(-endpoint error / T) over the modes, which credits every mode that ends near the truth.
@@ -59,6 +62,8 @@ class MacFormerConfig:
             raise ValueError(f"anchor 'kinematic' has {len(KINEMATIC_MODES)} rollouts; num_modes is {self.num_modes}")
         if self.ranking_head not in ("paper", "mode_state"):
             raise ValueError(f"ranking_head must be 'paper' or 'mode_state', not {self.ranking_head!r}")
+        if self.lead_vehicle and self.ranking_head != "mode_state":
+            raise ValueError("lead_vehicle is an input of the mode_state ranking head; ranking_head is " + repr(self.ranking_head))
         if self.losses not in ("paper", "balanced"):
             raise ValueError(f"losses must be 'paper' or 'balanced', not {self.losses!r}")
         if self.ranking_temperature < 0:

@@ -138,6 +138,27 @@ def relative_motions(positions: Tensor, valid: Tensor, segment_xy: Tensor, segme
 
 
 
+LEAD_HALF_WIDTH_M = 1.8  # half a lane: an agent this close to a target's heading line counts as in its lane
+LEAD_RANGE_M = 50.0  # the gap reported when nothing is ahead (the map radius)
+
+
+def lead_vehicle(motion_now: Tensor, valid_now: Tensor) -> Tensor:
+    """[G, B, 3] = [gap (m), speed (m/s), 1] of the nearest agent ahead of each target in its lane, now;
+    [LEAD_RANGE_M, 0, 0] when there is none.
+
+    motion_now [G, B, A, 5]: every agent's [x, y, cos a, sin a, v] in each target's frame at the
+    current step; valid_now [G, A]: observed then. "Ahead in its lane": more than half a metre
+    in front (the target itself sits at x = 0) and within half a lane of its heading line.
+    """
+    x, y, speed = motion_now[..., 0], motion_now[..., 1], motion_now[..., 4]  # [G, B, A]
+    ahead = valid_now[:, None, :] & (x > 0.5) & (y.abs() < LEAD_HALF_WIDTH_M) & (x < LEAD_RANGE_M)
+    gap = x.masked_fill(~ahead, LEAD_RANGE_M)  # [G, B, A]
+    nearest = gap.argmin(dim=-1, keepdim=True)  # [G, B, 1]
+    found = ahead.any(dim=-1)  # [G, B]
+    lead_speed = torch.gather(speed, 2, nearest)[..., 0].masked_fill(~found, 0.0)
+    return torch.stack([torch.gather(gap, 2, nearest)[..., 0], lead_speed, found.to(gap.dtype)], dim=-1)
+
+
 MOVING_SPEED_MPS = 0.5  # below this, a measured velocity's direction is noise: use the heading (as baseline:cv does)
 # Yaw rate as baseline:cv6 measures it: the heading change over the last second of observed
 # frames, zero below 1 m/s, clipped to 0.5 rad/s.

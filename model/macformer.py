@@ -27,6 +27,7 @@ from macformer.model.layers import MLP, BilateralQuery, Linear, MultiScaleNode, 
 
 
 POSITION_SCALE_M = 10.0  # metres per unit of the ranking head's path inputs
+LEAD_SCALE = (10.0, 10.0, 1.0)  # units of the ranking head's lead-vehicle inputs: gap (m), speed (m/s), found
 
 
 def masked_max(x: Tensor, mask: Tensor, dim: int) -> Tensor:
@@ -103,12 +104,16 @@ class MacFormer(nn.Module):
             # next to the target's own encoded state at the current step.
             self.mode_path_embed = MLP(6, d, d)
             self.probability_head = MLP(4 * d, d, 1)
+            if config.lead_vehicle:  # added to the target's own feature; zero at first, so a head fine-tuned from one without it starts the same
+                self.lead_embed = MLP(3, d, d)
+                nn.init.zeros_(self.lead_embed[-1].weight)
+                nn.init.zeros_(self.lead_embed[-1].bias)
         else:
             self.probability_head = MLP(d, d, 1)
 
     def ranking_head_parameters(self) -> list[nn.Parameter]:
         """The parameters that only the mode probabilities depend on (`macformer train --trainable ranking_head`)."""
-        return [p for name, p in self.named_parameters() if name.startswith(("probability_head.", "mode_path_embed."))]
+        return [p for name, p in self.named_parameters() if name.startswith(("probability_head.", "mode_path_embed.", "lead_embed."))]
 
     # --- geometry ------------------------------------------------------------------
 
@@ -132,17 +137,20 @@ class MacFormer(nn.Module):
         index, selected = drop_unused_segments(index, selected)  # [G, Bt, M <= N_m]
         map_points, map_valid, segment_xy = geometry.map_features(lane_points, lane_valid, index, selected, origin, heading)
         relative, relative_valid = geometry.relative_motions(target_xy, target_valid, segment_xy, map_valid, heading)
+        motion = geometry.agent_motion(agent_history, agent_valid, origin, heading, target_present)  # [G, Bt, A, h, 5]
         extra = {}
         if self.config.anchor != "none" or self.config.ranking_head == "mode_state":
             extra["anchors"], extra["velocity"] = geometry.kinematic_rollouts(
                 target_state, target_valid, heading, self.config.anchor_modes or ((0.0, 0.0, False),), self.config.future, TIMESTEP_S)
+        if self.config.lead_vehicle:
+            extra["lead"] = geometry.lead_vehicle(motion[..., h - 1, :], agent_valid[..., h - 1])  # [G, Bt, 3]
         return {
             **extra,  # anchors [G, Bt, 1 or K, f, 2] (the first keeps the speed), velocity [G, Bt, 2]: each target's own, in its frame
             "origin": origin,  # [G, Bt, 2]
             "heading": heading,  # [G, Bt]
             "context_agents": geometry.context_agents(agent_origin, present, origin),  # [G, Bt, A]
             "segment_index": index,  # [G, Bt, M]: pool slot of each selected segment
-            "motion": geometry.agent_motion(agent_history, agent_valid, origin, heading, target_present),  # [G, Bt, A, h, 5]
+            "motion": motion,
             "map_points": map_points,  # [G, Bt, M, P, 15]
             "map_valid": map_valid,  # [G, Bt, M, P]
             "segment_xy": segment_xy,  # [G, Bt, M, P, 2] packing frame
@@ -227,6 +235,8 @@ class MacFormer(nn.Module):
         path = torch.cat([positions[..., f // 2 - 1, :], end, end - geo["anchors"][..., -1, :]], dim=-1)  # [G, Bt, K, 6]
         # The path and the decoder state are inputs, not targets: ranking must not bend the trajectories.
         path = self.mode_path_embed(path.detach().reshape(n, k, 6) / POSITION_SCALE_M)  # [N, K, D]
+        if self.config.lead_vehicle:
+            target_now = target_now + self.lead_embed(geo["lead"].reshape(n, 3) / geo["lead"].new_tensor(LEAD_SCALE))
         features = torch.cat([refs.mean(dim=1), final_state.detach(), target_now[:, None].expand(-1, k, -1), path], dim=-1)
         return self.probability_head(features)[..., 0]
 

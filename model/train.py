@@ -76,6 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (tests, budgets)")
     p.add_argument("--ranking-temperature", type=float, default=0.0, metavar="METRES",
                    help="balanced losses: rank towards softmax(-endpoint error / T) over the modes (0: the closest mode only)")
+    p.add_argument("--lead-vehicle", action="store_true",
+                   help="deploy recipe: the ranking head also sees the nearest agent ahead in the target's lane (gap, speed)")
     p.add_argument("--regression-loss", choices=REGRESSION_LOSSES, default="smooth_l1",
                    help="balanced losses: the best mode's position error as smooth-L1 (beta 1 m) or as Euclidean metres per step")
     p.add_argument("--trainable", choices=("all", "ranking_head"), default="all",
@@ -131,7 +133,7 @@ def model_config(args) -> MacFormerConfig:
     try:
         return preset(args.preset, args.recipe, protocol=args.protocol, couple_loss=not args.no_couple_loss,
                       capture_loss=not args.no_capture_loss, ranking_temperature=args.ranking_temperature,
-                      regression_loss=args.regression_loss, **overrides)
+                      regression_loss=args.regression_loss, lead_vehicle=args.lead_vehicle, **overrides)
     except ValueError as error:  # e.g. --ranking-temperature with the paper's losses
         raise SystemExit(f"error: {error}") from None
 

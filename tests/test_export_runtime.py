@@ -27,10 +27,12 @@ def exported(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("export")
     torch.manual_seed(0)
-    # The shipped model's recipe (in-graph kinematic anchors, mode-state ranking head); the paper's
-    # graph is exported by conftest's tiny_onnx. Offsets large enough that the anchors alone would not pass.
-    model = MacFormer(MacFormerConfig(dim=16, attention_dim=16, ffn_multiplier=2, **RECIPES["deploy"]))
+    # The shipped model's recipe (in-graph kinematic anchors, mode-state ranking head), with the ranking's
+    # lead-vehicle input; the paper's graph is exported by conftest's tiny_onnx. Offsets large enough
+    # that the anchors alone would not pass, and a lead-vehicle input that changes the ranking.
+    model = MacFormer(MacFormerConfig(dim=16, attention_dim=16, ffn_multiplier=2, lead_vehicle=True, **RECIPES["deploy"]))
     torch.nn.init.normal_(model.decoder_out.weight, std=0.3)
+    torch.nn.init.normal_(model.lead_embed[-1].weight)
     save_checkpoint(root / "tiny.pt", model)
     report = export(root / "tiny.pt", root / "repo", validate_on=[AV2_FIXTURE, sorted(NGSIM_VAL.iterdir())[0]], fmt="triton",
                     name="macformer")

@@ -452,3 +452,40 @@ def test_fine_tuning_a_paper_checkpoint_into_the_anchored_recipe():
     assert all(name.startswith(("decoder_out.", "capture_head.", "probability_head.", "mode_path_embed.")) for name in fresh)
     torch.testing.assert_close(deploy.agent_embed[0].weight, paper.agent_embed[0].weight)
     assert load_compatible(MacFormer(TINY), paper) == []  # same recipe: everything carries over
+
+
+def test_lead_vehicle_is_the_nearest_agent_ahead_in_the_lane():
+    from macformer.model.geometry import LEAD_RANGE_M, lead_vehicle
+
+    # One scene, two targets' frames, four agents: [x, y, cos a, sin a, v] at the current step.
+    motion = torch.zeros(1, 2, 4, 5)
+    motion[0, 0, :, [0, 1, 4]] = torch.tensor([[0.0, 0.0, 2.0],  # the target itself, at its origin
+                                               [12.0, 0.6, 3.0],  # ahead in its lane
+                                               [7.0, 3.5, 9.0],  # nearer, but in the next lane
+                                               [20.0, -0.4, 0.0]])  # ahead in its lane, further
+    motion[0, 1, :, [0, 1, 4]] = torch.tensor([[-12.0, -0.6, 2.0], [0.0, 0.0, 3.0], [-5.0, 2.9, 9.0], [-3.0, 1.2, 0.0]])
+    valid_now = torch.tensor([[True, True, True, True]])
+    lead = lead_vehicle(motion, valid_now)
+    torch.testing.assert_close(lead[0, 0], torch.tensor([12.0, 3.0, 1.0]))
+    torch.testing.assert_close(lead[0, 1], torch.tensor([LEAD_RANGE_M, 0.0, 0.0]))  # everything is behind the second
+    valid_now[0, 1] = False  # not observed now: the one further on leads
+    torch.testing.assert_close(lead_vehicle(motion, valid_now)[0, 0], torch.tensor([20.0, 0.0, 1.0]))
+
+
+def test_lead_vehicle_input_starts_as_the_ranking_head_without_it(av1_window):
+    from macformer.model.checkpoint import load_compatible
+
+    with pytest.raises(ValueError, match="lead_vehicle"):
+        MacFormerConfig(lead_vehicle=True)  # the paper's ranking head has no target input to add it to
+    without, with_lead = MacFormer(DEPLOY).eval(), MacFormer(DEPLOY.with_(lead_vehicle=True)).eval()
+    fresh = load_compatible(with_lead, without)
+    assert fresh and all(name.startswith("lead_embed.") for name in fresh)
+    assert set(map(id, with_lead.ranking_head_parameters())) >= {id(p) for p in with_lead.lead_embed.parameters()}
+    _, inputs = _inputs(av1_window)
+    with torch.no_grad():
+        before, same = without(*inputs), with_lead(*inputs)
+        torch.testing.assert_close(same["probabilities"], before["probabilities"])  # zero-initialised: the same head
+        torch.nn.init.normal_(with_lead.lead_embed[-1].weight)
+        changed = with_lead(*inputs)
+    assert not torch.allclose(changed["probabilities"], before["probabilities"])
+    torch.testing.assert_close(changed["trajectories"], before["trajectories"])  # the lead only ranks
