@@ -48,6 +48,11 @@ def load_compatible(model: MacFormer, source: MacFormer) -> list[str]:
     return fresh
 
 
+def _network_config(model: MacFormer) -> dict:
+    """The config fields that define the network (with defaults filled: a checkpoint older than a field has its default)."""
+    return {k: v for k, v in model.config.to_dict().items() if k not in TRAINING_ONLY_FIELDS}
+
+
 def average_checkpoints(sources: list[str | Path], target: str | Path, **extra) -> None:
     """Write the uniform average of the weights of `sources` (a "model soup", Wortsman et al. 2022).
 
@@ -60,12 +65,9 @@ def average_checkpoints(sources: list[str | Path], target: str | Path, **extra) 
         raise ValueError(f"averaging needs at least two checkpoints, got {len(sources)}")
     loaded = [load_checkpoint(path) for path in sources]
     first_model = loaded[0][0]
-    def network(model: MacFormer) -> dict:  # with defaults filled: a checkpoint older than a config field has its default
-        return {k: v for k, v in model.config.to_dict().items() if k not in TRAINING_ONLY_FIELDS}
-
-    first = network(first_model)
+    first = _network_config(first_model)
     for path, (model, _) in zip(sources[1:], loaded[1:]):
-        config = network(model)
+        config = _network_config(model)
         if config != first:
             changed = sorted(k for k in first if first[k] != config[k])
             raise ValueError(f"{path}: its config differs from {sources[0]}'s in {', '.join(changed)}; "
