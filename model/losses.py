@@ -100,7 +100,8 @@ def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor
     best_states = torch.gather(local_states, -3, best[..., None, None, None].expand(best.shape + (1,) + local_states.shape[-2:]))[..., 0, :, :]
     error = F.smooth_l1_loss(best_states, target, reduction="none", beta=1.0)  # [..., f, 5]
     if regression == "distance":
-        position_error = torch.gather(displacement, -2, best[..., None, None].expand(best.shape + (1, displacement.shape[-1])))[..., 0, :]
+        best_index = best[..., None, None].expand(best.shape + (1, displacement.shape[-1]))  # [..., 1, f]
+        position_error = torch.gather(displacement, -2, best_index)[..., 0, :]  # [..., f] metres
     else:
         position_error = error[..., :2].sum(-1)  # [..., f]
     if temperature > 0:  # the errors are a target here, not something to shrink: ranking must not bend the trajectories

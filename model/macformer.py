@@ -104,7 +104,7 @@ class MacFormer(nn.Module):
             # next to the target's own encoded state at the current step.
             self.mode_path_embed = MLP(6, d, d)
             self.probability_head = MLP(4 * d, d, 1)
-            if config.lead_vehicle:  # added to the target's own feature; zero at first, so a head fine-tuned from one without it starts the same
+            if config.lead_vehicle:  # added to the target's feature, zero at first: a head fine-tuned from one without it starts the same
                 self.lead_embed = MLP(3, d, d)
                 nn.init.zeros_(self.lead_embed[-1].weight)
                 nn.init.zeros_(self.lead_embed[-1].bias)
@@ -113,7 +113,8 @@ class MacFormer(nn.Module):
 
     def ranking_head_parameters(self) -> list[nn.Parameter]:
         """The parameters that only the mode probabilities depend on (`macformer train --trainable ranking_head`)."""
-        return [p for name, p in self.named_parameters() if name.startswith(("probability_head.", "mode_path_embed.", "lead_embed."))]
+        heads = ("probability_head.", "mode_path_embed.", "lead_embed.")
+        return [p for name, p in self.named_parameters() if name.startswith(heads)]
 
     # --- geometry ------------------------------------------------------------------
 
@@ -150,7 +151,7 @@ class MacFormer(nn.Module):
             "heading": heading,  # [G, Bt]
             "context_agents": geometry.context_agents(agent_origin, present, origin),  # [G, Bt, A]
             "segment_index": index,  # [G, Bt, M]: pool slot of each selected segment
-            "motion": motion,
+            "motion": motion,  # [G, Bt, A, h, 5]
             "map_points": map_points,  # [G, Bt, M, P, 15]
             "map_valid": map_valid,  # [G, Bt, M, P]
             "segment_xy": segment_xy,  # [G, Bt, M, P, 2] packing frame
