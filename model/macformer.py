@@ -104,7 +104,7 @@ class MacFormer(nn.Module):
             # next to the target's own encoded state at the current step.
             self.mode_path_embed = MLP(6, d, d)
             self.probability_head = MLP(4 * d, d, 1)
-            if config.lead_vehicle:  # added to the target's feature, zero at first: a head fine-tuned from one without it starts the same
+            if config.lead_vehicle:  # added to the target's feature, zero at first: a fine-tuned head starts as its source
                 self.lead_embed = MLP(3, d, d)
                 nn.init.zeros_(self.lead_embed[-1].weight)
                 nn.init.zeros_(self.lead_embed[-1].bias)
