@@ -93,9 +93,9 @@ def regression_by_speed(outputs: dict, batch: dict, regression: str) -> list[dic
     # Each target's own term, summed rather than averaged: every target's gradient at its own outputs.
     gradient = torch.autograd.grad((terms["regression"] * keep).sum(), local_states, retain_graph=True)[0][..., :2]
     pull = torch.linalg.vector_norm(gradient, dim=-1).sum(dim=(-1, -2))[keep]  # [N]: summed over modes (the best only) and steps
-    displacement = torch.linalg.vector_norm(local_states[..., :2] - target[..., None, :, :2], dim=-1).detach()  # [G, 1, K, f]
-    step_mask = valid[..., None, :].expand(displacement.shape)
-    ade = ((displacement * step_mask).sum(-1) / step_mask.sum(-1).clamp(min=1)).amin(-1)[keep]  # [N]
+    # The best mode's ADE is the distance loss of that mode (the loss picks its best mode by ADE).
+    best_distance = winner_takes_all(local_states.detach(), outputs["probabilities"], target, valid, regression="distance")
+    ade = best_distance["regression"][keep]  # [N]
     h = batch["agent_valid"].shape[-1]
     speed = torch.linalg.vector_norm(batch["agent_history"][:, 0, h - 1, 3:5], dim=-1)[keep[:, 0]]  # [N] m/s, the target's now
     bucket = torch.bucketize(speed, torch.tensor(SPEED_BUCKETS_MPS[1:], dtype=speed.dtype), right=True)
