@@ -152,11 +152,10 @@ def lead_vehicle(motion_now: Tensor, valid_now: Tensor) -> Tensor:
     """
     x, y, speed = motion_now[..., 0], motion_now[..., 1], motion_now[..., 4]  # [G, B, A]
     ahead = valid_now[:, None, :] & (x > 0.5) & (y.abs() < LEAD_HALF_WIDTH_M) & (x < LEAD_RANGE_M)
-    gap = x.masked_fill(~ahead, LEAD_RANGE_M)  # [G, B, A]
-    nearest = gap.argmin(dim=-1, keepdim=True)  # [G, B, 1]
+    gap, nearest = x.masked_fill(~ahead, LEAD_RANGE_M).min(dim=-1, keepdim=True)  # [G, B, 1] each
     found = ahead.any(dim=-1)  # [G, B]
     lead_speed = torch.gather(speed, 2, nearest)[..., 0].masked_fill(~found, 0.0)
-    return torch.stack([torch.gather(gap, 2, nearest)[..., 0], lead_speed, found.to(gap.dtype)], dim=-1)
+    return torch.stack([gap[..., 0], lead_speed, found.to(gap.dtype)], dim=-1)
 
 
 MOVING_SPEED_MPS = 0.5  # below this, a measured velocity's direction is noise: use the heading (as baseline:cv does)
