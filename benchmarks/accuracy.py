@@ -6,7 +6,8 @@ Writes benchmarks/results/accuracy.json and prints one table per data set and ag
 (Argoverse-1 protocol, metrics as in `macformer eval`): real NGSIM Lankershim val and the
 held-out US-101 recordings (`--split us101-heldout`), each on its focal agents and on all
 scored agents (the focal agents are chosen to move; the scored ones include slow and queued
-cars), and SUMO val on its focal agents.
+cars), and SUMO val on its focal agents; each also by motion at the prediction time
+(standing, stays or starts, 0.5-3, 3-8, >= 8 m/s: `macformer eval --by-motion`).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 from macformer import shared_data_dir
 from macformer.data import AV1
 from macformer.evaluation.baselines import BASELINES
-from macformer.evaluation.runner import evaluate, format_table, load_predictor, scenario_paths
+from macformer.evaluation.runner import evaluate, format_motion_table, format_table, load_predictor, scenario_paths
 
 RESULTS = Path(__file__).resolve().parent / "results"
 SHARED = shared_data_dir()
@@ -37,10 +38,10 @@ def evaluate_sets(predictors: list, sumo_val: str | None, sumo_limit: int | None
         sets["SUMO val (unseen seeds), focal agents"] = (scenario_paths([Path(sumo_val)], sumo_limit), "focal")
     results = {}
     for title, (paths, agents) in sets.items():
-        result = evaluate(predictors, paths, AV1, agents)
+        result = evaluate(predictors, paths, AV1, agents, motion_groups=True)
         result.pop("_predictions")
         results[title] = result
-        print(f"\n{title}: {result['scenarios']} scenarios\n{format_table(result)}")
+        print(f"\n{title}: {result['scenarios']} scenarios\n{format_table(result)}\n\nby motion\n{format_motion_table(result)}")
     return results
 
 

@@ -78,7 +78,7 @@ def cmd_plot(args) -> None:
 def cmd_eval(args) -> None:
     from macformer.data import get_protocol
     from macformer.evaluation.baselines import BASELINES
-    from macformer.evaluation.runner import evaluate, format_table, load_predictor, scenario_paths, write_submission
+    from macformer.evaluation.runner import evaluate, format_motion_table, format_table, load_predictor, scenario_paths, write_submission
 
     from macformer.evaluation.runner import default_model
 
@@ -92,11 +92,14 @@ def cmd_eval(args) -> None:
         raise ScenarioError("--model", "nothing to evaluate (give --model or drop --no-baselines)")
     model_protocols = {p.protocol.name for p in models if hasattr(p, "protocol")}
     protocol_name = args.protocol or (model_protocols.pop() if len(model_protocols) == 1 else "av1")
-    report = evaluate(predictors, scenario_paths(args.data, args.limit, args.split, args.exclude_split), get_protocol(protocol_name), args.agents)
+    report = evaluate(predictors, scenario_paths(args.data, args.limit, args.split, args.exclude_split), get_protocol(protocol_name),
+                      args.agents, motion_groups=args.by_motion)
     predictions = report.pop("_predictions")
     report["data"] = [str(d) for d in args.data]
     print(f"{report['scenarios']} scenarios, protocol {protocol_name}, {args.agents} agents")
     print(format_table(report))
+    if args.by_motion:
+        print(f"\nby motion at the prediction time\n{format_motion_table(report)}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
@@ -341,6 +344,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--limit", type=int, help="evaluate only the first N scenarios")
     evaluate.add_argument("--split", choices=sorted(SPLITS), help="only the scenarios of this split by recording")
     evaluate.add_argument("--exclude-split", choices=sorted(SPLITS), help="leave out the scenarios of this split")
+    evaluate.add_argument("--by-motion", action="store_true",
+                          help="also a table by current speed (standing, 0.5-3, 3-8, >= 8 m/s; standing split into stays and starts)")
     evaluate.add_argument("--json", help="write the results to this JSON file")
     evaluate.add_argument("--submission", help="write the first model's predictions as an AV2 submission parquet")
     evaluate.set_defaults(run=cmd_eval)

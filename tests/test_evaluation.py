@@ -11,7 +11,7 @@ import pytest
 from conftest import NGSIM_VAL
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.evaluation.baselines import ConstantVelocity, Kinematic, LaneFollowing
-from macformer.evaluation.metrics import agent_metrics, summarise
+from macformer.evaluation.metrics import agent_metrics, by_motion, motion_groups, summarise
 from synthetic import make_scenario, straight_lane
 
 
@@ -32,6 +32,17 @@ def test_metrics_by_hand():
     assert agent_metrics(modes, probabilities[:, ::-1], truth, np.ones((1, 3), bool))["top1-hit"][0] == 1.0
     summary = summarise(m, 6)
     assert summary["minFDE6"] == pytest.approx(2.0) and summary["agents"] == 1
+
+
+def test_motion_groups_by_hand():
+    speed = np.array([0.0, 0.3, 0.49, 0.5, 2.9, 3.0, 7.9, 8.0, 30.0])  # m/s at the prediction time
+    moved = np.array([0.0, 0.99, 1.0, 5.0, 5.0, 20.0, 20.0, 30.0, 90.0])  # m by the horizon
+    groups = {name: np.flatnonzero(mask).tolist() for name, mask in motion_groups(speed, moved).items()}
+    assert list(groups.values()) == [[0, 1, 2], [0, 1], [2], [3, 4], [5, 6], [7, 8]]
+    per_agent = {"minFDE": np.arange(9.0), "FDE1": np.arange(9.0) * 2}
+    summary = by_motion(per_agent, speed, moved, 6)["3-8 m/s"]
+    assert summary["minFDE6"] == pytest.approx(5.5) and summary["minFDE1"] == pytest.approx(11.0)
+    assert summary["agents"] == 2 and summary["share"] == pytest.approx(2 / 9)
 
 
 def test_metrics_match_the_official_av2_functions():
@@ -135,7 +146,7 @@ def test_eval_command_prints_a_table_and_writes_json_and_submission(tmp_path):
     out, submission = tmp_path / "eval.json", tmp_path / "submission.parquet"
     result = subprocess.run(
         [sys.executable, "-m", "macformer", "eval", str(NGSIM_VAL), "--json", str(out), "--model", "baseline:lane",
-         "--submission", str(submission)],
+         "--submission", str(submission), "--by-motion"],
         capture_output=True, text=True, timeout=300,
     )
     assert result.returncode == 0, result.stderr
@@ -147,6 +158,17 @@ def test_eval_command_prints_a_table_and_writes_json_and_submission(tmp_path):
     assert all(row["agents"] == 36 for row in results.values())
     # Six modes beat one: the 6-mode baselines have a lower minFDE6 than constant velocity.
     assert results["baseline:cv6"]["minFDE6"] < results["baseline:cv"]["minFDE6"]
+    # --by-motion: the speed groups partition the agents, and the standing ones split into stays and starts.
+    assert "by motion at the prediction time" in result.stdout and "| 3-8 m/s |" in result.stdout
+    groups = report["by_motion"]
+    speed_groups = ["standing (< 0.5 m/s)", "0.5-3 m/s", "3-8 m/s", ">= 8 m/s"]
+    for name, row in results.items():
+        assert sum(groups[g][name]["agents"] for g in speed_groups) == row["agents"]
+        assert sum(groups[g][name]["share"] for g in speed_groups) == pytest.approx(1.0)
+        standing = [groups[g][name]["agents"] for g in groups if g.startswith("standing")]
+        assert standing[0] == standing[1] + standing[2]
+        mean = sum(groups[g][name]["minFDE6"] * groups[g][name]["agents"] for g in speed_groups if groups[g][name]["agents"])
+        assert mean / row["agents"] == pytest.approx(row["minFDE6"])
     table = pq.read_table(submission)
     assert table.column_names == ["scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y"]
     assert table.num_rows == 36 * 6

@@ -9,6 +9,10 @@ For each agent the *best* mode is the one with the smallest endpoint error; then
   top1-hit = 1 if the most probable mode is the best one (uniform probabilities: 1/K).
 The K = 1 metrics use the most probable mode. Agents whose ground truth lacks the final
 future step have no endpoint and are not scored.
+
+`by_motion` splits the agents by their speed at the latest observed step, and the standing
+ones by whether they start (cover STARTS_M or more by the horizon): urban sets are over half
+standing agents, whose errors are centimetres, so a mean over all agents hides the moving ones.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ from __future__ import annotations
 import numpy as np
 
 MISS_THRESHOLD_M = 2.0
+STANDING_MPS = 0.5  # below this an agent counts as standing
+STARTS_M = 1.0  # a standing agent that covers this much by the horizon starts
 
 
 def displacement_errors(trajectories: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -61,3 +67,25 @@ def summarise(per_agent: dict[str, np.ndarray], num_modes: int) -> dict[str, flo
     summary = {names[key]: float(np.mean(values)) if count else float("nan") for key, values in per_agent.items()}
     summary["agents"] = count
     return summary
+
+
+def motion_groups(speed: np.ndarray, moved: np.ndarray) -> dict[str, np.ndarray]:
+    """Boolean masks [N] by current speed (m/s) and, for standing agents, the distance moved by the horizon (m)."""
+    standing = speed < STANDING_MPS
+    return {
+        f"standing (< {STANDING_MPS} m/s)": standing,
+        f"standing, stays (< {STARTS_M} m in the horizon)": standing & (moved < STARTS_M),
+        f"standing, starts (>= {STARTS_M} m)": standing & (moved >= STARTS_M),
+        f"{STANDING_MPS}-3 m/s": ~standing & (speed < 3.0),
+        "3-8 m/s": (speed >= 3.0) & (speed < 8.0),
+        ">= 8 m/s": speed >= 8.0,
+    }
+
+
+def by_motion(per_agent: dict[str, np.ndarray], speed: np.ndarray, moved: np.ndarray, num_modes: int) -> dict[str, dict]:
+    """`summarise` within each motion group, with the group's share of the agents."""
+    groups = {}
+    for name, mask in motion_groups(speed, moved).items():
+        summary = summarise({key: values[mask] for key, values in per_agent.items()}, num_modes)
+        groups[name] = summary | {"share": float(mask.mean()) if len(mask) else float("nan")}
+    return groups

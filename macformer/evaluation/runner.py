@@ -16,7 +16,8 @@ from macformer.data.errors import ScenarioError
 from macformer.data.protocol import Protocol
 from macformer.data.scenario import FOCAL_CATEGORY, SCORED_CATEGORY, Scenario
 from macformer.evaluation.baselines import BASELINES
-from macformer.evaluation.metrics import agent_metrics, merge, summarise
+from macformer.evaluation.metrics import agent_metrics, by_motion, merge, summarise
+from macformer.runtime.geometry import latest_observed_step
 
 TABLE_MODES = 6
 
@@ -104,9 +105,11 @@ def scenario_paths(roots: list[str | Path], limit: int | None = None, split: str
 
 
 def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: str = "focal", progress: bool = True,
-             corrupt: Callable[[Scenario, int], Scenario] | None = None) -> dict:
-    """Every predictor on every window; `corrupt(window, index)` degrades the history first (robustness)."""
+             corrupt: Callable[[Scenario, int], Scenario] | None = None, motion_groups: bool = False) -> dict:
+    """Every predictor on every window; `corrupt(window, index)` degrades the history first (robustness);
+    `motion_groups` adds the same table within each group of `metrics.motion_groups` (report["by_motion"])."""
     per_agent = {p.name: [] for p in predictors}
+    speeds, moved = [], []  # [N] per scored agent: speed at the latest observed step, distance to its final position
     seconds = {p.name: 0.0 for p in predictors}
     predictions = {p.name: {} for p in predictors}  # scenario_id -> {track_id: Prediction}
     scored = 0  # windows with at least one agent to score
@@ -119,6 +122,9 @@ def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: st
         rows = [window.tracks.index(t) for t in targets]
         truth = window.tracks.position[rows, window.num_observed :]  # [N, f, 2]
         valid = window.tracks.valid[rows, window.num_observed :]
+        latest = latest_observed_step(window.tracks.valid[rows, : window.num_observed])  # [N]
+        speeds.append(np.linalg.norm(window.tracks.velocity[rows, latest], axis=-1))
+        moved.append(np.linalg.norm(truth[:, -1] - window.tracks.position[rows, latest], axis=-1))
         if corrupt is not None:
             window = corrupt(window, index)
         for predictor in predictors:
@@ -134,11 +140,17 @@ def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: st
         raise ScenarioError(where, f"none of its {len(paths)} scenario(s) has a {agents} agent observed in the history and at "
                                    f"the last of the {protocol.future} future steps: there is nothing to score "
                                    "(`macformer predict` works on scenes without a future)")
-    results = {}
+    results, groups = {}, {}
     for predictor in predictors:
-        results[predictor.name] = summarise(merge(per_agent[predictor.name]), TABLE_MODES) | {
+        metrics = merge(per_agent[predictor.name])
+        results[predictor.name] = summarise(metrics, TABLE_MODES) | {
             "modes": predictor.num_modes, "seconds_per_scenario": seconds[predictor.name] / max(len(paths), 1)}
-    return {"protocol": protocol.name, "agents": agents, "scenarios": len(paths), "results": results, "_predictions": predictions}
+        if motion_groups:
+            groups[predictor.name] = by_motion(metrics, np.concatenate(speeds), np.concatenate(moved), TABLE_MODES)
+    report = {"protocol": protocol.name, "agents": agents, "scenarios": len(paths), "results": results, "_predictions": predictions}
+    if motion_groups:  # group -> predictor -> summary, as "results" is predictor -> summary
+        report["by_motion"] = {group: {name: groups[name][group] for name in groups} for group in next(iter(groups.values()))}
+    return report
 
 
 def format_table(report: dict) -> str:
@@ -149,6 +161,20 @@ def format_table(report: dict) -> str:
     for name, row in report["results"].items():
         cells = [f"{row[c]:.3f}" if c != "agents" else str(row[c]) for c in columns]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def format_motion_table(report: dict) -> str:
+    """minFDE6 / minFDE1 of every predictor within each motion group (report["by_motion"])."""
+    k = TABLE_MODES
+    groups = report["by_motion"]
+    names = list(next(iter(groups.values())))
+    lines = ["| agents | share | count | " + " | ".join(f"{name} minFDE{k} / minFDE1" for name in names) + " |",
+             "|" + "---|" * (len(names) + 3)]
+    for group, rows in groups.items():
+        first = rows[names[0]]
+        cells = [f"{rows[name][f'minFDE{k}']:.3f} / {rows[name]['minFDE1']:.3f}" for name in names]
+        lines.append(f"| {group} | {first['share']:.3f} | {first['agents']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
