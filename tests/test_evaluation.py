@@ -40,7 +40,7 @@ def test_motion_groups_by_hand():
     groups = {name: np.flatnonzero(mask).tolist() for name, mask in motion_groups(speed, moved).items()}
     assert list(groups.values()) == [[0, 1, 2], [0, 1], [2], [3, 4], [5, 6], [7, 8]]
     per_agent = {"minFDE": np.arange(9.0), "FDE1": np.arange(9.0) * 2}
-    summary = by_motion(per_agent, speed, moved, 6)["3-8 m/s"]
+    summary = by_motion({"model": per_agent}, speed, moved, 6)["3-8 m/s"]["model"]
     assert summary["minFDE6"] == pytest.approx(5.5) and summary["minFDE1"] == pytest.approx(11.0)
     assert summary["agents"] == 2 and summary["share"] == pytest.approx(2 / 9)
 

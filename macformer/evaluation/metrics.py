@@ -82,10 +82,10 @@ def motion_groups(speed: np.ndarray, moved: np.ndarray) -> dict[str, np.ndarray]
     }
 
 
-def by_motion(per_agent: dict[str, np.ndarray], speed: np.ndarray, moved: np.ndarray, num_modes: int) -> dict[str, dict]:
-    """`summarise` within each motion group, with the group's share of the agents."""
-    groups = {}
-    for name, mask in motion_groups(speed, moved).items():
-        summary = summarise({key: values[mask] for key, values in per_agent.items()}, num_modes)
-        groups[name] = summary | {"share": float(mask.mean()) if len(mask) else float("nan")}
-    return groups
+def by_motion(per_predictor: dict[str, dict[str, np.ndarray]], speed: np.ndarray, moved: np.ndarray,
+              num_modes: int) -> dict[str, dict[str, dict]]:
+    """group -> predictor -> `summarise` of its per-agent metrics within the group, with the group's share of the agents."""
+    return {group: {name: summarise({key: values[mask] for key, values in metrics.items()}, num_modes)
+                    | {"share": float(mask.mean()) if len(mask) else float("nan")}
+                    for name, metrics in per_predictor.items()}
+            for group, mask in motion_groups(speed, moved).items()}

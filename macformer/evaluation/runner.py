@@ -140,16 +140,14 @@ def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: st
         raise ScenarioError(where, f"none of its {len(paths)} scenario(s) has a {agents} agent observed in the history and at "
                                    f"the last of the {protocol.future} future steps: there is nothing to score "
                                    "(`macformer predict` works on scenes without a future)")
-    results, groups = {}, {}
+    metrics = {name: merge(chunks) for name, chunks in per_agent.items()}  # predictor -> per-agent metrics [N]
+    results = {}
     for predictor in predictors:
-        metrics = merge(per_agent[predictor.name])
-        results[predictor.name] = summarise(metrics, TABLE_MODES) | {
+        results[predictor.name] = summarise(metrics[predictor.name], TABLE_MODES) | {
             "modes": predictor.num_modes, "seconds_per_scenario": seconds[predictor.name] / max(len(paths), 1)}
-        if motion_groups:
-            groups[predictor.name] = by_motion(metrics, np.concatenate(speeds), np.concatenate(moved), TABLE_MODES)
     report = {"protocol": protocol.name, "agents": agents, "scenarios": len(paths), "results": results, "_predictions": predictions}
-    if motion_groups:  # group -> predictor -> summary, as "results" is predictor -> summary
-        report["by_motion"] = {group: {name: groups[name][group] for name in groups} for group in next(iter(groups.values()))}
+    if motion_groups:
+        report["by_motion"] = by_motion(metrics, np.concatenate(speeds), np.concatenate(moved), TABLE_MODES)
     return report
 
 
