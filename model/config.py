@@ -12,7 +12,7 @@ from macformer.runtime.contract import NUM_POINT_ATTRIBUTES, POINTS_PER_SEGMENT,
 ANCHORS = ("none", "constant_velocity", "kinematic")
 REGRESSION_LOSSES = ("smooth_l1", "distance")
 # Fields that only change the training loss, not the network: checkpoints that differ only in these can be averaged.
-TRAINING_ONLY_FIELDS = ("couple_loss", "capture_loss", "losses", "ranking_temperature", "regression_loss")
+TRAINING_ONLY_FIELDS = ("couple_loss", "capture_loss", "losses", "ranking_temperature", "regression_loss", "top1_weight")
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,9 @@ class MacFormerConfig:
     # below a metre, so a 5 cm error pulls 20x less than a metre's) | "distance" (Euclidean metres per step, what minADE and
     # minFDE score: every error pulls alike, so a standing agent's prediction is pulled to the centimetre).
     regression_loss: str = "smooth_l1"
+    # Balanced losses only: weight of the same regression term on the most probable mode, which winner-takes-all leaves
+    # untrained whenever another mode is closer, although it is the one minFDE1 scores. 0 = the best mode only.
+    top1_weight: float = 0.0
 
     def __post_init__(self):
         if self.dim % self.heads or self.attention_dim % self.heads:
@@ -75,6 +78,10 @@ class MacFormerConfig:
             raise ValueError(f"regression_loss must be one of {REGRESSION_LOSSES}, not {self.regression_loss!r}")
         if self.regression_loss != "smooth_l1" and self.losses != "balanced":
             raise ValueError("regression_loss applies to the balanced losses (the deploy recipe); the paper's losses use a GMM")
+        if self.top1_weight < 0:
+            raise ValueError(f"top1_weight must be >= 0, not {self.top1_weight}")
+        if self.top1_weight and self.losses != "balanced":
+            raise ValueError("top1_weight applies to the balanced losses (the deploy recipe); the paper's losses use a GMM")
         if self.protocol not in PROTOCOLS:
             raise ValueError(f"protocol must be one of {sorted(PROTOCOLS)}, not {self.protocol!r}")
 

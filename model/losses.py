@@ -81,6 +81,15 @@ def gmm_and_margin(local_states: Tensor, probabilities: Tensor, target: Tensor, 
 COUPLE_DISTANCE_SCALE_M = 10.0  # balanced L_couple: distances to segments (up to 50 m) in tens of metres
 
 
+def _position_error(local_states: Tensor, displacement: Tensor, target: Tensor, mode: Tensor, regression: str) -> Tensor:
+    """[..., f] per-step position error of one mode [...] of each target: metres ("distance") or smooth-L1 over x, y."""
+    if regression == "distance":
+        index = mode[..., None, None].expand(mode.shape + (1, displacement.shape[-1]))  # [..., 1, f]
+        return torch.gather(displacement, -2, index)[..., 0, :]
+    states = torch.gather(local_states, -3, mode[..., None, None, None].expand(mode.shape + (1,) + local_states.shape[-2:]))
+    return F.smooth_l1_loss(states[..., 0, :, :2], target[..., :2], reduction="none", beta=1.0).sum(-1)
+
+
 def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor, valid: Tensor,
                      temperature: float = 0.0, regression: str = "smooth_l1") -> dict:
     """Per-target balanced primary terms [...] and the mode each is trained towards.
@@ -88,6 +97,7 @@ def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor
     local_states [..., K, f, 5], probabilities [..., K], target [..., f, 5], valid [..., f];
     temperature (m): 0 ranks towards the closest endpoint only, T > 0 towards softmax(-endpoint error / T);
     regression: "smooth_l1" per coordinate (beta 1 m) or "distance" (Euclidean, metres per step).
+    "top1" is the regression term of the most probable mode instead of the best one (the mode minADE1 scores).
     """
     step_mask = valid[..., None, :].expand(local_states.shape[:-1])  # [..., K, f]
     displacement = torch.linalg.vector_norm(local_states[..., :2] - target[..., None, :, :2], dim=-1)  # [..., K, f]
@@ -98,20 +108,17 @@ def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor
     final_error = torch.gather(displacement, -1, last[..., None, None].expand(displacement.shape[:-1] + (1,)))[..., 0]  # [..., K]
     closest = final_error.argmin(dim=-1)
     best_states = torch.gather(local_states, -3, best[..., None, None, None].expand(best.shape + (1,) + local_states.shape[-2:]))[..., 0, :, :]
-    error = F.smooth_l1_loss(best_states, target, reduction="none", beta=1.0)  # [..., f, 5]
-    if regression == "distance":
-        best_index = best[..., None, None].expand(best.shape + (1, displacement.shape[-1]))  # [..., 1, f]
-        position_error = torch.gather(displacement, -2, best_index)[..., 0, :]  # [..., f] metres
-    else:
-        position_error = error[..., :2].sum(-1)  # [..., f]
+    attribute_error = F.smooth_l1_loss(best_states[..., 2:], target[..., 2:], reduction="none", beta=1.0).sum(-1)  # [..., f]
     if temperature > 0:  # the errors are a target here, not something to shrink: ranking must not bend the trajectories
         ranking_target = torch.softmax(-final_error.detach() / temperature, dim=-1)  # [..., K]
     else:
         ranking_target = F.one_hot(closest, probabilities.shape[-1]).to(probabilities.dtype)  # [..., K]
     log_p = torch.log(probabilities.clamp(min=1e-12))
+    top = probabilities.detach().argmax(dim=-1)  # [...]
     return {
-        "regression": _masked_mean(position_error, valid, dims=(-1,)),
-        "attributes": _masked_mean(error[..., 2:].sum(-1), valid, dims=(-1,)),
+        "regression": _masked_mean(_position_error(local_states, displacement, target, best, regression), valid, dims=(-1,)),
+        "top1": _masked_mean(_position_error(local_states, displacement, target, top, regression), valid, dims=(-1,)),
+        "attributes": _masked_mean(attribute_error, valid, dims=(-1,)),
         "ranking": -(ranking_target * log_p).sum(-1),
         "best": best,
         "closest": closest,
@@ -125,8 +132,8 @@ def mtos_loss(outputs: dict, agent_future: Tensor, future_valid: Tensor, loss_ma
     if config.losses == "balanced":
         primary = winner_takes_all(outputs["local_states"], outputs["probabilities"], target, valid, config.ranking_temperature,
                                    config.regression_loss)
-        terms = {name: _masked_mean(primary[name], counts) for name in ("regression", "attributes", "ranking")}
-        terms["primary"] = terms["regression"] + terms["attributes"] + terms["ranking"]
+        terms = {name: _masked_mean(primary[name], counts) for name in ("regression", "top1", "attributes", "ranking")}
+        terms["primary"] = terms["regression"] + config.top1_weight * terms["top1"] + terms["attributes"] + terms["ranking"]
     else:
         gmm, margin, _ = gmm_and_margin(outputs["local_states"], outputs["probabilities"], target, valid)
         terms = {"gmm": _masked_mean(gmm, counts), "margin": _masked_mean(margin, counts)}

@@ -80,6 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="deploy recipe: the ranking head also sees the nearest agent ahead in the target's lane (gap, speed)")
     p.add_argument("--regression-loss", choices=REGRESSION_LOSSES, default="smooth_l1",
                    help="balanced losses: the best mode's position error as smooth-L1 (beta 1 m) or as Euclidean metres per step")
+    p.add_argument("--top1-weight", type=float, default=0.0, metavar="W",
+                   help="balanced losses: add W x the regression term of the most probable mode (the one minFDE1 scores)")
     p.add_argument("--trainable", choices=("all", "ranking_head"), default="all",
                    help="ranking_head: train only the mode probabilities from --init; the trajectories stay exactly the same")
     p.add_argument("--no-couple-loss", action="store_true", help="MTOS ablation: without L_couple")
@@ -133,7 +135,8 @@ def model_config(args) -> MacFormerConfig:
     try:
         return preset(args.preset, args.recipe, protocol=args.protocol, couple_loss=not args.no_couple_loss,
                       capture_loss=not args.no_capture_loss, ranking_temperature=args.ranking_temperature,
-                      regression_loss=args.regression_loss, lead_vehicle=args.lead_vehicle, **overrides)
+                      regression_loss=args.regression_loss, top1_weight=args.top1_weight, lead_vehicle=args.lead_vehicle,
+                      **overrides)
     except ValueError as error:  # e.g. --ranking-temperature with the paper's losses
         raise SystemExit(f"error: {error}") from None
 

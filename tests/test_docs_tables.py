@@ -15,7 +15,7 @@ def reports():
 def test_docs_tables_match_the_results(reports):
     assert tables.stale(reports) == [], "run python -m macformer.benchmarks.tables"
     found = {match.group("kind") for path in tables.DOCUMENTS for match in tables.BLOCK.finditer(path.read_text())}
-    assert found == {"accuracy", "latency", "robustness"}
+    assert found == {"accuracy", "motion", "latency", "robustness"}
 
 
 def test_a_changed_result_makes_the_docs_stale(reports):
@@ -28,6 +28,9 @@ def test_a_changed_result_makes_the_docs_stale(reports):
     assert f"{first['minFDE6']:.3f}" in tables.render(text, changed)
     with pytest.raises(ValueError, match="unknown accuracy table 'nope'"):
         tables.render("<!-- accuracy: nope -->\n<!-- /accuracy -->", changed)
+    standing = next(iter(changed["accuracy"]["sets"][title]["by_motion"].values()))
+    next(iter(standing.values()))["minFDE1"] = 9.8765
+    assert "/ 9.877 |" in tables.render("<!-- motion: lankershim-focal -->\nold\n<!-- /motion -->", changed)
     slower = json.loads(json.dumps(reports))
     row = slower["latency"]["models"]["S"]["scenes"]["ngsim-dense"]["p50_ms"]["onnxruntime_fp32"]
     row["1"] += 12345.0

@@ -124,6 +124,13 @@ def test_balanced_primary_terms_by_hand():
     distance = winner_takes_all(states, torch.tensor([0.8, 0.2]), target, valid, regression="distance")
     assert distance["regression"].item() == pytest.approx(0.9 / 3)
     assert distance["best"].item() == 1 and distance["ranking"].item() == terms["ranking"].item()
+    # The most probable mode (0, p 0.8) is not the best one: top1 charges it, 0.5 m at every step.
+    assert distance["top1"].item() == pytest.approx(0.5)
+    assert terms["top1"].item() == pytest.approx(0.5 * 0.5**2)  # smooth-L1 (beta 1) of 0.5 m
+    with pytest.raises(ValueError, match="balanced losses"):
+        MacFormerConfig(top1_weight=0.5)
+    with pytest.raises(ValueError, match="top1_weight must be >= 0"):
+        MacFormerConfig(losses="balanced", top1_weight=-1.0)
     with pytest.raises(ValueError, match="balanced losses"):
         MacFormerConfig(regression_loss="distance")
     with pytest.raises(ValueError, match="regression_loss must be one of"):
@@ -135,6 +142,17 @@ def test_balanced_primary_terms_by_hand():
     # The end point of a partly observed future is its last observed step.
     terms = winner_takes_all(states, torch.tensor([0.8, 0.2]), target, torch.tensor([True, True, False]))
     assert terms["closest"].item() == 1 and terms["regression"].item() == pytest.approx(0.0)
+
+
+def test_top1_weight_adds_the_most_probable_modes_regression_to_the_primary_loss():
+    outputs, truth_xy = _outputs(capture_error=0.0, couple_value=0.0)
+    future, valid, mask = _truth(truth_xy)
+    outputs["local_states"][..., 0] += 1.0  # the one mode 1 m ahead of the truth
+    plain = mtos_loss(outputs, future, valid, mask, MacFormerConfig(num_modes=1, losses="balanced"))
+    weighted = mtos_loss(outputs, future, valid, mask, MacFormerConfig(num_modes=1, losses="balanced", top1_weight=0.5))
+    assert plain["top1"].item() > 0  # one mode: the most probable one is the best one
+    assert plain["top1"].item() == pytest.approx(plain["regression"].item())
+    assert weighted["primary"].item() == pytest.approx(plain["primary"].item() + 0.5 * plain["top1"].item())
 
 
 def test_balanced_couple_distances_are_in_tens_of_metres():
