@@ -144,7 +144,7 @@ def test_ddp_with_two_processes_matches_one_process(cache, tmp_path):
 
 
 def test_deploy_recipe_fine_tunes_a_paper_checkpoint_and_learns_to_rank(tmp_path):
-    """The shipped model's recipe (with the Euclidean regression loss): from a paper-recipe checkpoint, the loss,
+    """The shipped model's recipe (with the Euclidean regression loss and the top-1 term): from a paper-recipe checkpoint, the loss,
     the regression and the ranking cross-entropy fall on a repeated batch (four focal samples, batch 4)."""
     paper, deploy = tmp_path / "paper", tmp_path / "deploy"
     args = [a if a != "scored" else "focal" for a in COMMON]
@@ -152,13 +152,13 @@ def test_deploy_recipe_fine_tunes_a_paper_checkpoint_and_learns_to_rank(tmp_path
     args += ["--cache", str(tmp_path / "cache"), "--lr", "3e-3"]
     train_main(args + ["--out", str(paper), "--epochs", "1"])
     train_main(args + ["--out", str(deploy), "--recipe", "deploy", "--init", str(paper / "last.pt"), "--epochs", "30",
-                       "--regression-loss", "distance"])
+                       "--regression-loss", "distance", "--top1-weight", "0.5"])
     config = json.loads((deploy / "config.json").read_text())["model"]
     assert (config["anchor"], config["ranking_head"], config["losses"]) == ("kinematic", "mode_state", "balanced")
-    assert config["regression_loss"] == "distance"
+    assert (config["regression_loss"], config["top1_weight"]) == ("distance", 0.5)
     rows = [row for row in _log(deploy) if "total" in row]
-    assert {"regression", "attributes", "ranking", "couple", "capture"} <= set(rows[0])
-    for term in ("total", "regression", "ranking"):
+    assert {"regression", "top1", "attributes", "ranking", "couple", "capture"} <= set(rows[0])
+    for term in ("total", "regression", "top1", "ranking"):
         assert rows[-1][term] < rows[0][term], (term, [r[term] for r in rows])
 
 
@@ -178,6 +178,8 @@ def test_trainable_ranking_head_changes_only_the_ranking(tmp_path):
         train_main(args + ["--out", str(ranking), "--ranking-temperature", "1.0", *unbuilt])  # paper recipe: no ranking target
     with pytest.raises(SystemExit, match="balanced losses"):
         train_main(args + ["--out", str(ranking), "--regression-loss", "distance", *unbuilt])  # paper recipe: a GMM
+    with pytest.raises(SystemExit, match="balanced losses"):
+        train_main(args + ["--out", str(ranking), "--top1-weight", "0.5", *unbuilt])
     assert not (tmp_path / "unbuilt").exists()
     train_main(args + ["--out", str(ranking), "--recipe", "deploy", "--init", str(deploy / "last.pt"), "--epochs", "20",
                        "--trainable", "ranking_head", "--ranking-temperature", "1.0"])
