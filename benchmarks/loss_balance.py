@@ -47,7 +47,9 @@ GROUPS = {
     "capture": ("capture_head",),
 }
 SPEED_BUCKETS_MPS = (0.0, 0.5, 3.0, 8.0)  # lower bounds: standing, creeping or starting, slow urban, fast
-TERMS = {"paper": ("gmm", "margin", "couple", "capture"), "balanced": ("regression", "attributes", "ranking", "couple", "capture")}
+# "top1" is measured unweighted, whether or not the config trains on it (--top1-weight).
+TERMS = {"paper": ("gmm", "margin", "couple", "capture"),
+         "balanced": ("regression", "top1", "attributes", "ranking", "couple", "capture")}
 
 
 def group_of(name: str) -> str:

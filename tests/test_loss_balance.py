@@ -17,11 +17,12 @@ def _probe(tmp_path, recipe):
 def test_balanced_terms_reach_their_heads_and_the_shared_encoder(tmp_path):
     report = _probe(tmp_path, "deploy")
     norms = report["gradient_norm"]
-    assert set(norms) == {"regression", "attributes", "ranking", "couple", "capture"}
+    assert set(norms) == {"regression", "top1", "attributes", "ranking", "couple", "capture"}
     assert all(set(n) == set(GROUPS) for n in norms.values())
     assert all(n["shared"] > 0 for n in norms.values())  # every task shapes the shared features
     assert norms["ranking"]["ranking"] > 0 and norms["ranking"]["decoder"] == 0  # ranking reads the paths, never bends them
     assert norms["regression"]["ranking"] == 0 and norms["couple"]["decoder"] == 0
+    assert norms["top1"]["decoder"] > 0 and norms["top1"]["ranking"] == 0  # it picks a mode by P, but pulls only its path
     ranking = report["ranking"]
     assert 0 <= ranking["top1_hit_rate"] <= 1 and ranking["entropy"] <= ranking["uniform_entropy"] + 1e-9
     assert sum(ranking["top1_mode_share"]) == pytest.approx(1.0)
