@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 
 from macformer import shared_data_dir
+from macformer.evaluation.metrics import SPEED_BOUNDS_MPS
 from macformer.evaluation.runner import scenario_paths
 from macformer.model.checkpoint import load_checkpoint
 from macformer.model.config import RECIPES, REGRESSION_LOSSES, preset
@@ -46,7 +47,7 @@ GROUPS = {
     "couple": ("couple_attention", "couple_head"),
     "capture": ("capture_head",),
 }
-SPEED_BUCKETS_MPS = (0.0, 0.5, 3.0, 8.0)  # lower bounds: standing, creeping or starting, slow urban, fast
+SPEED_BUCKETS_MPS = (0.0, *SPEED_BOUNDS_MPS)  # lower bounds, as `macformer eval --by-motion` groups the agents
 # "top1" is measured unweighted, whether or not the config trains on it (--top1-weight).
 TERMS = {"paper": ("gmm", "margin", "couple", "capture"),
          "balanced": ("regression", "top1", "attributes", "ranking", "couple", "capture")}

@@ -21,6 +21,7 @@ import numpy as np
 
 MISS_THRESHOLD_M = 2.0
 STANDING_MPS = 0.5  # below this an agent counts as standing
+SPEED_BOUNDS_MPS = (STANDING_MPS, 3.0, 8.0)  # standing | creeping or starting | slow urban | fast
 STARTS_M = 1.0  # a standing agent that covers this much by the horizon starts
 
 
@@ -71,14 +72,15 @@ def summarise(per_agent: dict[str, np.ndarray], num_modes: int) -> dict[str, flo
 
 def motion_groups(speed: np.ndarray, moved: np.ndarray) -> dict[str, np.ndarray]:
     """Boolean masks [N] by current speed (m/s) and, for standing agents, the distance moved by the horizon (m)."""
-    standing = speed < STANDING_MPS
+    slow, urban, fast = SPEED_BOUNDS_MPS
+    standing = speed < slow
     return {
-        f"standing (< {STANDING_MPS} m/s)": standing,
-        f"standing, stays (< {STARTS_M} m in the horizon)": standing & (moved < STARTS_M),
-        f"standing, starts (>= {STARTS_M} m)": standing & (moved >= STARTS_M),
-        f"{STANDING_MPS}-3 m/s": ~standing & (speed < 3.0),
-        "3-8 m/s": (speed >= 3.0) & (speed < 8.0),
-        ">= 8 m/s": speed >= 8.0,
+        f"standing (< {slow:g} m/s)": standing,
+        f"standing, stays (< {STARTS_M:g} m in the horizon)": standing & (moved < STARTS_M),
+        f"standing, starts (>= {STARTS_M:g} m)": standing & (moved >= STARTS_M),
+        f"{slow:g}-{urban:g} m/s": ~standing & (speed < urban),
+        f"{urban:g}-{fast:g} m/s": (speed >= urban) & (speed < fast),
+        f">= {fast:g} m/s": speed >= fast,
     }
 
 
