@@ -4,7 +4,8 @@
     python -m macformer.benchmarks.tables --check  # exit 1 if a table differs from the results
 
 A table is the text between `<!-- KIND: KEY -->` and `<!-- /KIND -->`: KIND `accuracy`
-(results/accuracy.json, KEY one evaluated set of SETS), `latency` (results/targets.json,
+(results/accuracy.json, KEY one evaluated set of SETS), `motion` (the same set by motion at
+the prediction time, as `macformer eval --by-motion` prints it), `latency` (results/targets.json,
 KEY a preset: p50 against the number of targets) or `robustness` (results/robustness.json,
 KEY a sweep of SWEEPS: minFDE6 against the corruption level). A test runs --check, so the docs cannot
 drift from the results.
@@ -17,6 +18,8 @@ import json
 import re
 import sys
 from pathlib import Path
+
+from macformer.evaluation.runner import format_motion_table
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = {"accuracy": Path(__file__).resolve().parent / "results" / "accuracy.json",
@@ -32,7 +35,7 @@ SETS = {
 }
 SWEEPS = {"drop": "invalid frames", "noise": "noise std (m)"}  # robustness.json key -> first column's name
 COLUMNS = ("minADE6", "minFDE6", "MR6", "brier-minFDE6", "minADE1", "minFDE1", "top1-hit", "agents")
-BLOCK = re.compile(r"(<!-- (?P<kind>accuracy|latency|robustness): (?P<key>[\w-]+) -->\n)(?P<table>.*?)(<!-- /(?P=kind) -->)", re.S)
+BLOCK = re.compile(r"(<!-- (?P<kind>accuracy|motion|latency|robustness): (?P<key>[\w-]+) -->\n)(?P<table>.*?)(<!-- /(?P=kind) -->)", re.S)
 
 
 def table(result: dict) -> str:
@@ -82,10 +85,11 @@ def render(text: str, reports: dict[str, dict]) -> str:
     """`text` with every table rewritten from `reports` (kind -> report)."""
     def replace(match: re.Match) -> str:
         kind, key = match.group("kind"), match.group("key")
-        if kind == "accuracy":
+        if kind in ("accuracy", "motion"):
             if key not in SETS:
-                raise ValueError(f"unknown accuracy table {key!r}; expected one of {sorted(SETS)}")
-            body = table(reports["accuracy"]["sets"][SETS[key]])
+                raise ValueError(f"unknown {kind} table {key!r}; expected one of {sorted(SETS)}")
+            result = reports["accuracy"]["sets"][SETS[key]]
+            body = table(result) if kind == "accuracy" else format_motion_table(result) + "\n"
         elif kind == "robustness":
             if key not in SWEEPS:
                 raise ValueError(f"unknown robustness table {key!r}; expected one of {sorted(SWEEPS)}")
