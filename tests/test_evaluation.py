@@ -151,6 +151,8 @@ def test_eval_command_prints_a_table_and_writes_json_and_submission(tmp_path):
     )
     assert result.returncode == 0, result.stderr
     assert "| baseline:lane |" in result.stdout and "| baseline:cv |" in result.stdout and "| baseline:cv6 |" in result.stdout
+    cv_row = next(line for line in result.stdout.splitlines() if line.startswith("| baseline:cv |"))
+    assert cv_row.endswith("| - | 36 |")  # one mode: no top-1 hit rate
     report = json.loads(out.read_text())
     assert report["scenarios"] == 36 and report["protocol"] == "av1"
     results = report["results"]

@@ -157,7 +157,8 @@ def format_table(report: dict) -> str:
     header = "| model | " + " | ".join(columns) + " |"
     lines = [header, "|" + "---|" * (len(columns) + 1)]
     for name, row in report["results"].items():
-        cells = [f"{row[c]:.3f}" if c != "agents" else str(row[c]) for c in columns]
+        cells = [str(row[c]) if c == "agents" else "-" if c == "top1-hit" and row["modes"] == 1 else f"{row[c]:.3f}"
+                 for c in columns]  # one mode is always its own best: no top-1 hit rate to speak of
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
