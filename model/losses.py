@@ -81,13 +81,9 @@ def gmm_and_margin(local_states: Tensor, probabilities: Tensor, target: Tensor, 
 COUPLE_DISTANCE_SCALE_M = 10.0  # balanced L_couple: distances to segments (up to 50 m) in tens of metres
 
 
-def _position_error(local_states: Tensor, displacement: Tensor, target: Tensor, mode: Tensor, regression: str) -> Tensor:
-    """[..., f] per-step position error of one mode [...] of each target: metres ("distance") or smooth-L1 over x, y."""
-    if regression == "distance":
-        index = mode[..., None, None].expand(mode.shape + (1, displacement.shape[-1]))  # [..., 1, f]
-        return torch.gather(displacement, -2, index)[..., 0, :]
-    states = torch.gather(local_states, -3, mode[..., None, None, None].expand(mode.shape + (1,) + local_states.shape[-2:]))
-    return F.smooth_l1_loss(states[..., 0, :, :2], target[..., :2], reduction="none", beta=1.0).sum(-1)
+def _at_mode(per_mode: Tensor, mode: Tensor) -> Tensor:
+    """per_mode [..., K, f] at each target's mode [...]: [..., f]."""
+    return torch.gather(per_mode, -2, mode[..., None, None].expand(mode.shape + (1, per_mode.shape[-1])))[..., 0, :]
 
 
 def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor, valid: Tensor,
@@ -107,8 +103,8 @@ def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor
     last = torch.where(valid, steps, 0).amax(dim=-1)  # [...]
     final_error = torch.gather(displacement, -1, last[..., None, None].expand(displacement.shape[:-1] + (1,)))[..., 0]  # [..., K]
     closest = final_error.argmin(dim=-1)
-    best_states = torch.gather(local_states, -3, best[..., None, None, None].expand(best.shape + (1,) + local_states.shape[-2:]))[..., 0, :, :]
-    attribute_error = F.smooth_l1_loss(best_states[..., 2:], target[..., 2:], reduction="none", beta=1.0).sum(-1)  # [..., f]
+    smooth = F.smooth_l1_loss(local_states, target[..., None, :, :].expand_as(local_states), reduction="none", beta=1.0)  # [..., K, f, 5]
+    position_error = displacement if regression == "distance" else smooth[..., :2].sum(-1)  # [..., K, f]
     if temperature > 0:  # the errors are a target here, not something to shrink: ranking must not bend the trajectories
         ranking_target = torch.softmax(-final_error.detach() / temperature, dim=-1)  # [..., K]
     else:
@@ -116,9 +112,9 @@ def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor
     log_p = torch.log(probabilities.clamp(min=1e-12))
     top = probabilities.detach().argmax(dim=-1)  # [...]
     return {
-        "regression": _masked_mean(_position_error(local_states, displacement, target, best, regression), valid, dims=(-1,)),
-        "top1": _masked_mean(_position_error(local_states, displacement, target, top, regression), valid, dims=(-1,)),
-        "attributes": _masked_mean(attribute_error, valid, dims=(-1,)),
+        "regression": _masked_mean(_at_mode(position_error, best), valid, dims=(-1,)),
+        "top1": _masked_mean(_at_mode(position_error, top), valid, dims=(-1,)),
+        "attributes": _masked_mean(_at_mode(smooth[..., 2:].sum(-1), best), valid, dims=(-1,)),
         "ranking": -(ranking_target * log_p).sum(-1),
         "best": best,
         "closest": closest,
