@@ -11,7 +11,8 @@ import torch
 
 from conftest import NGSIM_TRAIN, NGSIM_VAL
 from macformer.model.dataset import Augmentation, SampleSet, build_cache, collate, repeated_indices, samples_of_scenario
-from macformer.model.train import Trainer, build_parser, model_config
+from macformer.model.train import CALIBRATION_STEPS, Trainer, build_parser, model_config
+from macformer.model import train as train_module
 from macformer.model.train import main as train_main
 
 COMMON = ["--data", str(NGSIM_TRAIN), "--val", str(NGSIM_VAL), "--targets", "scored", "--limit", "2", "--dim", "16",
@@ -122,6 +123,56 @@ def test_resume_restores_the_exact_state(cache, tmp_path):
     for key, value in a["state_dict"].items():
         torch.testing.assert_close(b["state_dict"][key], value, rtol=0, atol=0, msg=key)
     assert [r["total"] for r in _log(straight) if "total" in r][3:] == [r["total"] for r in _log(resumed) if "total" in r][3:]
+
+
+class FakeClock:
+    """time.perf_counter for the trainer: `tick` seconds more at every reading (after `slow_after` readings, `slow_tick`)."""
+
+    def __init__(self, tick: float, slow_after: int = 10**9, slow_tick: float = 0.0):
+        self.now, self.readings, self.tick, self.slow_after, self.slow_tick = 0.0, 0, tick, slow_after, slow_tick
+
+    def perf_counter(self) -> float:
+        self.readings += 1
+        self.now += self.tick if self.readings <= self.slow_after else self.slow_tick
+        return self.now
+
+
+def test_time_budget_cuts_the_schedule_and_a_resume_keeps_the_cut(cache, tmp_path, monkeypatch):
+    """A schedule of 100,000 epochs under a 6 s budget: timed over the first steps, cut to what fits, decayed to its end."""
+    run = tmp_path / "run"
+    args = COMMON + ["--cache", str(cache), "--epochs", "100000", "--out", str(run), "--save-every", "1000"]
+    monkeypatch.setattr(train_module, "time", FakeClock(0.1))  # two readings a step (budget and log): 0.2 s a step
+    train_main(args + ["--time-budget", "0.1"])
+    log = _log(run)
+    cut = [row for row in log if "time_budget" in row]
+    assert [row["step"] for row in cut] == [CALIBRATION_STEPS + 1]
+    assert cut[0]["time_budget"]["seconds_per_step"] == pytest.approx(0.2)
+    fitted = cut[0]["time_budget"]["schedule_steps"]
+    planned = 100000 * len(SampleSet.load(cache / "train")) // 4
+    # 6 s less the calibration's ~2.2 s, less the 10 % reserve, at 0.2 s a step
+    assert fitted == pytest.approx(CALIBRATION_STEPS + 1 + (6 - 2.2) * 0.9 / 0.2, abs=2) and fitted < planned
+    checkpoint = torch.load(run / "last.pt", weights_only=True)
+    assert checkpoint["fitted_schedule_steps"] == checkpoint["step"] == fitted
+    assert [row for row in log if "total" in row][-1]["lr"] == pytest.approx(0.01 * 1e-3)  # the cosine ran to its end
+    assert "validation" in log[-1] and log[-1]["step"] == fitted
+    # A resume keeps the cut schedule (no --time-budget needed); a fresh run has the arguments' schedule.
+    config = model_config(build_parser().parse_args(args))
+    train_set, val_set = SampleSet.load(cache / "train"), SampleSet.load(cache / "val")
+    resumed = Trainer(build_parser().parse_args(args + ["--resume"]), config, train_set, val_set, rank=0, world=1)
+    assert resumed.schedule_steps == resumed.total_steps == fitted == resumed.step
+    assert Trainer(build_parser().parse_args(args), config, train_set, val_set, rank=0, world=1).schedule_steps == planned
+
+
+def test_time_budget_stops_a_run_that_slows_down(cache, tmp_path, monkeypatch):
+    """Steps 10x slower after the calibration: the run stops when the budget is spent, validated and saved."""
+    run = tmp_path / "run"
+    monkeypatch.setattr(train_module, "time", FakeClock(0.1, slow_after=2 * (CALIBRATION_STEPS + 2), slow_tick=1.0))
+    train_main(COMMON + ["--cache", str(cache), "--epochs", "100000", "--out", str(run), "--time-budget", "0.1"])
+    log = _log(run)
+    fitted = next(row["time_budget"]["schedule_steps"] for row in log if "time_budget" in row)
+    checkpoint = torch.load(run / "last.pt", weights_only=True)
+    assert CALIBRATION_STEPS + 1 < checkpoint["step"] < fitted
+    assert "validation" in log[-1] and log[-1]["step"] == checkpoint["step"]
 
 
 def test_ddp_with_two_processes_matches_one_process(cache, tmp_path):
