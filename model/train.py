@@ -313,6 +313,12 @@ class Trainer:
         torch.set_rng_state(checkpoint["torch_rng"])
 
 
+def build_caches(args, cache: Path) -> None:
+    """The training and validation caches of a parsed command line (kept if they exist with the same settings)."""
+    build_cache(args.data, cache / "train", args.protocol, args.targets, args.cache_workers, args.limit, args.exclude_split)
+    build_cache(args.val, cache / "val", args.protocol, "focal", args.cache_workers)
+
+
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     config = model_config(args)  # argument errors before the caches, which can take minutes to build
@@ -327,8 +333,7 @@ def main(argv: list[str] | None = None) -> None:
         args.device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
     cache = Path(args.cache or Path(args.out) / "cache")
     if rank == 0:  # one process builds the caches; the others wait
-        build_cache(args.data, cache / "train", args.protocol, args.targets, args.cache_workers, args.limit, args.exclude_split)
-        build_cache(args.val, cache / "val", args.protocol, "focal", args.cache_workers)
+        build_caches(args, cache)
     if world > 1:
         dist.barrier()
     try:
