@@ -247,7 +247,7 @@ class Trainer:
                 elapsed = time.perf_counter() - started
                 if first_step_done is None:
                     first_step_done = elapsed  # the first step carries one-off costs (allocator, kernels); not timed
-                if first_step == 0 and self.step == CALIBRATION_STEPS + 1:
+                if self.fitted_schedule_steps is None and self.step == first_step + CALIBRATION_STEPS + 1:
                     budget = self._fit_schedule((elapsed - first_step_done) / CALIBRATION_STEPS, 60 * self.args.time_budget - elapsed)
                     bar.total = self.total_steps
                     if log:
@@ -281,8 +281,8 @@ class Trainer:
     def _fit_schedule(self, seconds_per_step: float, seconds_left: float) -> dict:
         """Cut the LR schedule (and the run) to the steps that fit in `seconds_left` at `seconds_per_step`.
 
-        Called once, inside the warm-up for the usual --warmup-steps, so the learning rates already
-        used do not depend on the cut."""
+        Called once per run (a resume keeps the cut), inside the warm-up for the usual --warmup-steps,
+        so the learning rates already used do not depend on the cut."""
         fitting = self.step + int(seconds_left * (1 - BUDGET_RESERVE) / max(seconds_per_step, 1e-9))
         self.schedule_steps = self.fitted_schedule_steps = max(self.step + 1, min(self.schedule_steps, fitting))
         self.total_steps = min(self.total_steps, self.schedule_steps)
