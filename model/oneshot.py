@@ -3,13 +3,13 @@
 Here, on the machine with the data (SUMO scenarios are generated here: the GPU image has no SUMO):
 
     python -m macformer.model.oneshot pack --data ../shared/data/ngsim/train data/sumo-train-sl13 data/sumo-train-sl14 \\
-        --limit 0 1200 1200 --exclude-split us101-heldout --val data/sumo-val-sl --val-limit 200 --out .oneshot
+        --limit 0 950 950 --exclude-split us101-heldout --val data/sumo-val-sl --val-limit 200 --out .oneshot
 
 `pack` writes one .tar.xz per folder (the first N scenarios of each; 0: all), the wheels of the
 package's dependencies that the GPU image lacks (pydantic, for Python 3.12 on x86-64 Linux; the
 image has torch, numpy, pyarrow and tqdm) and a manifest, and refuses a bundle over --budget-mib.
-Add `/.oneshot/` to .git/info/exclude and carry `.oneshot`. There, from the repository root, in
-one run of about 9 minutes (what follows `--` goes to `macformer train` as it is):
+git ignores `.oneshot`: carry it. There, from the repository root, in one run of about 9 minutes
+(what follows `--` goes to `macformer train` as it is):
 
     python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tmp/site .oneshot/wheels/*.whl . \\
       && PYTHONPATH=/tmp/site python3 -m macformer.model.oneshot run --bundle .oneshot --minutes 8 --out $OUT -- \\
@@ -64,6 +64,8 @@ def pack(data: list[Path], limits: list[int], val: Path, val_limit: int | None, 
     """Write the bundle `run` reads; returns its manifest."""
     if len(limits) != len(data):
         raise ValueError(f"--limit: give one count per --data folder ({len(data)}), got {len(limits)}")
+    if out.exists() and any(out.iterdir()):  # `run` would unpack a mix of two bundles
+        raise ValueError(f"--out {out} is not empty: remove it or give another folder")
     out.mkdir(parents=True, exist_ok=True)
     manifest = {"version": BUNDLE_VERSION, "data": [], "val": None, "wheels": []}
     for index, (root, limit) in enumerate(zip(data, limits)):
@@ -95,8 +97,8 @@ def run(bundle: Path, out: Path, minutes: float, train_arguments: list[str], wor
     manifest = json.loads((bundle / "manifest.json").read_text())
     if manifest.get("version") != BUNDLE_VERSION:
         raise ValueError(f"{bundle}: bundle version {manifest.get('version')}, this code reads {BUNDLE_VERSION}: pack it again")
-    for archive in sorted(bundle.glob("*.tar.xz")):
-        with tarfile.open(archive) as tar:
+    for entry in [*manifest["data"], manifest["val"]]:
+        with tarfile.open(bundle / f"{entry['folder']}.tar.xz") as tar:
             tar.extractall(work, filter="data")
     run_folder = out / "run"
     command = ["--data", *(str(work / entry["folder"]) for entry in manifest["data"]), "--val", str(work / "val"),

@@ -31,11 +31,15 @@ def test_pack_writes_the_first_scenarios_of_each_folder(bundle):
     assert 0 < manifest["mib"] < 5
 
 
-def test_pack_refuses_a_bundle_over_its_budget_and_limits_that_do_not_match(tmp_path):
+def test_pack_refuses_a_bundle_over_its_budget_a_used_folder_and_limits_that_do_not_match(tmp_path):
     with pytest.raises(ValueError, match="over --budget-mib 0.001"):
         oneshot.pack([NGSIM_TRAIN], [1], NGSIM_VAL, 1, tmp_path / "big", budget_mib=0.001, wheels=())
     with pytest.raises(ValueError, match="one count per --data folder"):
         oneshot.pack([NGSIM_TRAIN], [1, 1], NGSIM_VAL, 1, tmp_path / "other", budget_mib=5, wheels=())
+    (tmp_path / "used").mkdir()
+    (tmp_path / "used" / "manifest.json").write_text("{}")
+    with pytest.raises(ValueError, match="is not empty"):
+        oneshot.pack([NGSIM_TRAIN], [1], NGSIM_VAL, 1, tmp_path / "used", budget_mib=5, wheels=())
 
 
 def test_wheels_are_the_installed_versions_for_the_gpu_images_python(tmp_path, monkeypatch):
