@@ -322,6 +322,8 @@ def build_caches(args, cache: Path) -> None:
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     config = model_config(args)  # argument errors before the caches, which can take minutes to build
+    if args.time_budget is not None and args.time_budget <= 0:
+        raise SystemExit(f"error: --time-budget must be a positive number of minutes, got {args.time_budget}")
     if args.trainable == "ranking_head" and not args.init:
         raise SystemExit("--trainable ranking_head re-trains the ranking of a trained model: give it --init CHECKPOINT")
     if args.threads:

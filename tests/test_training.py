@@ -173,6 +173,8 @@ def test_time_budget_stops_a_run_that_slows_down(cache, tmp_path, monkeypatch):
     checkpoint = torch.load(run / "last.pt", weights_only=True)
     assert CALIBRATION_STEPS + 1 < checkpoint["step"] < fitted
     assert "validation" in log[-1] and log[-1]["step"] == checkpoint["step"]
+    with pytest.raises(SystemExit, match="--time-budget must be a positive number of minutes, got 0.0"):
+        train_main(COMMON + ["--cache", str(cache), "--out", str(tmp_path / "none"), "--time-budget", "0"])
 
 
 def test_ddp_with_two_processes_matches_one_process(cache, tmp_path):
