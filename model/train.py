@@ -171,8 +171,7 @@ class Trainer:
         self.steps_per_epoch = len(self.epoch_indices) // args.batch_size
         if self.steps_per_epoch == 0:
             raise SystemExit(f"--batch-size {args.batch_size} is larger than the {len(self.epoch_indices)} training samples")
-        self.schedule_steps = max(1, int(self.steps_per_epoch * args.epochs))  # the LR schedule spans all epochs
-        self.total_steps = min(self.schedule_steps, args.max_steps) if args.max_steps else self.schedule_steps
+        self._set_schedule(max(1, int(self.steps_per_epoch * args.epochs)))  # the LR schedule spans all epochs
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
         self.step, self.best = 0, math.inf
         self.fitted_schedule_steps = None  # set by --time-budget, kept in checkpoints so a resume keeps the cut
@@ -181,6 +180,11 @@ class Trainer:
         self.ddp = torch.nn.parallel.DistributedDataParallel(self.model) if world > 1 else None
         if args.resume:
             self._resume(self.out / "last.pt")
+
+    def _set_schedule(self, steps: int) -> None:
+        """The LR schedule's length in steps, and the run's (--max-steps may end it sooner)."""
+        self.schedule_steps = steps
+        self.total_steps = min(steps, self.args.max_steps) if self.args.max_steps else steps
 
     def _lr_factor(self, step: int) -> float:
         warmup = max(1, self.args.warmup_steps)
@@ -284,8 +288,8 @@ class Trainer:
         Called once per run (a resume keeps the cut), inside the warm-up for the usual --warmup-steps,
         so the learning rates already used do not depend on the cut."""
         fitting = self.step + int(seconds_left * (1 - BUDGET_RESERVE) / max(seconds_per_step, 1e-9))
-        self.schedule_steps = self.fitted_schedule_steps = max(self.step + 1, min(self.schedule_steps, fitting))
-        self.total_steps = min(self.total_steps, self.schedule_steps)
+        self.fitted_schedule_steps = max(self.step + 1, min(self.schedule_steps, fitting))
+        self._set_schedule(self.fitted_schedule_steps)
         return {"seconds_per_step": seconds_per_step, "seconds_left": seconds_left, "schedule_steps": self.schedule_steps}
 
     def _global_mean(self, terms: dict) -> dict[str, float]:
@@ -308,8 +312,8 @@ class Trainer:
         self.scheduler.load_state_dict(checkpoint["scheduler"])
         self.step, self.best = checkpoint["step"], checkpoint["best"]
         if checkpoint.get("fitted_schedule_steps"):  # a --time-budget run keeps its cut schedule
-            self.schedule_steps = self.fitted_schedule_steps = checkpoint["fitted_schedule_steps"]
-            self.total_steps = min(self.schedule_steps, self.args.max_steps) if self.args.max_steps else self.schedule_steps
+            self.fitted_schedule_steps = checkpoint["fitted_schedule_steps"]
+            self._set_schedule(self.fitted_schedule_steps)
         torch.set_rng_state(checkpoint["torch_rng"])
 
 
