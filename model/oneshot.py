@@ -96,7 +96,7 @@ def run(bundle: Path, out: Path, minutes: float, train_arguments: list[str], wor
     started = time.monotonic()
     manifest = json.loads((bundle / "manifest.json").read_text())
     if manifest.get("version") != BUNDLE_VERSION:
-        raise ValueError(f"{bundle}: bundle version {manifest.get('version')}, this code reads {BUNDLE_VERSION}: pack it again")
+        raise SystemExit(f"error: {bundle}: bundle version {manifest.get('version')}, this code reads {BUNDLE_VERSION}: pack it again")
     for entry in [*manifest["data"], manifest["val"]]:
         with tarfile.open(bundle / f"{entry['folder']}.tar.xz") as tar:
             tar.extractall(work, filter="data")

@@ -61,6 +61,11 @@ def test_run_unpacks_caches_and_trains_within_the_minutes(bundle, tmp_path):
     assert args["device"] == "cpu" and args["dim"] == 16  # the arguments given override the GPU defaults
     assert 0 < args["time_budget"] < 4  # 5 minutes less the unpacking, the caching and the loading reserve
     assert len(args["data"]) == 1 and (tmp_path / "work" / "data0-train").is_dir()
+    stale = tmp_path / "stale"
+    stale.mkdir()
+    (stale / "manifest.json").write_text(json.dumps({"version": 0}))
+    with pytest.raises(SystemExit, match="bundle version 0, this code reads 1: pack it again"):
+        oneshot.main(["run", "--bundle", str(stale), "--out", str(tmp_path / "stale-out"), "--work", str(tmp_path / "w0")])
     with pytest.raises(SystemExit, match="took the whole --minutes"):
         oneshot.main(["run", "--bundle", str(out), "--out", str(tmp_path / "late"), "--minutes", "0.5", "--work",
                       str(tmp_path / "work2"), "--", *TRAIN])
