@@ -6,7 +6,8 @@ For every vehicle present at all steps of a window (the scored agents' rule), at
 protocol's prediction time: its distance to the nearest vehicle lane's centerline (lateral
 placement), whether it stands and, if it stands, whether it starts within the future
 (queues at signals release, parked cars stay), how much its speed changes over the future (stop and go),
-the spread of its acceleration, the high-frequency jitter of its positions (tracker
+the spread of its acceleration, the share of moving vehicles that cruise (keep their speed
+within 1 m/s) in each speed band, the high-frequency jitter of its positions (tracker
 noise, from the 4th difference of the positions) and constant velocity's 3 s error split
 into along-track and cross-track parts. Writes benchmarks/results/realism.json. Used to
 make the SUMO generator's traffic look like real traffic (compare against the real
@@ -32,6 +33,8 @@ VEHICLE_TYPES = ("vehicle", "bus")
 STANDING_SPEED_MPS = 0.5
 STARTED_M = 1.0  # a standing vehicle "starts" when it covers this much within the future
 MOVING_SPEED_MPS = 2.0  # lateral placement is measured on moving vehicles only (standing ones wait anywhere)
+CRUISING_MPS = 1.0  # a moving vehicle "cruises" when its speed changes by less than this over the future
+SPEED_BANDS_MPS = ((2.0, 5.0), (5.0, 8.0), (8.0, 11.0), (11.0, 14.0), (14.0, float("inf")))
 
 
 def centerline_segments(lane_map: LaneMap) -> np.ndarray:
@@ -93,6 +96,10 @@ def summarize(stats: dict[str, np.ndarray]) -> dict:
             return {"p50": None, "p90": None}
         return {"p50": float(np.median(values)), "p90": float(np.quantile(values, 0.9))}
 
+    def cruising(low: float, high: float) -> float | None:
+        band = (stats["speed_mps"] >= low) & (stats["speed_mps"] < high)
+        return float(np.mean(stats["speed_change_mps"][band] < CRUISING_MPS)) if band.any() else None
+
     return {
         "agents": int(len(stats["speed_mps"])),
         "standing_share": float(np.mean(standing)) if len(moving) else None,
@@ -101,6 +108,7 @@ def summarize(stats: dict[str, np.ndarray]) -> dict:
         "lateral_offset_moving_m": quantiles(lateral),
         "speed_change_3s_mps": quantiles(stats["speed_change_mps"]),
         "accel_std_mps2": quantiles(stats["accel_std_mps2"]),
+        "cruising_share_by_speed": {f"{low:g}-{high:g}": cruising(low, high) for low, high in SPEED_BANDS_MPS},
         "jitter_m": quantiles(stats["jitter_m"]),
         "cv_error_along_3s_m": quantiles(stats["cv_along_m"]),
         "cv_error_cross_3s_m": quantiles(stats["cv_cross_m"]),
@@ -125,7 +133,7 @@ def main(argv: list[str] | None = None) -> None:
                                                                    args.exclude_split))
     write_report(report, args.json)
     header = ["set", "agents", "standing", "of them start", "lateral p50/p90", "speed change p50/p90", "accel std p50",
-              "jitter p50", "cv along/cross p50"]
+              "jitter p50", "cv along/cross p50", "cruising by speed " + " ".join(f"{lo:g}-{hi:g}" for lo, hi in SPEED_BANDS_MPS)]
     print(" | ".join(header))
     for name, s in report["sets"].items():
         lateral, change, along, cross = (s[k] for k in ("lateral_offset_moving_m", "speed_change_3s_mps", "cv_error_along_3s_m",
@@ -133,7 +141,8 @@ def main(argv: list[str] | None = None) -> None:
         starts = "-" if s["standing_that_start_share"] is None else f"{s['standing_that_start_share']:.3f}"
         print(f"{name} | {s['agents']} | {s['standing_share']:.3f} | {starts} | {lateral['p50']:.2f}/{lateral['p90']:.2f} | "
               f"{change['p50']:.2f}/{change['p90']:.2f} | {s['accel_std_mps2']['p50']:.2f} | {s['jitter_m']['p50']:.3f} | "
-              f"{along['p50']:.2f}/{cross['p50']:.2f}")
+              f"{along['p50']:.2f}/{cross['p50']:.2f} | "
+              + " ".join("-" if c is None else f"{c:.2f}" for c in s["cruising_share_by_speed"].values()))
 
 
 if __name__ == "__main__":

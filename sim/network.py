@@ -23,6 +23,10 @@ NETWORK_KINDS = ("rand", "grid", "spider")
 CURVE_MIN_LENGTH_M = 80.0
 CURVE_POINTS = 12
 GREEN_STRETCH = (1.0, 2.0)  # range of the per-network factor on netgenerate's green phase durations
+# Range of the per-network speed limit, m/s (30-60 km/h: urban limits in Europe and the US). With one
+# limit everywhere (netgenerate's 13.89 m/s) every car cruised near it and was only ever at 5-11 m/s
+# while speeding up or braking (benchmarks/README.md, training-data realism: cruising share by speed).
+SPEED_LIMIT_MPS = (8.3, 16.7)
 
 
 @dataclass(frozen=True)
@@ -31,6 +35,7 @@ class NetworkSpec:
     seed: int
     lanes: int
     turn_lanes: int
+    speed_limit_mps: float
     options: tuple[str, ...]
 
 
@@ -47,7 +52,8 @@ def random_spec(rng: np.random.Generator) -> NetworkSpec:
         arms = int(rng.integers(4, 8))
         options = ("--spider", "--spider.arm-number", str(arms), "--spider.circle-number", str(int(rng.integers(2, 5))),
                    "--spider.space-radius", str(int(rng.integers(80, 160))), *(("--spider.omit-center",) if arms >= 6 else ()))
-    return NetworkSpec(kind, int(rng.integers(1 << 30)), int(rng.integers(1, 4)), int(rng.integers(0, 2)), options)
+    return NetworkSpec(kind, int(rng.integers(1 << 30)), int(rng.integers(1, 4)), int(rng.integers(0, 2)),
+                       round(float(rng.uniform(*SPEED_LIMIT_MPS)), 2), options)
 
 
 def build_network(spec: NetworkSpec, rng: np.random.Generator, workdir: Path) -> Path:
@@ -55,8 +61,9 @@ def build_network(spec: NetworkSpec, rng: np.random.Generator, workdir: Path) ->
     workdir = workdir.resolve()
     raw = workdir / "raw.net.xml"
     run([binary("netgenerate"), *spec.options, "--seed", str(spec.seed), "--tls.guess", "--turn-lanes", str(spec.turn_lanes),
-         "--default.lanenumber", str(spec.lanes), "--sidewalks.guess", "--junctions.internal-link-detail", "8",
-         "--no-turnarounds", "true", "-o", str(raw)], workdir)
+         "--default.lanenumber", str(spec.lanes), "--default.speed", str(spec.speed_limit_mps), "--sidewalks.guess",
+         "--sidewalks.guess.max-speed", str(SPEED_LIMIT_MPS[1] + 1.0),  # its default (13.89 m/s) left faster networks bare
+         "--junctions.internal-link-detail", "8", "--no-turnarounds", "true", "-o", str(raw)], workdir)
     run([binary("netconvert"), "--sumo-net-file", str(raw), "--plain-output-prefix", str(workdir / "plain")], workdir)
     _curve_edges(workdir / "plain.edg.xml", workdir / "plain.nod.xml", rng)
     _randomise_tls_plans(workdir / "plain.tll.xml", rng)

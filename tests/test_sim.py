@@ -16,7 +16,7 @@ from macformer.benchmarks.realism import agent_statistics, centerline_segments, 
 from macformer.data import AV1, iter_scenario_dirs, read_scenario  # noqa: E402
 from macformer.sim.convert import front_to_centre, lane_map_from_net, tracks_from_fcd, yaw_from_sumo_angle  # noqa: E402
 from macformer.sim.generate import generate  # noqa: E402
-from macformer.sim.network import GREEN_STRETCH, _randomise_tls_plans, build_network, random_spec  # noqa: E402
+from macformer.sim.network import GREEN_STRETCH, SPEED_LIMIT_MPS, _randomise_tls_plans, build_network, random_spec  # noqa: E402
 from macformer.sim.traffic import random_traffic, simulate  # noqa: E402
 
 
@@ -71,6 +71,30 @@ def test_drivers_are_not_glued_to_the_centreline(dataset):
     out, _ = dataset
     lateral = summarize(agent_statistics(out, AV1.history, AV1.future, limit=8))["lateral_offset_moving_m"]
     assert 0.05 < lateral["p50"] < 0.5, lateral  # 0.01 m without lcSigma
+
+
+def test_each_network_has_its_own_speed_limit_on_every_road_lane(tmp_path):
+    """Cars cruise at many speeds, not all near netgenerate's one default (13.89 m/s); sidewalks stay on fast networks."""
+    import sumolib
+
+    limits = [random_spec(np.random.default_rng(seed)).speed_limit_mps for seed in range(40)]
+    assert all(SPEED_LIMIT_MPS[0] <= v <= SPEED_LIMIT_MPS[1] for v in limits) and np.std(limits) > 1.5
+    seed = int(np.argmax(limits))  # the fastest of them: netgenerate's sidewalk guess stops at 13.89 m/s by default
+    assert limits[seed] > 13.89
+    rng = np.random.default_rng(seed)
+    spec = random_spec(rng)
+    net = sumolib.net.readNet(str(build_network(spec, rng, tmp_path)))
+    road = [lane for edge in net.getEdges() for lane in edge.getLanes() if lane.allows("passenger")]
+    assert road and all(lane.getSpeed() == pytest.approx(spec.speed_limit_mps, abs=0.01) for lane in road)
+    assert any(lane.allows("pedestrian") and not lane.allows("passenger") for edge in net.getEdges() for lane in edge.getLanes())
+
+
+def test_cruising_share_by_speed_band():
+    stats = {key: np.zeros(4) for key in ("lateral_m", "travel_m", "accel_std_mps2", "jitter_m", "cv_along_m", "cv_cross_m")}
+    stats["speed_mps"] = np.array([0.0, 9.0, 10.0, 12.0])  # one standing, two at 8-11 m/s, one at 11-14
+    stats["speed_change_mps"] = np.array([0.0, 0.5, 3.0, 0.2])  # of the two at 8-11, one keeps its speed
+    cruising = summarize(stats)["cruising_share_by_speed"]
+    assert cruising == {"2-5": None, "5-8": None, "8-11": 0.5, "11-14": 1.0, "14-inf": None}
 
 
 def test_same_seed_gives_byte_identical_files_whatever_the_workers(dataset, tmp_path):
