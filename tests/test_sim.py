@@ -161,19 +161,22 @@ def test_vehicle_centres_sit_half_a_length_behind_sumos_front_position(simulatio
     net = sumolib.net.readNet(str(net_path), withInternal=True)
     tracks = tracks_from_fcd(vehicles, persons, traffic.lengths)
     rows = pq.read_table(vehicles).to_pydict()
-    index = {track_id: i for i, track_id in enumerate(tracks.ids)}
+    pieces: dict[str, list[int]] = {}  # SUMO id -> its tracks (a teleport starts a new piece, "<id>#1")
+    for i, track_id in enumerate(tracks.ids):
+        pieces.setdefault(track_id.split("#")[0], []).append(i)
     checked = 0
     for k in range(0, len(rows["vehicle_id"]), 37):
         lane = net.getLane(rows["vehicle_lane"][k])
         shape = np.array(lane.getShape())
-        if len(shape) != 2 or lane.getEdge().getFunction() == "internal" or rows["vehicle_id"][k] not in index:
+        if len(shape) != 2 or lane.getEdge().getFunction() == "internal" or rows["vehicle_id"][k] not in pieces:
             continue
         length = traffic.lengths[rows["vehicle_type"][k]]
         front = rows["vehicle_pos"][k]
         if front < length + 1 or front > lane.getLength() - 1:
             continue  # the centre would lie on the previous lane
         step = round(rows["timestep_time"][k] / 0.1)
-        centre = tracks.position[index[rows["vehicle_id"][k]], step]
+        track = next(i for i in pieces[rows["vehicle_id"][k]] if tracks.valid[i, step])
+        centre = tracks.position[track, step]
         direction = (shape[1] - shape[0]) / np.linalg.norm(shape[1] - shape[0])
         along = float((centre - shape[0]) @ direction) * lane.getLength() / np.linalg.norm(shape[1] - shape[0])
         yaw = yaw_from_sumo_angle(rows["vehicle_angle"][k])
