@@ -7,7 +7,8 @@ Here, on the machine with the data (SUMO scenarios are generated here: the GPU i
 
 `pack` writes one .tar.xz per folder (the first N scenarios of each; 0: all), the wheels of the
 package's dependencies that the GPU image lacks (pydantic, for Python 3.12 on x86-64 Linux; the
-image has torch, numpy, pyarrow and tqdm) and a manifest, and refuses a bundle over --budget-mib.
+image has torch, numpy, pyarrow and tqdm) and a manifest; a bundle over --budget-mib stops at the
+folder that passed it and is removed.
 git ignores `.oneshot`: carry it. There, from the repository root, in one run of about 9 minutes
 (what follows `--` goes to `macformer train` as it is):
 
@@ -27,6 +28,7 @@ import argparse
 import importlib.metadata
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tarfile
@@ -59,6 +61,16 @@ def _download_wheels(names: tuple[str, ...], folder: Path) -> None:
                     "--implementation", "cp", *platforms, "-d", str(folder), *pins], check=True)
 
 
+def _check_budget(out: Path, budget_mib: float, last: str) -> float:
+    """The size of what is in `out` so far, in MiB; over the budget, `out` is removed (pack made it or found it empty)."""
+    size_mib = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) / 2**20
+    if size_mib > budget_mib:
+        shutil.rmtree(out)
+        raise ValueError(f"the bundle is {size_mib:.1f} MiB after {last}, over --budget-mib {budget_mib}: lower --limit "
+                         f"({out} was removed, so the same command can run again)")
+    return size_mib
+
+
 def pack(data: list[Path], limits: list[int], val: Path, val_limit: int | None, out: Path, budget_mib: float,
          exclude_split: str | None = None, wheels: tuple[str, ...] = DEVICE_MISSING) -> dict:
     """Write the bundle `run` reads; returns its manifest."""
@@ -72,6 +84,7 @@ def pack(data: list[Path], limits: list[int], val: Path, val_limit: int | None, 
         paths = scenario_paths([root], limit or None, exclude_split=exclude_split)
         name = f"data{index}-{root.name}"
         _archive(paths, out / f"{name}.tar.xz", name)
+        _check_budget(out, budget_mib, f"{root}'s {len(paths)} scenarios")  # stop at once, not after every archive
         manifest["data"].append({"folder": name, "source": str(root), "scenarios": len(paths)})
     paths = scenario_paths([val], val_limit)
     _archive(paths, out / "val.tar.xz", "val")
@@ -79,10 +92,7 @@ def pack(data: list[Path], limits: list[int], val: Path, val_limit: int | None, 
     if wheels:
         _download_wheels(wheels, out / "wheels")
         manifest["wheels"] = sorted(p.name for p in (out / "wheels").glob("*.whl"))
-    size_mib = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) / 2**20
-    manifest["mib"] = round(size_mib, 2)
-    if size_mib > budget_mib:
-        raise ValueError(f"the bundle in {out} is {size_mib:.1f} MiB, over --budget-mib {budget_mib}: lower --limit")
+    manifest["mib"] = round(_check_budget(out, budget_mib, "the validation set and the wheels"), 2)
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
 

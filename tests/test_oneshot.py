@@ -32,8 +32,10 @@ def test_pack_writes_the_first_scenarios_of_each_folder(bundle):
 
 
 def test_pack_refuses_a_bundle_over_its_budget_a_used_folder_and_limits_that_do_not_match(tmp_path):
-    with pytest.raises(ValueError, match="over --budget-mib 0.001"):
-        oneshot.pack([NGSIM_TRAIN], [1], NGSIM_VAL, 1, tmp_path / "big", budget_mib=0.001, wheels=())
+    with pytest.raises(ValueError, match="after .*train's 1 scenarios, over --budget-mib 0.001"):  # at the first folder
+        oneshot.pack([NGSIM_TRAIN, NGSIM_VAL], [1, 1], NGSIM_VAL, 1, tmp_path / "big", budget_mib=0.001, wheels=())
+    assert not (tmp_path / "big").exists()  # nothing half-written is left to refuse the next try
+    assert oneshot.pack([NGSIM_TRAIN], [1], NGSIM_VAL, 1, tmp_path / "big", budget_mib=5, wheels=())["mib"] < 5
     with pytest.raises(ValueError, match="one count per --data folder"):
         oneshot.pack([NGSIM_TRAIN], [1, 1], NGSIM_VAL, 1, tmp_path / "other", budget_mib=5, wheels=())
     (tmp_path / "used").mkdir()
