@@ -150,7 +150,7 @@ def tracks_from_fcd(vehicle_fcd, person_fcd, lengths: dict) -> SimTracks:
     """Dense tracks from SUMO's parquet floating-car data (vehicles and persons)."""
     parts = [_rows(pq.read_table(vehicle_fcd), "vehicle", lengths)]
     persons = pq.read_table(person_fcd)
-    if persons.num_rows:
+    if "person_id" in persons.column_names:  # without pedestrians (a freeway) SUMO writes time steps only
         parts.append(_rows(persons, "person", None))
     rows = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     order = np.lexsort((rows["step"], rows["id"]))

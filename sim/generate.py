@@ -21,10 +21,10 @@ from tqdm import tqdm
 from macformer.data.av2 import write_scenario
 from macformer.data.protocol import Protocol
 from macformer.sim.convert import lane_map_from_net, tracks_from_fcd
-from macformer.sim.network import build_network, random_spec
+from macformer.sim.network import NETWORK_KINDS, build_network, random_spec
 from macformer.sim.tools import SimulatorCrash
 from macformer.sim.traffic import random_traffic, simulate
-from macformer.sim.windows import WARMUP_S, lane_boxes, choose_windows, window_scenario
+from macformer.sim.windows import FREEWAY_WARMUP_S, WARMUP_S, lane_boxes, choose_windows, window_scenario
 
 WINDOWS_PER_SIMULATION = 200
 
@@ -40,9 +40,9 @@ class SimulationResult:
     crashed: bool = False
 
 
-def simulation_seconds(protocol: Protocol) -> float:
+def simulation_seconds(protocol: Protocol, warmup_s: float = WARMUP_S) -> float:
     """Long enough for the window quota: warm-up plus a few window lengths of traffic."""
-    return WARMUP_S + max(150.0, 12 * protocol.num_timesteps * 0.1)
+    return warmup_s + max(150.0, 12 * protocol.num_timesteps * 0.1)
 
 
 def _children_cpu_seconds() -> float:
@@ -57,7 +57,9 @@ def run_simulation(index: int, seed: int, quota: int, protocol: Protocol, out: P
         workdir = Path(tmp)
         spec = random_spec(rng)
         net = build_network(spec, rng, workdir)
-        traffic = random_traffic(rng, simulation_seconds(protocol))
+        freeway = spec.kind == "freeway"
+        warmup_s = FREEWAY_WARMUP_S if freeway else WARMUP_S
+        traffic = random_traffic(rng, simulation_seconds(protocol, warmup_s), freeway=freeway)
         try:
             vehicles, persons = simulate(net, traffic, workdir)
         except SimulatorCrash as crash:
@@ -68,7 +70,7 @@ def run_simulation(index: int, seed: int, quota: int, protocol: Protocol, out: P
             return SimulationResult(index, 0, 0, 0, cpu, spec.kind, crashed=True)
         lane_map, _ = lane_map_from_net(net)
         tracks = tracks_from_fcd(vehicles, persons, traffic.lengths)
-    windows = choose_windows(tracks, protocol, quota, rng)
+    windows = choose_windows(tracks, protocol, quota, rng, warmup_s)
     boxes = lane_boxes(lane_map)
     agents = 0
     for number, window in enumerate(windows):
@@ -113,7 +115,7 @@ def generate(out: Path, scenarios: int, seed: int, protocol: Protocol, workers: 
         "seed": seed,
         "agents_per_scenario": sum(r.agents for r in results) / max(total, 1),
         "turning_share": sum(r.turning for r in results) / max(total, 1),
-        "networks": {kind: sum(r.network == kind for r in results) for kind in ("rand", "grid", "spider")},
+        "networks": {kind: sum(r.network == kind for r in results) for kind in NETWORK_KINDS},
         "crashed_simulations": sum(r.crashed for r in results),
         "cpu_seconds": cpu,
         "wall_seconds": time.perf_counter() - wall,

@@ -1,4 +1,5 @@
-"""Random road networks with netgenerate, curved edges, randomised traffic-light plans.
+"""Random road networks: urban ones with netgenerate, freeways with on- and off-ramps; curved edges,
+randomised traffic-light plans.
 
 netgenerate makes straight edges and traffic lights whose plans all start together, with
 one 90 s cycle everywhere. We export the network as plain XML, give long edges a smooth
@@ -7,6 +8,12 @@ stretch each network's green phases by one random factor (cycles of 90 to 160 s,
 urban arterials: queues wait longer at red, so more vehicles stand and fewer of the standing
 ones start within a 3 s future), shift every traffic light's offset at random, and rebuild
 with netconvert.
+
+A freeway (a share of the simulations) is a one-way main line of 3-5 lanes with an on-ramp
+and, further on, an off-ramp where one or two lanes end: the bottleneck at which dense
+traffic queues and goes stop-and-go, as in the real US-101 recordings. It is written as plain
+XML; netconvert's ramp guess adds the on-ramp's acceleration lane. The real freeway
+recordings are 46 training windows, and urban SUMO traffic is never at freeway speeds.
 """
 
 from __future__ import annotations
@@ -19,7 +26,11 @@ import numpy as np
 
 from macformer.sim.tools import binary, run
 
-NETWORK_KINDS = ("rand", "grid", "spider")
+URBAN_KINDS = ("rand", "grid", "spider")  # netgenerate's network types
+NETWORK_KINDS = (*URBAN_KINDS, "freeway")
+FREEWAY_SHARE = 0.2  # of the simulations
+FREEWAY_SPEED_LIMIT_MPS = (24.6, 31.3)  # 55-70 mph; ramps get RAMP_SPEED_MPS
+RAMP_SPEED_MPS = 16.7
 CURVE_MIN_LENGTH_M = 80.0
 CURVE_POINTS = 12
 GREEN_STRETCH = (1.0, 2.0)  # range of the per-network factor on netgenerate's green phase durations
@@ -40,7 +51,10 @@ class NetworkSpec:
 
 
 def random_spec(rng: np.random.Generator) -> NetworkSpec:
-    kind = NETWORK_KINDS[int(rng.integers(len(NETWORK_KINDS)))]
+    if rng.random() < FREEWAY_SHARE:
+        return NetworkSpec("freeway", int(rng.integers(1 << 30)), int(rng.integers(3, 6)), 0,
+                           round(float(rng.uniform(*FREEWAY_SPEED_LIMIT_MPS)), 2), ())
+    kind = URBAN_KINDS[int(rng.integers(len(URBAN_KINDS)))]
     if kind == "rand":
         options = ("--rand", "--rand.iterations", str(int(rng.integers(40, 120))), "--rand.min-distance", "60",
                    "--rand.max-distance", str(int(rng.integers(150, 300))), "--rand.min-angle", "35")
@@ -57,25 +71,48 @@ def random_spec(rng: np.random.Generator) -> NetworkSpec:
 
 
 def build_network(spec: NetworkSpec, rng: np.random.Generator, workdir: Path) -> Path:
-    """netgenerate -> plain XML -> curved edges + random TLS offsets -> netconvert. Returns the .net.xml."""
+    """Plain XML (netgenerate's, or a freeway's) -> curved edges + random TLS offsets -> netconvert. Returns the .net.xml."""
     workdir = workdir.resolve()
-    raw = workdir / "raw.net.xml"
-    run([binary("netgenerate"), *spec.options, "--seed", str(spec.seed), "--tls.guess", "--turn-lanes", str(spec.turn_lanes),
-         "--default.lanenumber", str(spec.lanes), "--default.speed", str(spec.speed_limit_mps), "--sidewalks.guess",
-         "--sidewalks.guess.max-speed", str(SPEED_LIMIT_MPS[1] + 1.0),  # its default (13.89 m/s) left faster networks bare
-         "--junctions.internal-link-detail", "8", "--no-turnarounds", "true", "-o", str(raw)], workdir)
-    run([binary("netconvert"), "--sumo-net-file", str(raw), "--plain-output-prefix", str(workdir / "plain")], workdir)
+    if spec.kind == "freeway":
+        _write_freeway(spec, rng, workdir / "plain.nod.xml", workdir / "plain.edg.xml")
+    else:
+        raw = workdir / "raw.net.xml"
+        run([binary("netgenerate"), *spec.options, "--seed", str(spec.seed), "--tls.guess", "--turn-lanes", str(spec.turn_lanes),
+             "--default.lanenumber", str(spec.lanes), "--default.speed", str(spec.speed_limit_mps), "--sidewalks.guess",
+             "--sidewalks.guess.max-speed", str(SPEED_LIMIT_MPS[1] + 1.0),  # its default (13.89 m/s) left faster networks bare
+             "--junctions.internal-link-detail", "8", "--no-turnarounds", "true", "-o", str(raw)], workdir)
+        run([binary("netconvert"), "--sumo-net-file", str(raw), "--plain-output-prefix", str(workdir / "plain")], workdir)
     _curve_edges(workdir / "plain.edg.xml", workdir / "plain.nod.xml", rng)
     _randomise_tls_plans(workdir / "plain.tll.xml", rng)
     net = workdir / "net.net.xml"
-    inputs = ["--node-files", "plain.nod.xml", "--edge-files", "plain.edg.xml", "--connection-files", "plain.con.xml"]
-    if (workdir / "plain.tll.xml").exists():
-        inputs += ["--tllogic-files", "plain.tll.xml"]
-    if (workdir / "plain.typ.xml").exists():
-        inputs += ["--type-files", "plain.typ.xml"]
-    run([binary("netconvert"), *inputs, "--junctions.internal-link-detail", "8", "--crossings.guess", "--no-turnarounds", "true",
-         "-o", str(net)], workdir)
+    inputs = ["--node-files", "plain.nod.xml", "--edge-files", "plain.edg.xml"]
+    for option, name in (("--connection-files", "con"), ("--tllogic-files", "tll"), ("--type-files", "typ")):
+        if (workdir / f"plain.{name}.xml").exists():
+            inputs += [option, f"plain.{name}.xml"]
+    ramps = ["--ramps.guess"] if spec.kind == "freeway" else []
+    run([binary("netconvert"), *inputs, *ramps, "--junctions.internal-link-detail", "8", "--crossings.guess", "--no-turnarounds",
+         "true", "-o", str(net)], workdir)
     return net
+
+
+def _write_freeway(spec: NetworkSpec, rng: np.random.Generator, node_file: Path, edge_file: Path) -> None:
+    """A one-way main line (1.5-3 km) with an on-ramp joining it and an off-ramp leaving it further on."""
+    length = float(rng.uniform(1500.0, 3000.0))
+    merge, diverge = length * rng.uniform(0.25, 0.4), length * rng.uniform(0.6, 0.8)
+    ramp = float(rng.uniform(250.0, 400.0))  # ramp length; ramps lie 40 m to the right of the main line
+    nodes = {"start": (0.0, 0.0), "merge": (merge, 0.0), "diverge": (diverge, 0.0), "end": (length, 0.0),
+             "ramp_start": (merge - ramp, -40.0), "ramp_end": (diverge + ramp, -40.0)}
+    node_file.write_text("<nodes>\n" + "".join(f'  <node id="{name}" x="{x:.2f}" y="{y:.2f}"/>\n' for name, (x, y) in nodes.items())
+                         + "</nodes>\n")
+    edges = [("main0", "start", "merge", spec.lanes, spec.speed_limit_mps), ("main1", "merge", "diverge", spec.lanes, spec.speed_limit_mps),
+             ("main2", "diverge", "end", max(2, spec.lanes - 2), spec.speed_limit_mps),  # a lane drop: queues form at it
+             ("on_ramp", "ramp_start", "merge", 1, RAMP_SPEED_MPS),
+             ("off_ramp", "diverge", "ramp_end", 1, RAMP_SPEED_MPS)]
+    # A straight shape of its own keeps each edge out of _curve_edges: a bulge of 12 % would swing a ramp across the main line.
+    edge_file.write_text("<edges>\n" + "".join(
+        f'  <edge id="{name}" from="{a}" to="{b}" numLanes="{lanes}" speed="{speed}" priority="{3 if lanes > 1 else 1}" '
+        f'shape="{nodes[a][0]:.2f},{nodes[a][1]:.2f} {nodes[b][0]:.2f},{nodes[b][1]:.2f}" disallow="pedestrian bicycle"/>\n'
+        for name, a, b, lanes, speed in edges) + "</edges>\n")
 
 
 def _curve_edges(edge_file: Path, node_file: Path, rng: np.random.Generator) -> None:

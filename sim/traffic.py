@@ -21,6 +21,9 @@ from macformer.sim.tools import binary, run, tool
 # Cars per hour per km of road, drawn per simulation; up to 200 so that queues at signals hold
 # many standing vehicles, as in urban traffic (benchmarks/README.md, training-data realism).
 CAR_DENSITY = (60.0, 200.0)
+# On a freeway, per lane-km as randomTrips counts: the low end flows freely; at the high end a queue forms at the
+# lane drop (4 lanes to 2: median speed 27 m/s in the first minutes, 8-14 m/s after 5 minutes).
+FREEWAY_CAR_DENSITY = (400.0, 1400.0)
 
 # SUMO vehicle type -> AV2 object type.
 OBJECT_TYPE = {"car": "vehicle", "aggressive": "vehicle", "bus": "bus", "bike": "cyclist"}
@@ -33,9 +36,10 @@ class TrafficSpec:
     car_density: float  # vehicles per hour per km of road (randomTrips --insertion-density)
     lengths: dict  # vehicle type -> length in metres (needed to move SUMO's front bumper to the centre)
     vtypes_xml: str
+    freeway: bool = False  # vehicles enter at the network's edge at speed; no bicycles or pedestrians
 
 
-def random_traffic(rng: np.random.Generator, duration_s: float) -> TrafficSpec:
+def random_traffic(rng: np.random.Generator, duration_s: float, freeway: bool = False) -> TrafficSpec:
     """Driver parameters vary per simulation: speed factors, headways, acceleration, lane-change eagerness."""
     car_length = round(float(rng.uniform(4.2, 5.0)), 2)
     lengths = {"car": car_length, "aggressive": car_length, "bus": 12.0, "bike": 1.6}
@@ -53,7 +57,8 @@ def random_traffic(rng: np.random.Generator, duration_s: float) -> TrafficSpec:
            '  <vType id="bus" vClass="bus" carFollowModel="EIDM" length="12.0" tau="1.5" accel="1.2" decel="4.0"/>\n'
            '  <vType id="bike" vClass="bicycle" carFollowModel="EIDM" length="1.6" maxSpeed="6.0" tau="1.2"/>\n'
            "</additional>\n")
-    return TrafficSpec(int(rng.integers(1 << 30)), duration_s, float(rng.uniform(*CAR_DENSITY)), lengths, xml)
+    density = float(rng.uniform(*(FREEWAY_CAR_DENSITY if freeway else CAR_DENSITY)))
+    return TrafficSpec(int(rng.integers(1 << 30)), duration_s, density, lengths, xml, freeway)
 
 
 def simulate(net: Path, spec: TrafficSpec, workdir: Path) -> tuple[Path, Path]:
@@ -61,13 +66,22 @@ def simulate(net: Path, spec: TrafficSpec, workdir: Path) -> tuple[Path, Path]:
     workdir, net = workdir.resolve(), net.resolve()
     (workdir / "vtypes.add.xml").write_text(spec.vtypes_xml)
     end = str(spec.duration_s)
-    trips = {
-        "cars.trips.xml": ["--insertion-density", f"{spec.car_density:.1f}", "--fringe-factor", "5", "--prefix", "car",
-                           "--trip-attributes", 'type="cars"'],
-        "buses.trips.xml": ["--period", "20", "--prefix", "bus", "--trip-attributes", 'type="bus"'],
-        "bikes.trips.xml": ["--period", "8", "--prefix", "bike", "--trip-attributes", 'type="bike"'],
-        "persons.trips.xml": ["--pedestrians", "--period", "4", "--prefix", "ped"],
-    }
+    if spec.freeway:  # from the main line's start or the on-ramp to its end or the off-ramp, entering at speed
+        enter = ["--fringe-factor", "max"]
+        trips = {
+            "cars.trips.xml": ["--insertion-density", f"{spec.car_density:.1f}", *enter, "--prefix", "car", "--trip-attributes",
+                               'type="cars" departSpeed="max" departLane="best"'],
+            "buses.trips.xml": ["--period", "30", *enter, "--prefix", "bus", "--trip-attributes",
+                                'type="bus" departSpeed="max" departLane="best"'],
+        }
+    else:
+        trips = {
+            "cars.trips.xml": ["--insertion-density", f"{spec.car_density:.1f}", "--fringe-factor", "5", "--prefix", "car",
+                               "--trip-attributes", 'type="cars"'],
+            "buses.trips.xml": ["--period", "20", "--prefix", "bus", "--trip-attributes", 'type="bus"'],
+            "bikes.trips.xml": ["--period", "8", "--prefix", "bike", "--trip-attributes", 'type="bike"'],
+            "persons.trips.xml": ["--pedestrians", "--period", "4", "--prefix", "ped"],
+        }
     for index, (name, options) in enumerate(trips.items()):
         run([*tool("randomTrips.py"), "-n", str(net), "-o", name, "-r", name.replace(".trips", ".rou"), "--seed",
              str(spec.seed + index), "--end", end, "--min-distance", "200", *options], workdir)

@@ -20,6 +20,7 @@ from macformer.data.scenario import FOCAL_CATEGORY, SCORED_CATEGORY, LaneMap, Sc
 from macformer.sim.convert import SimTracks
 
 WARMUP_S = 30.0  # let traffic fill the network first
+FREEWAY_WARMUP_S = 300.0  # a freeway's queues form at its bottleneck only after minutes of dense inflow
 MIN_FOCAL_DISPLACEMENT_M = 2.0
 TURN_THRESHOLD_RAD = np.pi / 6
 AGENT_RADIUS_M = 100.0  # agents ever this close to the focal's current position are kept
@@ -34,7 +35,8 @@ class Window:
     turning: bool
 
 
-def choose_windows(tracks: SimTracks, protocol: Protocol, quota: int, rng: np.random.Generator) -> list[Window]:
+def choose_windows(tracks: SimTracks, protocol: Protocol, quota: int, rng: np.random.Generator,
+                   warmup_s: float = WARMUP_S) -> list[Window]:
     t = protocol.num_timesteps
     n, steps = tracks.valid.shape
     if steps < t:
@@ -46,7 +48,7 @@ def choose_windows(tracks: SimTracks, protocol: Protocol, quota: int, rng: np.ra
     phase = rng.integers(0, t, size=n)  # per-track offset of its window grid: windows of one track never overlap
     on_grid = (starts[None] - phase[:, None]) % t == 0
     eligible = np.array([o in FOCAL_TYPES for o in tracks.object_types])[:, None]
-    candidate = full & moved & on_grid & eligible & (starts[None] >= int(WARMUP_S / 0.1))
+    candidate = full & moved & on_grid & eligible & (starts[None] >= int(warmup_s / 0.1))
     rows, cols = np.nonzero(candidate)
     turn = np.abs(np.angle(np.exp(1j * (tracks.heading[rows, starts[cols] + t - 1] - tracks.heading[rows, starts[cols]]))))
     turning = turn > TURN_THRESHOLD_RAD

@@ -16,7 +16,9 @@ from macformer.benchmarks.realism import agent_statistics, centerline_segments, 
 from macformer.data import AV1, iter_scenario_dirs, read_scenario  # noqa: E402
 from macformer.sim.convert import front_to_centre, lane_map_from_net, tracks_from_fcd, yaw_from_sumo_angle  # noqa: E402
 from macformer.sim.generate import generate  # noqa: E402
-from macformer.sim.network import GREEN_STRETCH, SPEED_LIMIT_MPS, _randomise_tls_plans, build_network, random_spec  # noqa: E402
+from macformer.sim.network import (GREEN_STRETCH, SPEED_LIMIT_MPS, NetworkSpec, _randomise_tls_plans, build_network,  # noqa: E402
+                                   random_spec)
+from macformer.sim.windows import FREEWAY_WARMUP_S  # noqa: E402
 from macformer.sim.traffic import random_traffic, simulate  # noqa: E402
 
 
@@ -77,9 +79,11 @@ def test_each_network_has_its_own_speed_limit_on_every_road_lane(tmp_path):
     """Cars cruise at many speeds, not all near netgenerate's one default (13.89 m/s); sidewalks stay on fast networks."""
     import sumolib
 
-    limits = [random_spec(np.random.default_rng(seed)).speed_limit_mps for seed in range(40)]
-    assert all(SPEED_LIMIT_MPS[0] <= v <= SPEED_LIMIT_MPS[1] for v in limits) and np.std(limits) > 1.5
-    seed = int(np.argmax(limits))  # the fastest of them: netgenerate's sidewalk guess stops at 13.89 m/s by default
+    specs = {seed: random_spec(np.random.default_rng(seed)) for seed in range(40)}
+    limits = {seed: spec.speed_limit_mps for seed, spec in specs.items() if spec.kind != "freeway"}
+    assert all(SPEED_LIMIT_MPS[0] <= v <= SPEED_LIMIT_MPS[1] for v in limits.values()) and np.std(list(limits.values())) > 1.5
+    assert 0 < sum(spec.kind == "freeway" for spec in specs.values()) < 20
+    seed = max(limits, key=limits.get)  # the fastest urban one: netgenerate's sidewalk guess stops at 13.89 m/s by default
     assert limits[seed] > 13.89
     rng = np.random.default_rng(seed)
     spec = random_spec(rng)
@@ -87,6 +91,32 @@ def test_each_network_has_its_own_speed_limit_on_every_road_lane(tmp_path):
     road = [lane for edge in net.getEdges() for lane in edge.getLanes() if lane.allows("passenger")]
     assert road and all(lane.getSpeed() == pytest.approx(spec.speed_limit_mps, abs=0.01) for lane in road)
     assert any(lane.allows("pedestrian") and not lane.allows("passenger") for edge in net.getEdges() for lane in edge.getLanes())
+
+
+def test_a_freeway_has_an_on_ramp_a_lane_drop_and_no_pedestrians(tmp_path):
+    import sumolib
+
+    spec = NetworkSpec("freeway", 5, 4, 0, 29.0, ())
+    net = sumolib.net.readNet(str(build_network(spec, np.random.default_rng(0), tmp_path)))
+    lanes = {edge.getID(): edge.getLaneNumber() for edge in net.getEdges()}
+    assert lanes["main0"] == 4 and lanes["main2"] == 2 and lanes["on_ramp"] == lanes["off_ramp"] == 1
+    assert any("OnRamp" in edge for edge in lanes)  # netconvert's acceleration lane; at the off-ramp two lanes end instead
+    assert all(lane.getSpeed() == pytest.approx(29.0) for lane in net.getEdge("main1").getLanes())
+    assert not any(lane.allows("pedestrian") or lane.allows("bicycle") for edge in net.getEdges() for lane in edge.getLanes())
+
+
+def test_freeway_simulations_give_dense_traffic_windows_after_their_longer_warm_up(tmp_path, monkeypatch):
+    """Vehicles enter at speed at the main line's start or the on-ramp; windows start after the queues had time to form."""
+    import macformer.sim.network as network_module
+
+    monkeypatch.setattr(network_module, "FREEWAY_SHARE", 1.0)
+    summary = generate(tmp_path / "data", 4, seed=5, protocol=AV1, workers=1, progress=False)
+    assert summary["scenarios"] == 4 and summary["networks"]["freeway"] == 1
+    for folder in iter_scenario_dirs(tmp_path / "data"):
+        scenario = read_scenario(folder)
+        assert set(scenario.tracks.object_types) <= {"vehicle", "bus"}  # no cyclists or pedestrians on a freeway
+        assert scenario.city == "sumo-freeway"
+        assert scenario.start_timestamp_ns >= FREEWAY_WARMUP_S * 1e9
 
 
 def test_cruising_share_by_speed_band():
