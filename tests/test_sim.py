@@ -25,7 +25,7 @@ from macformer.sim.traffic import random_traffic, simulate  # noqa: E402
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("sumo") / "data"
-    summary = generate(out, 8, seed=11, protocol=AV1, workers=1, progress=False)
+    summary = generate(out, 8, seed=12, protocol=AV1, workers=1, progress=False)  # an urban network (seed 11 draws a freeway)
     return out, summary
 
 
@@ -130,14 +130,14 @@ def test_cruising_share_by_speed_band():
 def test_same_seed_gives_byte_identical_files_whatever_the_workers(dataset, tmp_path):
     out, _ = dataset
     again = tmp_path / "again"
-    generate(again, 8, seed=11, protocol=AV1, workers=2, progress=False)
+    generate(again, 8, seed=12, protocol=AV1, workers=2, progress=False)
 
     def digest(root):
         return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
 
     assert digest(again) == digest(out)
     other = tmp_path / "other"
-    generate(other, 2, seed=12, protocol=AV1, workers=1, progress=False)
+    generate(other, 2, seed=13, protocol=AV1, workers=1, progress=False)
     assert set(digest(other).values()).isdisjoint(digest(out).values())
 
 
