@@ -102,12 +102,16 @@ def _write_freeway(spec: NetworkSpec, rng: np.random.Generator, node_file: Path,
     ramp = float(rng.uniform(250.0, 400.0))  # ramp length; ramps lie 40 m to the right of the main line
     nodes = {"start": (0.0, 0.0), "merge": (merge, 0.0), "diverge": (diverge, 0.0), "end": (length, 0.0),
              "ramp_start": (merge - ramp, -40.0), "ramp_end": (diverge + ramp, -40.0)}
-    node_file.write_text("<nodes>\n" + "".join(f'  <node id="{name}" x="{x:.2f}" y="{y:.2f}"/>\n' for name, (x, y) in nodes.items())
-                         + "</nodes>\n")
-    edges = [("main0", "start", "merge", spec.lanes, spec.speed_limit_mps), ("main1", "merge", "diverge", spec.lanes, spec.speed_limit_mps),
-             ("main2", "diverge", "end", max(2, spec.lanes - 2), spec.speed_limit_mps),  # a lane drop: queues form at it
-             ("on_ramp", "ramp_start", "merge", 1, RAMP_SPEED_MPS),
-             ("off_ramp", "diverge", "ramp_end", 1, RAMP_SPEED_MPS)]
+    node_file.write_text("<nodes>\n" + "".join(f'  <node id="{name}" x="{x:.2f}" y="{y:.2f}"/>\n'
+                                                for name, (x, y) in nodes.items()) + "</nodes>\n")
+    main = spec.speed_limit_mps
+    edges = [  # id, from, to, lanes, speed
+        ("main0", "start", "merge", spec.lanes, main),
+        ("main1", "merge", "diverge", spec.lanes, main),
+        ("main2", "diverge", "end", max(2, spec.lanes - 2), main),  # a lane drop: queues form at it
+        ("on_ramp", "ramp_start", "merge", 1, RAMP_SPEED_MPS),
+        ("off_ramp", "diverge", "ramp_end", 1, RAMP_SPEED_MPS),
+    ]
     # A straight shape of its own keeps each edge out of _curve_edges: a bulge of 12 % would swing a ramp across the main line.
     edge_file.write_text("<edges>\n" + "".join(
         f'  <edge id="{name}" from="{a}" to="{b}" numLanes="{lanes}" speed="{speed}" priority="{3 if lanes > 1 else 1}" '
