@@ -66,19 +66,17 @@ def simulate(net: Path, spec: TrafficSpec, workdir: Path) -> tuple[Path, Path]:
     workdir, net = workdir.resolve(), net.resolve()
     (workdir / "vtypes.add.xml").write_text(spec.vtypes_xml)
     end = str(spec.duration_s)
-    if spec.freeway:  # from the main line's start or the on-ramp to its end or the off-ramp, entering at speed
-        enter = ["--fringe-factor", "max"]
-        trips = {
-            "cars.trips.xml": ["--insertion-density", f"{spec.car_density:.1f}", *enter, "--prefix", "car", "--trip-attributes",
-                               'type="cars" departSpeed="max" departLane="best"'],
-            "buses.trips.xml": ["--period", "30", *enter, "--prefix", "bus", "--trip-attributes",
-                                'type="bus" departSpeed="max" departLane="best"'],
-        }
-    else:
-        trips = {
-            "cars.trips.xml": ["--insertion-density", f"{spec.car_density:.1f}", "--fringe-factor", "5", "--prefix", "car",
-                               "--trip-attributes", 'type="cars"'],
-            "buses.trips.xml": ["--period", "20", "--prefix", "bus", "--trip-attributes", 'type="bus"'],
+    # On a freeway every trip runs from the main line's start or the on-ramp to its end or the off-ramp, entering at speed.
+    fringe_only = ["--fringe-factor", "max"] if spec.freeway else []
+    at_speed = ' departSpeed="max" departLane="best"' if spec.freeway else ""
+    trips = {
+        "cars.trips.xml": ["--insertion-density", f"{spec.car_density:.1f}", "--fringe-factor", "max" if spec.freeway else "5",
+                           "--prefix", "car", "--trip-attributes", f'type="cars"{at_speed}'],
+        "buses.trips.xml": ["--period", "30" if spec.freeway else "20", *fringe_only, "--prefix", "bus", "--trip-attributes",
+                            f'type="bus"{at_speed}'],
+    }
+    if not spec.freeway:  # its lanes allow neither bicycles nor pedestrians
+        trips |= {
             "bikes.trips.xml": ["--period", "8", "--prefix", "bike", "--trip-attributes", 'type="bike"'],
             "persons.trips.xml": ["--pedestrians", "--period", "4", "--prefix", "ped"],
         }
