@@ -1,0 +1,72 @@
+"""The shipping rule on the committed accuracy results: it reproduces the model card's decisions."""
+
+import copy
+import json
+
+from macformer.benchmarks import release_rule
+from macformer.benchmarks.release_rule import RESULTS, decide, goal_rule, trajectory_rule
+
+
+def _report(name: str) -> dict:
+    return json.loads((RESULTS / name).read_text())
+
+
+def _failed(clauses) -> list[str]:
+    return [clause.name for clause in clauses if not clause.passed]
+
+
+def _scaled(report: dict, factor: float) -> dict:
+    """The report with the model's minFDE1 and minFDE6 times factor on every row (baselines unchanged)."""
+    scaled = copy.deepcopy(report)
+    for result in scaled["sets"].values():
+        model = next(name for name in result["results"] if not name.startswith("baseline:"))
+        for metric in ("minFDE1", "minFDE6"):
+            result["results"][model][metric] *= factor
+    return scaled
+
+
+def test_session_15_candidates_fail_for_the_reasons_the_model_card_gives():
+    release = release_rule.model_rows(_report("accuracy.json"))
+    r17 = release_rule.model_rows(_report("accuracy_candidate_r17.json"))
+    # r17 beats cv on all four real rows but its US-101 scored best of six is 1.4 % worse (limit 1 %).
+    assert _failed(goal_rule(r17, release)[0]) == ["minFDE6 on lankershim-scored and us101-scored at most 1% worse"]
+    r15 = release_rule.model_rows(_report("accuracy_candidate_r15.json"))
+    # r15: the Lankershim focal best of six 5.5 % worse (limit 5 %).
+    assert _failed(goal_rule(r15, release)[0]) == ["minFDE6 on lankershim-focal and us101-focal at most 5% worse"]
+    names = ("r17", "r18", "r17_r18_average", "r17_r18_release_average")
+    pick, _ = decide({name: _report(f"accuracy_candidate_{name}.json") for name in names}, _report("accuracy.json"))
+    assert pick is None
+
+
+def test_the_release_against_itself_passes_neither_rule():
+    release = release_rule.model_rows(_report("accuracy.json"))
+    # Its US-101 top-1 is above cv's, and a ratio of exactly 1 is not an improvement.
+    assert "minFDE1 below cv on all four real rows" in _failed(goal_rule(release, release)[0])
+    assert _failed(trajectory_rule(release, release)[0]) == ["mean scored minFDE6 ratio below 1"]
+
+
+def test_a_uniformly_better_candidate_ships_and_the_best_of_two_is_picked():
+    release = _report("accuracy.json")
+    better, best = _scaled(release, 0.95), _scaled(release, 0.9)
+    pick, verdicts = decide({"better": better, "best": best}, release)
+    assert pick == "best"
+    clauses, mean = verdicts["goal rule (session 14)"]["better"]
+    assert not _failed(clauses) and abs(mean - 0.95) < 1e-9
+
+
+def test_a_candidate_that_loses_a_goal_the_release_meets_fails():
+    release = _report("accuracy.json")
+    candidate = _scaled(release, 0.9)
+    candidate["sets"][release_rule.SUMO_ROW]["results"]["macformer:macformer-s-av1.pt"]["top1-hit"] = 0.30
+    pick, verdicts = decide({"candidate": candidate}, release)
+    assert pick is None
+    for per_candidate in verdicts.values():
+        assert _failed(per_candidate["candidate"][0]) == ["keeps every goal the release meets"]
+        assert "sumo top1-hit >= 0.35" in per_candidate["candidate"][0][-1].detail
+
+
+def test_the_command_prints_each_clause_and_the_decision(capsys):
+    release_rule.main([str(RESULTS / "accuracy_candidate_r17.json"), "--release", str(RESULTS / "accuracy.json")])
+    out = capsys.readouterr().out
+    assert "[ ] minFDE6 on lankershim-scored and us101-scored at most 1% worse: lankershim-scored -0.1%, us101-scored +1.4%" in out
+    assert out.rstrip().endswith("none passes: the release stands")
