@@ -96,6 +96,11 @@ def _keeps_goals(candidate: dict, release: dict) -> Clause:
     return Clause("keeps every goal the release meets", not lost, "lost: " + "; ".join(lost) if lost else f"{len(met_by_release)} kept")
 
 
+def _holds_focal_and_goals(candidate: dict, release: dict) -> list[Clause]:
+    """The clauses both rules end with: the focal best of six within the focal seed spread, no goal lost."""
+    return [_limit(candidate, release, FOCAL, "minFDE6", FOCAL_LIMIT), _keeps_goals(candidate, release)]
+
+
 def goal_rule(candidate: dict, release: dict) -> tuple[list[Clause], float]:
     beats_cv = {key: candidate[key]["model"]["minFDE1"] < candidate[key]["baseline:cv"]["minFDE1"] for key in REAL_ROWS}
     mean_clause, mean = _mean_below_one(candidate, release, "minFDE1")
@@ -106,8 +111,7 @@ def goal_rule(candidate: dict, release: dict) -> tuple[list[Clause], float]:
         mean_clause,
         _limit(candidate, release, SCORED, "minFDE1", MINFDE1_TRADE_LIMIT),
         _limit(candidate, release, SCORED, "minFDE6", SCORED_LIMIT),
-        _limit(candidate, release, FOCAL, "minFDE6", FOCAL_LIMIT),
-        _keeps_goals(candidate, release),
+        *_holds_focal_and_goals(candidate, release),
     ]
     return clauses, mean
 
@@ -118,8 +122,7 @@ def trajectory_rule(candidate: dict, release: dict) -> tuple[list[Clause], float
         mean_clause,
         _limit(candidate, release, SCORED, "minFDE6", SCORED_LIMIT),
         _limit(candidate, release, SCORED, "minFDE1", SCORED_LIMIT),
-        _limit(candidate, release, FOCAL, "minFDE6", FOCAL_LIMIT),
-        _keeps_goals(candidate, release),
+        *_holds_focal_and_goals(candidate, release),
     ]
     return clauses, mean
 
