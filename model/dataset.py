@@ -114,6 +114,13 @@ def build_cache(data: list[str | Path], cache: Path, protocol: str, targets: str
     return manifest
 
 
+def _join_offsets(per_shard: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Each shard's offsets [n_j + 1] -> the offsets of all samples [n + 1] and each shard's first row [shards + 1]."""
+    starts = np.cumsum([0] + [int(offsets[-1]) for offsets in per_shard])
+    joined = np.concatenate([np.zeros(1, np.int64)] + [offsets[1:] + start for offsets, start in zip(per_shard, starts)])
+    return joined, starts
+
+
 @dataclass
 class SampleSet:
     """All samples of a cache in memory: concatenated arrays plus offsets."""
@@ -127,18 +134,23 @@ class SampleSet:
 
     @classmethod
     def load(cls, cache: Path) -> "SampleSet":
-        manifest = json.loads((cache / "manifest.json").read_text())
-        shards = [np.load(cache / shard) for shard in manifest["shards"]]
-        return cls.concatenate([cls({name: p[name] for name in ARRAYS}, p["agent_offsets"], p["lane_offsets"]) for p in shards])
+        """Every shard of a cache, copied one at a time into arrays of the full size.
 
-    @classmethod
-    def concatenate(cls, sets: list["SampleSet"]) -> "SampleSet":
-        arrays = {name: np.concatenate([s.arrays[name] for s in sets]) for name in ARRAYS}
-        agent, lane = [np.zeros(1, np.int64)], [np.zeros(1, np.int64)]
-        for s in sets:
-            agent.append(s.agent_offsets[1:] + agent[-1][-1])
-            lane.append(s.lane_offsets[1:] + lane[-1][-1])
-        return cls(arrays, np.concatenate(agent), np.concatenate(lane))
+        Peak memory is the samples plus one shard (concatenating loaded shards took twice the samples).
+        """
+        manifest = json.loads((cache / "manifest.json").read_text())
+        shards = [np.load(cache / shard) for shard in manifest["shards"]]  # lazy: an array is decompressed when indexed
+        agent_offsets, agent_starts = _join_offsets([p["agent_offsets"] for p in shards])
+        lane_offsets, lane_starts = _join_offsets([p["lane_offsets"] for p in shards])
+        arrays = {}
+        for j, p in enumerate(shards):
+            for name in ARRAYS:
+                starts = agent_starts if name in AGENT_ARRAYS else lane_starts
+                part = p[name]
+                if name not in arrays:
+                    arrays[name] = np.empty((starts[-1],) + part.shape[1:], part.dtype)
+                arrays[name][starts[j] : starts[j + 1]] = part
+        return cls(arrays, agent_offsets, lane_offsets)
 
     def head(self, n: int) -> "SampleSet":
         """The first n samples."""

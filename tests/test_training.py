@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from conftest import NGSIM_TRAIN, NGSIM_VAL
+from macformer.model import dataset
 from macformer.model.dataset import Augmentation, SampleSet, build_cache, collate, repeated_indices, samples_of_scenario
 from macformer.model.train import CALIBRATION_STEPS, Trainer, build_parser, model_config
 from macformer.model import train as train_module
@@ -46,6 +47,21 @@ def test_cache_round_trip(cache):
     assert build_cache([NGSIM_TRAIN], cache / "train", "av1", "scored", workers=1, limit=2)["samples"] == len(samples)
     with pytest.raises(ValueError, match="other settings"):
         build_cache([NGSIM_TRAIN], cache / "train", "av1", "focal", workers=1, limit=2)
+
+
+def test_a_cache_of_many_shards_loads_every_sample_in_order(tmp_path, monkeypatch):
+    monkeypatch.setattr(dataset, "SHARD_SIZE", 5)  # each scenario's samples fill a shard of their own
+    scenarios = sorted(NGSIM_TRAIN.iterdir())[:2]
+    manifest = build_cache(scenarios, tmp_path / "train", "av1", "scored", workers=1)
+    assert len(manifest["shards"]) == 2
+    direct = [sample for scenario in scenarios for sample in samples_of_scenario(scenario, "av1", "scored")]
+    samples = SampleSet.load(tmp_path / "train")
+    assert len(samples) == len(direct) == manifest["samples"]
+    for i, expected in enumerate(direct):
+        for name, value in expected.items():
+            loaded = samples.sample(i)[name]
+            assert loaded.dtype == value.dtype, name
+            np.testing.assert_array_equal(loaded, value, err_msg=f"sample {i}: {name}")
 
 
 def test_repeat_weights_each_data_folder(tmp_path):
