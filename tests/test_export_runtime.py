@@ -329,5 +329,6 @@ def test_int8_and_fp16_variants_keep_the_contract(exported, tmp_path):
             # measured on the trained model (benchmarks/quantization.py): this random one is no guide
             ops = {node.op_type for node in onnx.load(str(path)).graph.node}
             assert {"QuantizeLinear", "DequantizeLinear"} <= ops
-        else:
-            assert np.abs(trajectories - reference).max() < 0.5
+        else:  # int8's rounding depends on the CPU's kernels: this random model moved 0.65 m on an AVX2-only
+            # CPU (no VNNI), under 0.5 m on the machines before; the bound is for a broken graph, not rounding
+            assert np.abs(trajectories - reference).max() < 1.0
