@@ -329,6 +329,7 @@ def test_int8_and_fp16_variants_keep_the_contract(exported, tmp_path):
             # measured on the trained model (benchmarks/quantization.py): this random one is no guide
             ops = {node.op_type for node in onnx.load(str(path)).graph.node}
             assert {"QuantizeLinear", "DequantizeLinear"} <= ops
-        else:  # int8's rounding depends on the CPU's kernels: this random model moved 0.65 m on an AVX2-only
-            # CPU (no VNNI), under 0.5 m on the machines before; the bound is for a broken graph, not rounding
-            assert np.abs(trajectories - reference).max() < 1.0
+        else:  # bounds for a broken graph, not rounding, on outputs of up to 1.5 km (random weights): fp16 moved
+            # them 0.012 m; int8's rounding depends on the CPU's kernels (0.65 m on an AVX2-only CPU without VNNI)
+            bound = 1.0 if variant == "int8-dynamic" else 0.1
+            assert np.abs(trajectories - reference).max() < bound, variant
