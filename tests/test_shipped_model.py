@@ -63,11 +63,14 @@ def test_bundled_onnx_is_the_export_of_the_bundled_checkpoint():
     assert weights_sha256(onnx.load(str(BUNDLED_MODEL))) == Predictor().metadata["macformer.weights_sha256"]
 
 
-def test_export_of_the_shipped_checkpoint_passes_validation(tmp_path):
-    from macformer.export.onnx_export import export
+def test_the_bundled_onnx_gives_the_bundled_checkpoints_answers_on_real_scenes():
+    """export()'s validation of the file users get, without exporting again (test_export_runtime exports
+    this recipe): a change to the model code that the bundled file does not have fails here."""
+    from macformer.export.onnx_export import validate
 
-    report = export(CHECKPOINT, tmp_path / "shipped.onnx", validate_on=[AV2_FIXTURE, sorted(NGSIM_VAL.iterdir())[0]])
+    report = validate(CHECKPOINT, BUNDLED_MODEL, validate_on=[AV2_FIXTURE, sorted(NGSIM_VAL.iterdir())[0]])
     assert report.passed, report.checks
+    assert report.max_difference["trajectories"] <= 1e-4 and len(report.checks) == 6
 
 
 def test_eval_without_model_uses_the_shipped_model(tmp_path):

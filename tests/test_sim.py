@@ -151,9 +151,10 @@ def test_a_crashed_simulation_is_skipped_and_its_quota_made_up(tmp_path, monkeyp
         return simulate(net, traffic, workdir)
 
     monkeypatch.setattr(generate_module, "simulate", simulate_or_crash)
-    summary = generate(tmp_path / "data", 3, seed=11, protocol=AV1, workers=1, progress=False)
+    # seed 9: a grid network makes up the quota (10 s; seed 11's random network took 40 s)
+    summary = generate(tmp_path / "data", 3, seed=9, protocol=AV1, workers=1, progress=False)
     assert summary["scenarios"] == 3 and summary["crashed_simulations"] == 1 and summary["simulations"] == 2
-    assert not any(path.name.startswith("sumo-11-00000") for path in (tmp_path / "data").iterdir())
+    assert not any(path.name.startswith("sumo-9-00000") for path in (tmp_path / "data").iterdir())
 
 
 def test_traffic_light_plans_stretch_green_phases_only(tmp_path):
