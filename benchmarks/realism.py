@@ -35,6 +35,7 @@ STARTED_M = 1.0  # a standing vehicle "starts" when it covers this much within t
 MOVING_SPEED_MPS = 2.0  # lateral placement is measured on moving vehicles only (standing ones wait anywhere)
 CRUISING_MPS = 1.0  # a moving vehicle "cruises" when its speed changes by less than this over the future
 SPEED_BANDS_MPS = ((2.0, 5.0), (5.0, 8.0), (8.0, 11.0), (11.0, 14.0), (14.0, float("inf")))
+FAST_MPS = 17.0  # free flow on a freeway; the dense real US-101 traffic is mostly at 8-17 m/s
 
 
 def centerline_segments(lane_map: LaneMap) -> np.ndarray:
@@ -105,6 +106,8 @@ def summarize(stats: dict[str, np.ndarray]) -> dict:
         "standing_share": float(np.mean(standing)) if len(moving) else None,
         "standing_that_start_share": float(np.mean(stats["travel_m"][standing] >= STARTED_M)) if standing.any() else None,
         "speed_mps": quantiles(stats["speed_mps"]),
+        "speed_moving_mps": quantiles(stats["speed_mps"][moving]),
+        "fast_share_of_moving": float(np.mean(stats["speed_mps"][moving] >= FAST_MPS)) if moving.any() else None,
         "lateral_offset_moving_m": quantiles(lateral),
         "speed_change_3s_mps": quantiles(stats["speed_change_mps"]),
         "accel_std_mps2": quantiles(stats["accel_std_mps2"]),
@@ -132,14 +135,17 @@ def main(argv: list[str] | None = None) -> None:
         report["sets"][name] = summarize(agent_statistics(Path(directory), protocol.history, protocol.future, args.limit,
                                                                    args.exclude_split))
     write_report(report, args.json)
-    header = ["set", "agents", "standing", "of them start", "lateral p50/p90", "speed change p50/p90", "accel std p50",
+    header = ["set", "agents", "standing", "of them start", f"moving: speed p50/p90, >= {FAST_MPS:g} m/s", "lateral p50/p90",
+              "speed change p50/p90", "accel std p50",
               "jitter p50", "cv along/cross p50", "cruising by speed " + " ".join(f"{lo:g}-{hi:g}" for lo, hi in SPEED_BANDS_MPS)]
     print(" | ".join(header))
     for name, s in report["sets"].items():
         lateral, change, along, cross = (s[k] for k in ("lateral_offset_moving_m", "speed_change_3s_mps", "cv_error_along_3s_m",
                                                         "cv_error_cross_3s_m"))
         starts = "-" if s["standing_that_start_share"] is None else f"{s['standing_that_start_share']:.3f}"
-        print(f"{name} | {s['agents']} | {s['standing_share']:.3f} | {starts} | {lateral['p50']:.2f}/{lateral['p90']:.2f} | "
+        speed, fast = s["speed_moving_mps"], s["fast_share_of_moving"]
+        moving = "-" if fast is None else f"{speed['p50']:.1f}/{speed['p90']:.1f}, {fast:.0%}"
+        print(f"{name} | {s['agents']} | {s['standing_share']:.3f} | {starts} | {moving} | {lateral['p50']:.2f}/{lateral['p90']:.2f} | "
               f"{change['p50']:.2f}/{change['p90']:.2f} | {s['accel_std_mps2']['p50']:.2f} | {s['jitter_m']['p50']:.3f} | "
               f"{along['p50']:.2f}/{cross['p50']:.2f} | "
               + " ".join("-" if c is None else f"{c:.2f}" for c in s["cruising_share_by_speed"].values()))

@@ -127,6 +127,15 @@ def test_cruising_share_by_speed_band():
     assert cruising == {"2-5": None, "5-8": None, "8-11": 0.5, "11-14": 1.0, "14-inf": None}
 
 
+def test_fast_share_counts_moving_vehicles_only():
+    stats = {key: np.zeros(5) for key in ("lateral_m", "travel_m", "speed_change_mps", "accel_std_mps2", "jitter_m", "cv_along_m",
+                                          "cv_cross_m")}
+    stats["speed_mps"] = np.array([0.0, 1.0, 9.0, 17.0, 25.0])  # two not moving (< 2 m/s), two of three moving at >= 17 m/s
+    summary = summarize(stats)
+    assert summary["fast_share_of_moving"] == pytest.approx(2 / 3) and summary["speed_moving_mps"]["p50"] == 17.0
+    assert summarize(stats | {"speed_mps": np.zeros(5)})["fast_share_of_moving"] is None
+
+
 def test_same_seed_gives_byte_identical_files_whatever_the_workers(dataset, tmp_path):
     out, _ = dataset
     again = tmp_path / "again"
