@@ -115,7 +115,10 @@ def cmd_generate(args) -> None:
 
     if args.scenarios < 1:
         raise ScenarioError("--scenarios", "must be at least 1")
-    summary = generate(Path(args.out), args.scenarios, args.seed, get_protocol(args.protocol), workers=args.workers)
+    if not 0.0 <= args.freeway_share <= 1.0:
+        raise ScenarioError("--freeway-share", f"must be between 0 and 1, got {args.freeway_share}")
+    summary = generate(Path(args.out), args.scenarios, args.seed, get_protocol(args.protocol), workers=args.workers,
+                       freeway_share=args.freeway_share)
     print(
         f"wrote {summary['scenarios']} {summary['protocol']} scenarios from {summary['simulations']} simulations to {args.out}: "
         f"{summary['agents_per_scenario']:.1f} agents per scenario, {summary['turning_share']:.0%} turning focal agents, "
@@ -312,6 +315,7 @@ def cmd_serve(args) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="macformer", description="MacFormer trajectory prediction toolkit")
     from macformer import __version__
+    from macformer.sim.network import FREEWAY_SHARE  # numpy only: the default of generate --freeway-share
 
     parser.add_argument("--version", action="version", version=f"macformer {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -356,6 +360,9 @@ def build_parser() -> argparse.ArgumentParser:
     generate.add_argument("--seed", type=int, default=0, help="same seed -> byte-identical files")
     generate.add_argument("--protocol", choices=("av1", "av2"), default="av1", help="window length: av1 5 s, av2 11 s")
     generate.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel simulations (default: one per core)")
+    generate.add_argument("--freeway-share", type=float, default=FREEWAY_SHARE,
+                          help=f"share of the simulations on a freeway instead of an urban network (default {FREEWAY_SHARE}; "
+                               "0: urban only, 1: freeways only)")
     generate.add_argument("--summary", help="also write the summary as JSON to this file")
     generate.set_defaults(run=cmd_generate)
 

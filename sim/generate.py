@@ -21,7 +21,7 @@ from tqdm import tqdm
 from macformer.data.av2 import write_scenario
 from macformer.data.protocol import Protocol
 from macformer.sim.convert import lane_map_from_net, tracks_from_fcd
-from macformer.sim.network import NETWORK_KINDS, build_network, random_spec
+from macformer.sim.network import FREEWAY_SHARE, NETWORK_KINDS, build_network, random_spec
 from macformer.sim.tools import SimulatorCrash
 from macformer.sim.traffic import random_traffic, simulate
 from macformer.sim.windows import FREEWAY_WARMUP_S, WARMUP_S, lane_boxes, choose_windows, window_scenario
@@ -50,12 +50,13 @@ def _children_cpu_seconds() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def run_simulation(index: int, seed: int, quota: int, protocol: Protocol, out: Path) -> SimulationResult:
+def run_simulation(index: int, seed: int, quota: int, protocol: Protocol, out: Path,
+                   freeway_share: float = FREEWAY_SHARE) -> SimulationResult:
     start, children_start = time.process_time(), _children_cpu_seconds()
     rng = np.random.default_rng([seed, index])
     with tempfile.TemporaryDirectory(prefix=f"macformer-sim{index}-") as tmp:
         workdir = Path(tmp)
-        spec = random_spec(rng)
+        spec = random_spec(rng, freeway_share)
         net = build_network(spec, rng, workdir)
         freeway = spec.kind == "freeway"
         warmup_s = FREEWAY_WARMUP_S if freeway else WARMUP_S
@@ -82,7 +83,8 @@ def run_simulation(index: int, seed: int, quota: int, protocol: Protocol, out: P
     return SimulationResult(index, len(windows), agents, sum(w.turning for w in windows), cpu, spec.kind)
 
 
-def generate(out: Path, scenarios: int, seed: int, protocol: Protocol, workers: int = 1, progress: bool = True) -> dict:
+def generate(out: Path, scenarios: int, seed: int, protocol: Protocol, workers: int = 1, progress: bool = True,
+             freeway_share: float = FREEWAY_SHARE) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     results: list[SimulationResult] = []
     remaining, next_index = scenarios, 0
@@ -92,7 +94,8 @@ def generate(out: Path, scenarios: int, seed: int, protocol: Protocol, workers: 
         while remaining > 0:
             count = math.ceil(remaining / WINDOWS_PER_SIMULATION)
             quotas = [min(WINDOWS_PER_SIMULATION, remaining - i * WINDOWS_PER_SIMULATION) for i in range(count)]
-            futures = [pool.submit(run_simulation, next_index + i, seed, q, protocol, out) for i, q in enumerate(quotas)]
+            futures = [pool.submit(run_simulation, next_index + i, seed, q, protocol, out, freeway_share)
+                       for i, q in enumerate(quotas)]
             for future in as_completed(futures):
                 bar.update(future.result().written)
             round_results = [f.result() for f in futures]  # in simulation order

@@ -28,7 +28,7 @@ from macformer.sim.tools import binary, run
 
 URBAN_KINDS = ("rand", "grid", "spider")  # netgenerate's network types
 NETWORK_KINDS = (*URBAN_KINDS, "freeway")
-FREEWAY_SHARE = 0.2  # of the simulations
+FREEWAY_SHARE = 0.2  # of the simulations, by default (`macformer generate --freeway-share`)
 FREEWAY_SPEED_LIMIT_MPS = (24.6, 31.3)  # 55-70 mph; ramps get RAMP_SPEED_MPS
 RAMP_SPEED_MPS = 16.7
 CURVE_MIN_LENGTH_M = 80.0
@@ -50,8 +50,8 @@ class NetworkSpec:
     options: tuple[str, ...]
 
 
-def random_spec(rng: np.random.Generator) -> NetworkSpec:
-    if rng.random() < FREEWAY_SHARE:
+def random_spec(rng: np.random.Generator, freeway_share: float = FREEWAY_SHARE) -> NetworkSpec:
+    if rng.random() < freeway_share:
         return NetworkSpec("freeway", int(rng.integers(1 << 30)), int(rng.integers(3, 6)), 0,
                            round(float(rng.uniform(*FREEWAY_SPEED_LIMIT_MPS)), 2), ())
     kind = URBAN_KINDS[int(rng.integers(len(URBAN_KINDS)))]

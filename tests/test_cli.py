@@ -63,6 +63,9 @@ def test_bad_input_exits_2_with_one_clear_line(tmp_path):
     assert not (tmp_path / "out").exists()
     missing = macformer("plot", tmp_path / "nowhere", "--out", tmp_path / "x.png")
     assert missing.returncode == 2 and "nowhere" in missing.stderr
+    share = macformer("generate", "--out", tmp_path / "sim", "--scenarios", "1", "--freeway-share", "1.5")
+    assert share.returncode == 2 and share.stderr.strip() == "error: --freeway-share: must be between 0 and 1, got 1.5"
+    assert not (tmp_path / "sim").exists()
 
 
 def test_output_folders_are_made_or_refused_before_the_work(tmp_path):

@@ -105,12 +105,9 @@ def test_a_freeway_has_an_on_ramp_a_lane_drop_and_no_pedestrians(tmp_path):
     assert not any(lane.allows("pedestrian") or lane.allows("bicycle") for edge in net.getEdges() for lane in edge.getLanes())
 
 
-def test_freeway_simulations_give_dense_traffic_windows_after_their_longer_warm_up(tmp_path, monkeypatch):
+def test_freeway_simulations_give_dense_traffic_windows_after_their_longer_warm_up(tmp_path):
     """Vehicles enter at speed at the main line's start or the on-ramp; windows start after the queues had time to form."""
-    import macformer.sim.network as network_module
-
-    monkeypatch.setattr(network_module, "FREEWAY_SHARE", 1.0)
-    summary = generate(tmp_path / "data", 4, seed=5, protocol=AV1, workers=1, progress=False)
+    summary = generate(tmp_path / "data", 4, seed=5, protocol=AV1, workers=1, progress=False, freeway_share=1.0)
     assert summary["scenarios"] == 4 and summary["networks"]["freeway"] == 1
     for folder in iter_scenario_dirs(tmp_path / "data"):
         scenario = read_scenario(folder)
@@ -245,13 +242,14 @@ def test_generate_command(tmp_path):
     summary_file = tmp_path / "summary.json"
     result = subprocess.run(
         [sys.executable, "-m", "macformer", "generate", "--out", str(tmp_path / "d"), "--scenarios", "3", "--seed", "4",
-         "--workers", "1", "--summary", str(summary_file)],
+         "--workers", "1", "--freeway-share", "0", "--summary", str(summary_file)],
         capture_output=True, text=True, timeout=300,
     )
     assert result.returncode == 0, result.stderr
     assert "wrote 3 av1 scenarios" in result.stdout
     summary = json.loads(summary_file.read_text())
     assert summary["scenarios"] == 3 and summary["scenarios_per_cpu_minute"] > 0
+    assert summary["networks"]["freeway"] == 0 and sum(summary["networks"].values()) == summary["simulations"]
     assert len(list(iter_scenario_dirs(tmp_path / "d"))) == 3
 
 
