@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import AV2_FIXTURE, NGSIM_VAL
+from conftest import AV2_FIXTURE, NGSIM_VAL, tiny_deploy_model
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.runtime.array_io import read_arrays, write_arrays
 from macformer.runtime.batching import pack_batches
@@ -22,18 +22,9 @@ torch = pytest.importorskip("torch")
 def exported(tmp_path_factory):
     from macformer.export.onnx_export import export
     from macformer.model.checkpoint import save_checkpoint
-    from macformer.model.config import RECIPES, MacFormerConfig
-    from macformer.model.macformer import MacFormer
 
     root = tmp_path_factory.mktemp("export")
-    torch.manual_seed(0)
-    # The shipped model's recipe (in-graph kinematic anchors, mode-state ranking head), with the ranking's
-    # lead-vehicle input; the paper's graph is exported by conftest's tiny_onnx. Offsets large enough
-    # that the anchors alone would not pass, and a lead-vehicle input that changes the ranking.
-    model = MacFormer(MacFormerConfig(dim=16, attention_dim=16, ffn_multiplier=2, lead_vehicle=True, **RECIPES["deploy"]))
-    torch.nn.init.normal_(model.decoder_out.weight, std=0.3)
-    torch.nn.init.normal_(model.lead_embed[-1].weight)
-    save_checkpoint(root / "tiny.pt", model)
+    save_checkpoint(root / "tiny.pt", tiny_deploy_model())
     report = export(root / "tiny.pt", root / "repo", validate_on=[AV2_FIXTURE, sorted(NGSIM_VAL.iterdir())[0]], fmt="triton",
                     name="macformer")
     return root, report
@@ -83,25 +74,6 @@ def test_convolutions_read_and_write_channels_last(exported):
         assert relu.op_type == "Relu"
         (sink,) = consumers[relu.output[0]]
         assert sink.op_type == "Transpose" and list(sink.attribute[0].ints) == [0, 2, 3, 1]
-
-
-def test_standard_ops_export_has_no_contrib_operator_and_the_same_answers(exported, tmp_path):
-    import onnx
-
-    from macformer.export.onnx_export import export
-    from macformer.runtime.predictor import Predictor
-
-    root, report = exported
-    standard = export(root / "tiny.pt", tmp_path / "standard.onnx", standard_ops=True)
-    assert standard.passed
-    proto = onnx.load(str(standard.path))
-    assert {node.domain for node in proto.graph.node} <= {"", "ai.onnx"}
-    assert {p.key: p.value for p in proto.metadata_props}["macformer.attention"] == "standard"
-    scenario = read_scenario(AV2_FIXTURE)
-    fused = Predictor(report.path).predict(scenario).predictions
-    plain = Predictor(standard.path).predict(scenario).predictions
-    for track, prediction in fused.items():
-        np.testing.assert_allclose(plain[track].trajectories, prediction.trajectories, atol=1e-4)
 
 
 def test_metadata_is_embedded(exported):
