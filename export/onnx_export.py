@@ -160,7 +160,7 @@ def export(checkpoint: str | Path, out: str | Path, opset: int = OPSET, validate
         entry.key, entry.value = key, value
     onnx.save(proto, str(onnx_path))  # one file: onnxruntime's quantisation tools need it
     report = ExportReport(onnx_path, time.perf_counter() - started, onnx_path.stat().st_size, sha256)
-    _check(graph, onnx_path, validate_on, report)
+    _check(graph, onnx_path, example, validate_on, report)
     if fmt == "triton":
         (out / name / "config.pbtxt").write_text(triton_config(name, protocol, model.config.num_modes))
     return report
@@ -171,16 +171,16 @@ def validate(checkpoint: str | Path, onnx_path: str | Path, validate_on: list[st
     model, _ = load_checkpoint(Path(checkpoint))
     onnx_path = Path(onnx_path)
     report = ExportReport(onnx_path, 0.0, onnx_path.stat().st_size, weights_sha256(onnx.load(str(onnx_path))))  # nothing exported
-    _check(GraphModule(model).eval(), onnx_path, validate_on, report)
+    _check(GraphModule(model).eval(), onnx_path, example_batch(model.config.proto), validate_on, report)
     return report
 
 
-def _check(graph: GraphModule, onnx_path: Path, validate_on: list[str | Path], report: ExportReport) -> None:
+def _check(graph: GraphModule, onnx_path: Path, example: PackedBatch, validate_on: list[str | Path], report: ExportReport) -> None:
     """check_model, then Optimum's checks on the example batch and the first batch of each scenario."""
     onnx.checker.check_model(str(onnx_path), full_check=True)
     report.checks.append("[✓] onnx.checker.check_model(full_check=True)")
     protocol = graph.model.config.proto
-    batches = [example_batch(protocol)] + [b for path in validate_on for b in pack_batches(cut_window(load_scenario(path), protocol))[:1]]
+    batches = [example] + [b for path in validate_on for b in pack_batches(cut_window(load_scenario(path), protocol))[:1]]
     _validate(graph, onnx_path, batches, report)
 
 

@@ -18,10 +18,10 @@ from macformer.runtime.batching import pack_batches
 def test_the_kserve_sdk_infers_with_json_and_binary_tensors(tmp_path, tiny_onnx, tiny_predictor):
     from uv import find_uv_bin
 
-    venv = tmp_path / "venv"
-    subprocess.run([find_uv_bin(), "venv", "--quiet", "--python", sys.executable, str(venv)], check=True)
+    uv, venv = find_uv_bin(), tmp_path / "venv"
+    subprocess.run([uv, "venv", "--quiet", "--python", sys.executable, str(venv)], check=True)
     python = str(venv / "bin" / "python")
-    subprocess.run([find_uv_bin(), "pip", "install", "--quiet", "--python", python, "-r",
+    subprocess.run([uv, "pip", "install", "--quiet", "--python", python, "-r",
                     str(REPO / "requirements" / "kserve-client.txt")], check=True)
     inputs = pack_batches(cut_window(read_scenario(AV2_FIXTURE), AV1))[0].graph_inputs()
     np.savez(tmp_path / "inputs.npz", **inputs)
