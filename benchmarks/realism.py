@@ -7,9 +7,10 @@ protocol's prediction time: its distance to the nearest vehicle lane's centerlin
 placement), whether it stands and, if it stands, whether it starts within the future
 (queues at signals release, parked cars stay), how much its speed changes over the future (stop and go),
 the spread of its acceleration, the share of moving vehicles that cruise (keep their speed
-within 1 m/s) in each speed band, the high-frequency jitter of its positions (tracker
-noise, from the 4th difference of the positions) and constant velocity's 3 s error split
-into along-track and cross-track parts. Writes benchmarks/results/realism.json. Used to
+within 1 m/s) and their mean speed gain (do they speed up or slow down) in each speed band, the
+high-frequency jitter of its positions (tracker noise, from the 4th difference of the positions)
+and constant velocity's 3 s error split into along-track and cross-track parts, with the sign of
+the along-track part (does constant velocity end ahead of the vehicle or behind it). Writes benchmarks/results/realism.json. Used to
 make the SUMO generator's traffic look like real traffic (compare against the real
 *training* recordings, not the validation sets).
 """
@@ -72,7 +73,7 @@ def agent_statistics(root: Path, history: int, future: int, limit: int, exclude:
         rows["lateral_m"].append(distance_to_segments(position[:, now], centerline_segments(scenario.lane_map)))
         rows["speed_mps"].append(speed[:, now])
         rows["travel_m"].append(np.linalg.norm(position[:, -1] - position[:, now], axis=-1))
-        rows["speed_change_mps"].append(np.abs(speed[:, -1] - speed[:, now]))
+        rows["speed_change_mps"].append(speed[:, -1] - speed[:, now])  # signed: > 0 speeds up
         rows["accel_std_mps2"].append(np.diff(speed, axis=1).std(1) / 0.1)
         # The 4th difference cancels any smooth motion up to a cubic (turns, braking); of white noise with
         # deviation s per axis it leaves a deviation of s * sqrt(70) per axis.
@@ -82,7 +83,7 @@ def agent_statistics(root: Path, history: int, future: int, limit: int, exclude:
         error = position[:, -1] - (position[:, now] + velocity * future * 0.1)  # [A, 2]
         heading = tracks.heading[full, now]
         forward = np.stack([np.cos(heading), np.sin(heading)], axis=1)  # [A, 2]
-        rows["cv_along_m"].append(np.abs((error * forward).sum(1)))
+        rows["cv_along_m"].append(-(error * forward).sum(1))  # signed: > 0 constant velocity ends ahead of the vehicle
         rows["cv_cross_m"].append(np.abs(error[:, 0] * forward[:, 1] - error[:, 1] * forward[:, 0]))
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in rows.items()}
 
@@ -97,9 +98,12 @@ def summarize(stats: dict[str, np.ndarray]) -> dict:
             return {"p50": None, "p90": None}
         return {"p50": float(np.median(values)), "p90": float(np.quantile(values, 0.9))}
 
-    def cruising(low: float, high: float) -> float | None:
+    def in_band(low: float, high: float, values: np.ndarray, statistic) -> float | None:
         band = (stats["speed_mps"] >= low) & (stats["speed_mps"] < high)
-        return float(np.mean(stats["speed_change_mps"][band] < CRUISING_MPS)) if band.any() else None
+        return float(statistic(values[band])) if band.any() else None
+
+    change = stats["speed_change_mps"]  # [A] signed
+    cv_along = stats["cv_along_m"][moving]  # [moving] signed
 
     return {
         "agents": int(len(stats["speed_mps"])),
@@ -109,11 +113,14 @@ def summarize(stats: dict[str, np.ndarray]) -> dict:
         "speed_moving_mps": quantiles(stats["speed_mps"][moving]),
         "fast_share_of_moving": float(np.mean(stats["speed_mps"][moving] >= FAST_MPS)) if moving.any() else None,
         "lateral_offset_moving_m": quantiles(lateral),
-        "speed_change_3s_mps": quantiles(stats["speed_change_mps"]),
+        "speed_change_3s_mps": quantiles(np.abs(change)),
         "accel_std_mps2": quantiles(stats["accel_std_mps2"]),
-        "cruising_share_by_speed": {f"{low:g}-{high:g}": cruising(low, high) for low, high in SPEED_BANDS_MPS},
+        "cruising_share_by_speed": {f"{low:g}-{high:g}": in_band(low, high, np.abs(change) < CRUISING_MPS, np.mean)
+                                    for low, high in SPEED_BANDS_MPS},
+        "mean_speed_gain_3s_by_speed_mps": {f"{low:g}-{high:g}": in_band(low, high, change, np.mean) for low, high in SPEED_BANDS_MPS},
         "jitter_m": quantiles(stats["jitter_m"]),
-        "cv_error_along_3s_m": quantiles(stats["cv_along_m"]),
+        "cv_error_along_3s_m": quantiles(np.abs(stats["cv_along_m"])),
+        "cv_ahead_along_3s_moving_m": {"mean": float(cv_along.mean()), "p50": float(np.median(cv_along))} if moving.any() else None,
         "cv_error_cross_3s_m": quantiles(stats["cv_cross_m"]),
     }
 
@@ -137,7 +144,8 @@ def main(argv: list[str] | None = None) -> None:
     write_report(report, args.json)
     header = ["set", "agents", "standing", "of them start", f"moving: speed p50/p90, >= {FAST_MPS:g} m/s", "lateral p50/p90",
               "speed change p50/p90", "accel std p50",
-              "jitter p50", "cv along/cross p50", "cruising by speed " + " ".join(f"{lo:g}-{hi:g}" for lo, hi in SPEED_BANDS_MPS)]
+              "jitter p50", "cv along/cross p50", "cv ahead mean/p50 (moving)",
+              *(f"{what} by speed " + " ".join(f"{lo:g}-{hi:g}" for lo, hi in SPEED_BANDS_MPS) for what in ("cruising", "mean gain"))]
     print(" | ".join(header))
     for name, s in report["sets"].items():
         lateral, change, along, cross = (s[k] for k in ("lateral_offset_moving_m", "speed_change_3s_mps", "cv_error_along_3s_m",
@@ -145,10 +153,12 @@ def main(argv: list[str] | None = None) -> None:
         starts = "-" if s["standing_that_start_share"] is None else f"{s['standing_that_start_share']:.3f}"
         speed, fast = s["speed_moving_mps"], s["fast_share_of_moving"]
         moving = "-" if fast is None else f"{speed['p50']:.1f}/{speed['p90']:.1f}, {fast:.0%}"
+        ahead = "-" if s["cv_ahead_along_3s_moving_m"] is None else "{mean:+.2f}/{p50:+.2f}".format(**s["cv_ahead_along_3s_moving_m"])
+        by_band = [" ".join("-" if c is None else f"{c:{form}}" for c in s[key].values())
+                   for key, form in (("cruising_share_by_speed", ".2f"), ("mean_speed_gain_3s_by_speed_mps", "+.2f"))]
         print(f"{name} | {s['agents']} | {s['standing_share']:.3f} | {starts} | {moving} | {lateral['p50']:.2f}/{lateral['p90']:.2f} | "
               f"{change['p50']:.2f}/{change['p90']:.2f} | {s['accel_std_mps2']['p50']:.2f} | {s['jitter_m']['p50']:.3f} | "
-              f"{along['p50']:.2f}/{cross['p50']:.2f} | "
-              + " ".join("-" if c is None else f"{c:.2f}" for c in s["cruising_share_by_speed"].values()))
+              f"{along['p50']:.2f}/{cross['p50']:.2f} | {ahead} | " + " | ".join(by_band))
 
 
 if __name__ == "__main__":

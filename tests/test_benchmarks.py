@@ -155,6 +155,27 @@ def test_realism_counts_standing_vehicles_that_start():
     assert summarize(stats | {"speed_mps": np.full(4, 10.0)})["standing_that_start_share"] is None
 
 
+def test_realism_keeps_the_sign_of_speed_changes(tmp_path):
+    """One car speeds up, one brakes: the speed gain and constant velocity's along-track error keep their signs."""
+    from synthetic import make_scenario
+
+    from macformer.benchmarks.realism import agent_statistics, summarize
+    from macformer.data.av2 import write_scenario
+
+    t = np.arange(50) * 0.1  # AV1: 20 observed steps, 30 future ones
+    accelerates = 10.0 * t + 0.5 * np.maximum(t - 1.9, 0) ** 2  # 10 m/s, then +1 m/s^2 from the prediction time
+    brakes = 10.0 * t - 0.5 * np.maximum(t - 1.9, 0) ** 2
+    positions = np.stack([np.stack([x, np.full(50, y)], -1) for x, y in ((accelerates, 0.0), (brakes, 20.0))])  # [2, 50, 2]
+    write_scenario(make_scenario(positions, num_observed=20), tmp_path)
+    stats = agent_statistics(tmp_path, history=20, future=30, limit=1)
+    np.testing.assert_allclose(stats["speed_change_mps"], [3.0, -3.0], atol=0.1)  # 1 m/s^2 over 3 s
+    np.testing.assert_allclose(stats["cv_along_m"], [-4.5, 4.5], atol=0.1)  # a t^2 / 2: behind the faster car, ahead of the braking one
+    summary = summarize(stats)
+    assert summary["mean_speed_gain_3s_by_speed_mps"]["8-11"] == pytest.approx(0.0, abs=0.05)
+    assert summary["speed_change_3s_mps"]["p50"] == pytest.approx(3.0, abs=0.1)  # the magnitude, as before
+    assert summarize({k: v[:1] for k, v in stats.items()})["cv_ahead_along_3s_moving_m"]["mean"] == pytest.approx(-4.5, abs=0.1)
+
+
 def test_realism_compares_sets_side_by_side(tmp_path):
     import json
 
