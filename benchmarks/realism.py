@@ -10,9 +10,9 @@ the spread of its acceleration, the share of moving vehicles that cruise (keep t
 within 1 m/s) and their mean speed gain (do they speed up or slow down) in each speed band, the
 high-frequency jitter of its positions (tracker noise, from the 4th difference of the positions)
 and constant velocity's 3 s error split into along-track and cross-track parts, with the sign of
-the along-track part (does constant velocity end ahead of the vehicle or behind it). Writes benchmarks/results/realism.json. Used to
-make the SUMO generator's traffic look like real traffic (compare against the real
-*training* recordings, not the validation sets).
+the along-track part (does constant velocity end ahead of the vehicle or behind it). Writes
+benchmarks/results/realism.json. Used to make the SUMO generator's traffic look like real
+traffic (compare against the real *training* recordings, not the validation sets).
 """
 
 from __future__ import annotations
@@ -103,6 +103,7 @@ def summarize(stats: dict[str, np.ndarray]) -> dict:
         return float(statistic(values[band])) if band.any() else None
 
     change = stats["speed_change_mps"]  # [A] signed
+    change_size = np.abs(change)  # [A]
     cv_along = stats["cv_along_m"][moving]  # [moving] signed
 
     return {
@@ -113,14 +114,16 @@ def summarize(stats: dict[str, np.ndarray]) -> dict:
         "speed_moving_mps": quantiles(stats["speed_mps"][moving]),
         "fast_share_of_moving": float(np.mean(stats["speed_mps"][moving] >= FAST_MPS)) if moving.any() else None,
         "lateral_offset_moving_m": quantiles(lateral),
-        "speed_change_3s_mps": quantiles(np.abs(change)),
+        "speed_change_3s_mps": quantiles(change_size),
         "accel_std_mps2": quantiles(stats["accel_std_mps2"]),
-        "cruising_share_by_speed": {f"{low:g}-{high:g}": in_band(low, high, np.abs(change) < CRUISING_MPS, np.mean)
+        "cruising_share_by_speed": {f"{low:g}-{high:g}": in_band(low, high, change_size < CRUISING_MPS, np.mean)
                                     for low, high in SPEED_BANDS_MPS},
-        "mean_speed_gain_3s_by_speed_mps": {f"{low:g}-{high:g}": in_band(low, high, change, np.mean) for low, high in SPEED_BANDS_MPS},
+        "mean_speed_gain_3s_by_speed_mps": {f"{low:g}-{high:g}": in_band(low, high, change, np.mean)
+                                            for low, high in SPEED_BANDS_MPS},
         "jitter_m": quantiles(stats["jitter_m"]),
         "cv_error_along_3s_m": quantiles(np.abs(stats["cv_along_m"])),
-        "cv_ahead_along_3s_moving_m": {"mean": float(cv_along.mean()), "p50": float(np.median(cv_along))} if moving.any() else None,
+        "cv_ahead_along_3s_moving_m": ({"mean": float(cv_along.mean()), "p50": float(np.median(cv_along))}
+                                       if moving.any() else None),
         "cv_error_cross_3s_m": quantiles(stats["cv_cross_m"]),
     }
 
@@ -145,7 +148,8 @@ def main(argv: list[str] | None = None) -> None:
     header = ["set", "agents", "standing", "of them start", f"moving: speed p50/p90, >= {FAST_MPS:g} m/s", "lateral p50/p90",
               "speed change p50/p90", "accel std p50",
               "jitter p50", "cv along/cross p50", "cv ahead mean/p50 (moving)",
-              *(f"{what} by speed " + " ".join(f"{lo:g}-{hi:g}" for lo, hi in SPEED_BANDS_MPS) for what in ("cruising", "mean gain"))]
+              *(f"{what} by speed " + " ".join(f"{lo:g}-{hi:g}" for lo, hi in SPEED_BANDS_MPS)
+                for what in ("cruising", "mean gain"))]
     print(" | ".join(header))
     for name, s in report["sets"].items():
         lateral, change, along, cross = (s[k] for k in ("lateral_offset_moving_m", "speed_change_3s_mps", "cv_error_along_3s_m",
@@ -153,7 +157,8 @@ def main(argv: list[str] | None = None) -> None:
         starts = "-" if s["standing_that_start_share"] is None else f"{s['standing_that_start_share']:.3f}"
         speed, fast = s["speed_moving_mps"], s["fast_share_of_moving"]
         moving = "-" if fast is None else f"{speed['p50']:.1f}/{speed['p90']:.1f}, {fast:.0%}"
-        ahead = "-" if s["cv_ahead_along_3s_moving_m"] is None else "{mean:+.2f}/{p50:+.2f}".format(**s["cv_ahead_along_3s_moving_m"])
+        cv_ahead = s["cv_ahead_along_3s_moving_m"]
+        ahead = "-" if cv_ahead is None else f"{cv_ahead['mean']:+.2f}/{cv_ahead['p50']:+.2f}"
         by_band = [" ".join("-" if c is None else f"{c:{form}}" for c in s[key].values())
                    for key, form in (("cruising_share_by_speed", ".2f"), ("mean_speed_gain_3s_by_speed_mps", "+.2f"))]
         print(f"{name} | {s['agents']} | {s['standing_share']:.3f} | {starts} | {moving} | {lateral['p50']:.2f}/{lateral['p90']:.2f} | "

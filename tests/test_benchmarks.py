@@ -169,7 +169,8 @@ def test_realism_keeps_the_sign_of_speed_changes(tmp_path):
     write_scenario(make_scenario(positions, num_observed=20), tmp_path)
     stats = agent_statistics(tmp_path, history=20, future=30, limit=1)
     np.testing.assert_allclose(stats["speed_change_mps"], [3.0, -3.0], atol=0.1)  # 1 m/s^2 over 3 s
-    np.testing.assert_allclose(stats["cv_along_m"], [-4.5, 4.5], atol=0.1)  # a t^2 / 2: behind the faster car, ahead of the braking one
+    # a t^2 / 2 = 4.5 m: constant velocity ends behind the faster car and ahead of the braking one
+    np.testing.assert_allclose(stats["cv_along_m"], [-4.5, 4.5], atol=0.1)
     summary = summarize(stats)
     assert summary["mean_speed_gain_3s_by_speed_mps"]["8-11"] == pytest.approx(0.0, abs=0.05)
     assert summary["speed_change_3s_mps"]["p50"] == pytest.approx(3.0, abs=0.1)  # the magnitude, as before
