@@ -7,7 +7,8 @@ bulge (sin^2 profile: zero offset and zero slope at both ends, so junctions stay
 stretch each network's green phases by one random factor (cycles of 90 to 160 s, as on
 urban arterials: queues wait longer at red, so more vehicles stand and fewer of the standing
 ones start within a 3 s future), shift every traffic light's offset at random, and rebuild
-with netconvert.
+with netconvert. Junctions lie 150-750 m apart, as the signals of US arterials do: with
+shorter blocks every fast car was always braking for the next one.
 
 A freeway (a share of the simulations) is a one-way main line of 3-5 lanes with an on-ramp
 and, further on, an off-ramp where one or two lanes end: the bottleneck at which dense
@@ -38,6 +39,15 @@ GREEN_STRETCH = (1.0, 2.0)  # range of the per-network factor on netgenerate's g
 # limit everywhere (netgenerate's 13.89 m/s) every car cruised near it and was only ever at 5-11 m/s
 # while speeding up or braking (benchmarks/README.md, training-data realism: cruising share by speed).
 SPEED_LIMIT_MPS = (8.3, 16.7)
+# Distances between junctions, m (ranges drawn per network). Blocks of 60-300 m made SUMO's cars
+# at >= 8 m/s brake for the next junction so often that they lost 0.9-2.3 m/s over 3 s on average,
+# where real cars at those speeds gain 0.5-0.9 m/s (US-101 train); at 2.5 times those lengths, as
+# far apart as the signals of US arterials, they lose 0.3-1.3 m/s (benchmarks/README.md,
+# training-data realism: the speed profile).
+BLOCK_MIN_M = 150  # rand: the shortest edge
+RAND_MAX_DISTANCE_M = (375, 750)  # rand: the longest edge
+GRID_BLOCK_M = (200, 500)  # grid: block length along x and along y
+SPIDER_RING_SPACING_M = (200, 400)  # spider: distance between the rings
 
 
 @dataclass(frozen=True)
@@ -56,16 +66,16 @@ def random_spec(rng: np.random.Generator, freeway_share: float = FREEWAY_SHARE) 
                            round(float(rng.uniform(*FREEWAY_SPEED_LIMIT_MPS)), 2), ())
     kind = URBAN_KINDS[int(rng.integers(len(URBAN_KINDS)))]
     if kind == "rand":
-        options = ("--rand", "--rand.iterations", str(int(rng.integers(40, 120))), "--rand.min-distance", "60",
-                   "--rand.max-distance", str(int(rng.integers(150, 300))), "--rand.min-angle", "35")
+        options = ("--rand", "--rand.iterations", str(int(rng.integers(40, 120))), "--rand.min-distance", str(BLOCK_MIN_M),
+                   "--rand.max-distance", str(int(rng.integers(*RAND_MAX_DISTANCE_M))), "--rand.min-angle", "35")
     elif kind == "grid":
         options = ("--grid", "--grid.x-number", str(int(rng.integers(3, 7))), "--grid.y-number", str(int(rng.integers(3, 7))),
-                   "--grid.x-length", str(int(rng.integers(80, 200))), "--grid.y-length", str(int(rng.integers(80, 200))),
+                   "--grid.x-length", str(int(rng.integers(*GRID_BLOCK_M))), "--grid.y-length", str(int(rng.integers(*GRID_BLOCK_M))),
                    "--grid.attach-length", "100")
     else:
         arms = int(rng.integers(4, 8))
         options = ("--spider", "--spider.arm-number", str(arms), "--spider.circle-number", str(int(rng.integers(2, 5))),
-                   "--spider.space-radius", str(int(rng.integers(80, 160))), *(("--spider.omit-center",) if arms >= 6 else ()))
+                   "--spider.space-radius", str(int(rng.integers(*SPIDER_RING_SPACING_M))), *(("--spider.omit-center",) if arms >= 6 else ()))
     return NetworkSpec(kind, int(rng.integers(1 << 30)), int(rng.integers(1, 4)), int(rng.integers(0, 2)),
                        round(float(rng.uniform(*SPEED_LIMIT_MPS)), 2), options)
 

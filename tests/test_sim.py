@@ -93,6 +93,24 @@ def test_each_network_has_its_own_speed_limit_on_every_road_lane(tmp_path):
     assert any(lane.allows("pedestrian") and not lane.allows("passenger") for edge in net.getEdges() for lane in edge.getLanes())
 
 
+def test_urban_junctions_lie_as_far_apart_as_arterial_signals(tmp_path):
+    """Blocks of 60-300 m kept fast cars braking for the next junction (medians 56-149 m on these seeds; now 179-391 m)."""
+    import sumolib
+
+    urban = [seed for seed in range(20) if random_spec(np.random.default_rng(seed), 0.0).kind in ("grid", "rand", "spider")][:4]
+    kinds = set()
+    for seed in urban:
+        rng = np.random.default_rng(seed)
+        spec = random_spec(rng, 0.0)
+        (workdir := tmp_path / str(seed)).mkdir()
+        net = sumolib.net.readNet(str(build_network(spec, rng, workdir)))
+        # edges between junctions; the few-metre edges that start turn lanes are left out
+        blocks = [edge.getLength() for edge in net.getEdges() if edge.allows("passenger") and edge.getLength() > 20]
+        assert np.median(blocks) > 150, (spec.kind, spec.options, np.median(blocks))
+        kinds.add(spec.kind)
+    assert len(kinds) >= 2, kinds
+
+
 def test_a_freeway_has_an_on_ramp_a_lane_drop_and_no_pedestrians(tmp_path):
     import sumolib
 
