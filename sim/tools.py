@@ -25,7 +25,7 @@ def tool(name: str) -> list[str]:
 
 
 class SimulatorCrash(RuntimeError):
-    """A SUMO program was killed by a signal (a crash inside SUMO, not an error in its input)."""
+    """SUMO failed inside a simulation whose input it accepted (killed by a signal, or stopped by an internal error)."""
 
 
 def run(command: list[str], cwd: Path) -> None:

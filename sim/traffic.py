@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from macformer.sim.tools import binary, run, tool
+from macformer.sim.tools import SimulatorCrash, binary, run, tool
 
 # Cars per hour per km of road, drawn per simulation; up to 200 so that queues at signals hold
 # many standing vehicles, as in urban traffic (benchmarks/README.md, training-data realism).
@@ -85,8 +85,15 @@ def simulate(net: Path, spec: TrafficSpec, workdir: Path) -> tuple[Path, Path]:
              str(spec.seed + index), "--end", end, "--min-distance", "200", *options], workdir)
     vehicles, persons = workdir / "fcd.parquet", workdir / "persons.parquet"
     routes = ",".join(name.replace(".trips", ".rou") for name in trips)
-    run([binary("sumo"), "-n", str(net), "-a", "vtypes.add.xml", "-r", routes, "--step-length", "0.1",
-         "--lateral-resolution", "0.8", "--begin", "0", "--end", end, "--seed", str(spec.seed), "--time-to-teleport", "60",
-         "--ignore-route-errors", "--no-step-log", "--no-warnings", "--duration-log.disable", "--fcd-output", str(vehicles),
-         "--person-fcd-output", str(persons), "--fcd-output.attributes", "x,y,angle,type,speed,lane,pos"], workdir)
+    try:
+        run([binary("sumo"), "-n", str(net), "-a", "vtypes.add.xml", "-r", routes, "--step-length", "0.1",
+             "--lateral-resolution", "0.8", "--begin", "0", "--end", end, "--seed", str(spec.seed), "--time-to-teleport", "60",
+             "--ignore-route-errors", "--no-step-log", "--no-warnings", "--duration-log.disable", "--fcd-output", str(vehicles),
+             "--person-fcd-output", str(persons), "--fcd-output.attributes", "x,y,angle,type,speed,lane,pos"], workdir)
+    except SimulatorCrash:
+        raise
+    except RuntimeError as error:
+        # The inputs were built and accepted; SUMO's sublane model itself stops on some random networks mid-run
+        # ("Request lateral offset of vehicle ... for invalid lane"). Like a segfault, that simulation is skipped.
+        raise SimulatorCrash(str(error)) from error
     return vehicles, persons

@@ -181,6 +181,24 @@ def test_a_crashed_simulation_is_skipped_and_its_quota_made_up(tmp_path, monkeyp
     assert not any(path.name.startswith("sumo-9-00000") for path in (tmp_path / "data").iterdir())
 
 
+def test_an_internal_sumo_error_mid_run_counts_as_a_crash(simulation, tmp_path, monkeypatch):
+    """SUMO's sublane model sometimes quits with an error on a random network: skip it, do not stop the generation."""
+    import macformer.sim.traffic as traffic_module
+    from macformer.sim.tools import SimulatorCrash
+
+    net, traffic, _, _ = simulation
+    real_run = traffic_module.run
+
+    def run_or_fail(command, cwd):
+        if command[0].endswith("sumo"):
+            raise RuntimeError("sumo failed: Error: Request lateral offset of vehicle 'car88' for invalid lane | Quitting (on error).")
+        return real_run(command, cwd)
+
+    monkeypatch.setattr(traffic_module, "run", run_or_fail)
+    with pytest.raises(SimulatorCrash, match="invalid lane"):
+        simulate(net, traffic, tmp_path)
+
+
 def test_traffic_light_plans_stretch_green_phases_only(tmp_path):
     tll = tmp_path / "plain.tll.xml"
     phases = [("GGrr", 31.0), ("yyrr", 3.0), ("rrGG", 31.0), ("rryy", 3.0), ("rrrr", 2.0)]
