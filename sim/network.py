@@ -8,7 +8,7 @@ stretch each network's green phases by one random factor (cycles of 90 to 160 s,
 urban arterials: queues wait longer at red, so more vehicles stand and fewer of the standing
 ones start within a 3 s future), shift every traffic light's offset at random, and rebuild
 with netconvert. Junctions lie 150-750 m apart, as the signals of US arterials do: with
-shorter blocks every fast car was always braking for the next one.
+blocks of 60-300 m the fast cars lost speed over the horizon far more often than real ones.
 
 A freeway (a share of the simulations) is a one-way main line of 3-5 lanes with an on-ramp
 and, further on, an off-ramp where one or two lanes end: the bottleneck at which dense
