@@ -70,12 +70,14 @@ def random_spec(rng: np.random.Generator, freeway_share: float = FREEWAY_SHARE) 
                    "--rand.max-distance", str(int(rng.integers(*RAND_MAX_DISTANCE_M))), "--rand.min-angle", "35")
     elif kind == "grid":
         options = ("--grid", "--grid.x-number", str(int(rng.integers(3, 7))), "--grid.y-number", str(int(rng.integers(3, 7))),
-                   "--grid.x-length", str(int(rng.integers(*GRID_BLOCK_M))), "--grid.y-length", str(int(rng.integers(*GRID_BLOCK_M))),
+                   "--grid.x-length", str(int(rng.integers(*GRID_BLOCK_M))),
+                   "--grid.y-length", str(int(rng.integers(*GRID_BLOCK_M))),
                    "--grid.attach-length", "100")
     else:
         arms = int(rng.integers(4, 8))
         options = ("--spider", "--spider.arm-number", str(arms), "--spider.circle-number", str(int(rng.integers(2, 5))),
-                   "--spider.space-radius", str(int(rng.integers(*SPIDER_RING_SPACING_M))), *(("--spider.omit-center",) if arms >= 6 else ()))
+                   "--spider.space-radius", str(int(rng.integers(*SPIDER_RING_SPACING_M))),
+                   *(("--spider.omit-center",) if arms >= 6 else ()))
     return NetworkSpec(kind, int(rng.integers(1 << 30)), int(rng.integers(1, 4)), int(rng.integers(0, 2)),
                        round(float(rng.uniform(*SPEED_LIMIT_MPS)), 2), options)
 

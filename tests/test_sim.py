@@ -18,7 +18,7 @@ from macformer.sim.convert import front_to_centre, lane_map_from_net, tracks_fro
 from macformer.sim.generate import generate  # noqa: E402
 from macformer.sim.network import (GREEN_STRETCH, SPEED_LIMIT_MPS, NetworkSpec, _randomise_tls_plans, build_network,  # noqa: E402
                                    random_spec)
-from macformer.sim.windows import FREEWAY_WARMUP_S  # noqa: E402
+from macformer.sim.windows import FOCAL_TYPES, FREEWAY_WARMUP_S  # noqa: E402
 from macformer.sim.traffic import random_traffic, simulate  # noqa: E402
 
 
@@ -43,6 +43,7 @@ def test_generated_scenarios_round_trip_through_the_av2_reader(dataset):
     out, summary = dataset
     folders = list(iter_scenario_dirs(out))
     assert len(folders) == summary["scenarios"] == 8
+    with_av = 0
     for folder in folders:
         scenario = read_scenario(folder)
         assert scenario.num_timesteps == 50 and scenario.num_observed == 20
@@ -50,11 +51,15 @@ def test_generated_scenarios_round_trip_through_the_av2_reader(dataset):
         assert scenario.tracks.categories[focal] == 3 and scenario.tracks.valid[focal].all()
         moved = np.linalg.norm(scenario.tracks.position[focal, -1] - scenario.tracks.position[focal, 0])
         assert moved > 2.0
-        assert "AV" in scenario.tracks.ids
+        # the nearest other vehicle present at every step plays the AV; a window may have none
+        others = range(1, len(scenario.tracks.ids))
+        full_vehicle = any(scenario.tracks.object_types[i] in FOCAL_TYPES and scenario.tracks.valid[i].all() for i in others)
+        assert ("AV" in scenario.tracks.ids) == full_vehicle
+        with_av += "AV" in scenario.tracks.ids
         assert set(scenario.tracks.object_types) <= {"vehicle", "bus", "cyclist", "pedestrian"}
         assert len(scenario.lane_map.lanes) > 0
         assert any(lane.is_intersection for lane in scenario.lane_map.lanes.values())
-    assert 0.0 < summary["turning_share"] <= 1.0
+    assert with_av > 0 and 0.0 < summary["turning_share"] <= 1.0
 
 
 def test_focal_tracks_lie_on_centerlines(dataset):
@@ -191,7 +196,7 @@ def test_an_internal_sumo_error_mid_run_counts_as_a_crash(simulation, tmp_path, 
 
     def run_or_fail(command, cwd):
         if command[0].endswith("sumo"):
-            raise RuntimeError("sumo failed: Error: Request lateral offset of vehicle 'car88' for invalid lane | Quitting (on error).")
+            raise RuntimeError("sumo failed: Error: Request lateral offset of vehicle 'car88' for invalid lane | Quitting.")
         return real_run(command, cwd)
 
     monkeypatch.setattr(traffic_module, "run", run_or_fail)
