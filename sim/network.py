@@ -40,9 +40,9 @@ GREEN_STRETCH = (1.0, 2.0)  # range of the per-network factor on netgenerate's g
 # while speeding up or braking (benchmarks/README.md, training-data realism: cruising share by speed).
 SPEED_LIMIT_MPS = (8.3, 16.7)
 # Distances between junctions, m (ranges drawn per network). Blocks of 60-300 m made SUMO's cars
-# at >= 8 m/s brake for the next junction so often that they lost 0.9-2.3 m/s over 3 s on average,
-# where real cars at those speeds gain 0.5-0.9 m/s (US-101 train); at 2.5 times those lengths, as
-# far apart as the signals of US arterials, they lose 0.3-1.3 m/s (benchmarks/README.md,
+# at >= 8 m/s brake for the next junction so often that they lost 1.0-2.6 m/s over 3 s on average,
+# where real cars at 8-14 m/s gain 0.5-0.9 m/s (US-101 train); at 2.5 times those lengths, as
+# far apart as the signals of US arterials, they lose 0.3-1.4 m/s (benchmarks/README.md,
 # training-data realism: the speed profile).
 BLOCK_MIN_M = 150  # rand: the shortest edge
 RAND_MAX_DISTANCE_M = (375, 750)  # rand: the longest edge

@@ -99,14 +99,13 @@ def test_each_network_has_its_own_speed_limit_on_every_road_lane(tmp_path):
 
 
 def test_urban_junctions_lie_as_far_apart_as_arterial_signals(tmp_path):
-    """Blocks of 60-300 m kept fast cars braking for the next junction (medians 56-149 m on these seeds; now 179-391 m)."""
+    """Blocks of 60-300 m kept fast cars braking for the next junction (median edge 56-149 m on seeds 0-11; now 179-391 m)."""
     import sumolib
 
-    urban = [seed for seed in range(20) if random_spec(np.random.default_rng(seed), 0.0).kind in ("grid", "rand", "spider")][:4]
     kinds = set()
-    for seed in urban:
+    for seed in range(4):
         rng = np.random.default_rng(seed)
-        spec = random_spec(rng, 0.0)
+        spec = random_spec(rng, freeway_share=0.0)
         (workdir := tmp_path / str(seed)).mkdir()
         net = sumolib.net.readNet(str(build_network(spec, rng, workdir)))
         # edges between junctions; the few-metre edges that start turn lanes are left out
