@@ -44,7 +44,7 @@ SPEED_LIMIT_MPS = (8.3, 16.7)
 # where real cars at 8-14 m/s gain 0.5-0.9 m/s (US-101 train); at 2.5 times those lengths, as
 # far apart as the signals of US arterials, they lose 0.3-1.4 m/s (benchmarks/README.md,
 # training-data realism: the speed profile).
-BLOCK_MIN_M = 150  # rand: the shortest edge
+RAND_MIN_DISTANCE_M = 150  # rand: the shortest edge
 RAND_MAX_DISTANCE_M = (375, 750)  # rand: the longest edge
 GRID_BLOCK_M = (200, 500)  # grid: block length along x and along y
 SPIDER_RING_SPACING_M = (200, 400)  # spider: distance between the rings
@@ -66,7 +66,8 @@ def random_spec(rng: np.random.Generator, freeway_share: float = FREEWAY_SHARE) 
                            round(float(rng.uniform(*FREEWAY_SPEED_LIMIT_MPS)), 2), ())
     kind = URBAN_KINDS[int(rng.integers(len(URBAN_KINDS)))]
     if kind == "rand":
-        options = ("--rand", "--rand.iterations", str(int(rng.integers(40, 120))), "--rand.min-distance", str(BLOCK_MIN_M),
+        options = ("--rand", "--rand.iterations", str(int(rng.integers(40, 120))),
+                   "--rand.min-distance", str(RAND_MIN_DISTANCE_M),
                    "--rand.max-distance", str(int(rng.integers(*RAND_MAX_DISTANCE_M))), "--rand.min-angle", "35")
     elif kind == "grid":
         options = ("--grid", "--grid.x-number", str(int(rng.integers(3, 7))), "--grid.y-number", str(int(rng.integers(3, 7))),
