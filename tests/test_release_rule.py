@@ -7,6 +7,9 @@ from macformer.benchmarks import release_rule
 from macformer.benchmarks.release_rule import RESULTS, decide, goal_rule, trajectory_rule
 
 
+RELEASE_7860D2D = "accuracy_deploy_v6.json"  # the release (git 7860d2d) the committed candidates were decided against
+
+
 def _report(name: str) -> dict:
     return json.loads((RESULTS / name).read_text())
 
@@ -26,7 +29,7 @@ def _scaled(report: dict, factor: float) -> dict:
 
 
 def test_session_15_candidates_fail_for_the_reasons_the_model_card_gives():
-    release = release_rule.model_rows(_report("accuracy.json"))
+    release = release_rule.model_rows(_report(RELEASE_7860D2D))
     r17 = release_rule.model_rows(_report("accuracy_candidate_r17.json"))
     # r17 beats cv on all four real rows but its US-101 scored best of six is 1.4 % worse (limit 1 %).
     assert _failed(goal_rule(r17, release)[0]) == ["minFDE6 on lankershim-scored and us101-scored at most 1% worse"]
@@ -34,19 +37,34 @@ def test_session_15_candidates_fail_for_the_reasons_the_model_card_gives():
     # r15: the Lankershim focal best of six 5.5 % worse (limit 5 %).
     assert _failed(goal_rule(r15, release)[0]) == ["minFDE6 on lankershim-focal and us101-focal at most 5% worse"]
     names = ("r17", "r18", "r17_r18_average", "r17_r18_release_average")
-    pick, _ = decide({name: _report(f"accuracy_candidate_{name}.json") for name in names}, _report("accuracy.json"))
+    pick, _ = decide({name: _report(f"accuracy_candidate_{name}.json") for name in names}, _report(RELEASE_7860D2D))
     assert pick is None
 
 
+def test_session_21_ships_the_average_of_r23_and_r24_for_the_reasons_the_model_card_gives():
+    release = release_rule.model_rows(_report(RELEASE_7860D2D))
+    r23 = release_rule.model_rows(_report("accuracy_candidate_r23.json"))
+    # r23: the Lankershim focal best of six 5.7 % worse (limit 5 %), every other clause of both rules passes.
+    assert _failed(goal_rule(r23, release)[0]) == ["minFDE6 on lankershim-focal and us101-focal at most 5% worse"]
+    assert _failed(trajectory_rule(r23, release)[0]) == ["minFDE6 on lankershim-focal and us101-focal at most 5% worse"]
+    names = ("r23", "r24", "r23_r24_average", "r23_r24_release_average")
+    pick, verdicts = decide({name: _report(f"accuracy_candidate_{name}.json") for name in names}, _report(RELEASE_7860D2D))
+    assert pick == "r23_r24_average"
+    clauses, mean = verdicts["goal rule (session 14)"]["r23_r24_average"]
+    assert not _failed(clauses) and abs(mean - 0.9828) < 5e-5
+    # The average with the release: its freeway scored top mode is level with cv's, not below.
+    assert _failed(verdicts["goal rule (session 14)"]["r23_r24_release_average"][0]) == ["minFDE1 below cv on all four real rows"]
+
+
 def test_the_release_against_itself_passes_neither_rule():
-    release = release_rule.model_rows(_report("accuracy.json"))
+    release = release_rule.model_rows(_report(RELEASE_7860D2D))
     # Its US-101 top-1 is above cv's, and a ratio of exactly 1 is not an improvement.
     assert "minFDE1 below cv on all four real rows" in _failed(goal_rule(release, release)[0])
     assert _failed(trajectory_rule(release, release)[0]) == ["mean scored minFDE6 ratio below 1"]
 
 
 def test_a_uniformly_better_candidate_ships_and_the_best_of_two_is_picked():
-    release = _report("accuracy.json")
+    release = _report(RELEASE_7860D2D)
     better, best = _scaled(release, 0.95), _scaled(release, 0.9)
     pick, verdicts = decide({"better": better, "best": best}, release)
     assert pick == "best"
@@ -55,7 +73,7 @@ def test_a_uniformly_better_candidate_ships_and_the_best_of_two_is_picked():
 
 
 def test_a_candidate_that_loses_a_goal_the_release_meets_fails():
-    release = _report("accuracy.json")
+    release = _report(RELEASE_7860D2D)
     candidate = _scaled(release, 0.9)
     candidate["sets"][release_rule.SUMO_ROW]["results"]["macformer:macformer-s-av1.pt"]["top1-hit"] = 0.30
     pick, verdicts = decide({"candidate": candidate}, release)
@@ -66,7 +84,7 @@ def test_a_candidate_that_loses_a_goal_the_release_meets_fails():
 
 
 def test_the_command_prints_each_clause_and_the_decision(capsys):
-    release_rule.main([str(RESULTS / "accuracy_candidate_r17.json"), "--release", str(RESULTS / "accuracy.json")])
+    release_rule.main([str(RESULTS / "accuracy_candidate_r17.json"), "--release", str(RESULTS / RELEASE_7860D2D)])
     out = capsys.readouterr().out
     assert "[ ] minFDE6 on lankershim-scored and us101-scored at most 1% worse: lankershim-scored -0.1%, us101-scored +1.4%" in out
     assert out.rstrip().endswith("none passes: the release stands")
