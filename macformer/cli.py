@@ -117,8 +117,10 @@ def cmd_generate(args) -> None:
         raise ScenarioError("--scenarios", "must be at least 1")
     if not 0.0 <= args.freeway_share <= 1.0:
         raise ScenarioError("--freeway-share", f"must be between 0 and 1, got {args.freeway_share}")
+    if args.windows_per_simulation < 1:
+        raise ScenarioError("--windows-per-simulation", f"must be at least 1, got {args.windows_per_simulation}")
     summary = generate(Path(args.out), args.scenarios, args.seed, get_protocol(args.protocol), workers=args.workers,
-                       freeway_share=args.freeway_share)
+                       freeway_share=args.freeway_share, windows_per_simulation=args.windows_per_simulation)
     print(
         f"wrote {summary['scenarios']} {summary['protocol']} scenarios from {summary['simulations']} simulations to {args.out}: "
         f"{summary['agents_per_scenario']:.1f} agents per scenario, {summary['turning_share']:.0%} turning focal agents, "
@@ -315,7 +317,7 @@ def cmd_serve(args) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="macformer", description="MacFormer trajectory prediction toolkit")
     from macformer import __version__
-    from macformer.sim.network import FREEWAY_SHARE  # numpy only: the default of generate --freeway-share
+    from macformer.sim.network import FREEWAY_SHARE, WINDOWS_PER_SIMULATION  # numpy only: generate's defaults
 
     parser.add_argument("--version", action="version", version=f"macformer {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -363,6 +365,9 @@ def build_parser() -> argparse.ArgumentParser:
     generate.add_argument("--freeway-share", type=float, default=FREEWAY_SHARE,
                           help=f"share of the simulations on a freeway instead of an urban network (default {FREEWAY_SHARE}; "
                                "0: urban only, 1: freeways only)")
+    generate.add_argument("--windows-per-simulation", type=int, default=WINDOWS_PER_SIMULATION,
+                          help=f"windows cut from each simulation (default {WINDOWS_PER_SIMULATION}); fewer spread the "
+                               "scenarios over more networks and vehicles, at the cost of more simulations")
     generate.add_argument("--summary", help="also write the summary as JSON to this file")
     generate.set_defaults(run=cmd_generate)
 

@@ -21,12 +21,10 @@ from tqdm import tqdm
 from macformer.data.av2 import write_scenario
 from macformer.data.protocol import Protocol
 from macformer.sim.convert import lane_map_from_net, tracks_from_fcd
-from macformer.sim.network import FREEWAY_SHARE, NETWORK_KINDS, build_network, random_spec
+from macformer.sim.network import FREEWAY_SHARE, NETWORK_KINDS, WINDOWS_PER_SIMULATION, build_network, random_spec
 from macformer.sim.tools import SimulatorCrash
 from macformer.sim.traffic import random_traffic, simulate
 from macformer.sim.windows import FREEWAY_WARMUP_S, WARMUP_S, lane_boxes, choose_windows, window_scenario
-
-WINDOWS_PER_SIMULATION = 200
 
 
 @dataclass
@@ -84,7 +82,9 @@ def run_simulation(index: int, seed: int, quota: int, protocol: Protocol, out: P
 
 
 def generate(out: Path, scenarios: int, seed: int, protocol: Protocol, workers: int = 1, progress: bool = True,
-             freeway_share: float = FREEWAY_SHARE) -> dict:
+             freeway_share: float = FREEWAY_SHARE, windows_per_simulation: int = WINDOWS_PER_SIMULATION) -> dict:
+    if windows_per_simulation < 1:
+        raise ValueError(f"windows_per_simulation must be at least 1, got {windows_per_simulation}")
     out.mkdir(parents=True, exist_ok=True)
     results: list[SimulationResult] = []
     remaining, next_index = scenarios, 0
@@ -92,8 +92,8 @@ def generate(out: Path, scenarios: int, seed: int, protocol: Protocol, workers: 
     bar = tqdm(total=scenarios, desc="generate", unit="scenario", disable=not progress)
     with ProcessPoolExecutor(max_workers=workers) as pool:
         while remaining > 0:
-            count = math.ceil(remaining / WINDOWS_PER_SIMULATION)
-            quotas = [min(WINDOWS_PER_SIMULATION, remaining - i * WINDOWS_PER_SIMULATION) for i in range(count)]
+            count = math.ceil(remaining / windows_per_simulation)
+            quotas = [min(windows_per_simulation, remaining - i * windows_per_simulation) for i in range(count)]
             futures = [pool.submit(run_simulation, next_index + i, seed, q, protocol, out, freeway_share)
                        for i, q in enumerate(quotas)]
             for future in as_completed(futures):
@@ -116,6 +116,7 @@ def generate(out: Path, scenarios: int, seed: int, protocol: Protocol, workers: 
         "simulations": len(results),
         "protocol": protocol.name,
         "seed": seed,
+        "windows_per_simulation": windows_per_simulation,
         "agents_per_scenario": sum(r.agents for r in results) / max(total, 1),
         "turning_share": sum(r.turning for r in results) / max(total, 1),
         "networks": {kind: sum(r.network == kind for r in results) for kind in NETWORK_KINDS},

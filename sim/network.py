@@ -30,6 +30,12 @@ from macformer.sim.tools import binary, run
 URBAN_KINDS = ("rand", "grid", "spider")  # netgenerate's network types
 NETWORK_KINDS = (*URBAN_KINDS, "freeway")
 FREEWAY_SHARE = 0.2  # of the simulations, by default (`macformer generate --freeway-share`)
+# Windows cut from one simulation, by default (`macformer generate --windows-per-simulation`; kept
+# here with FREEWAY_SHARE so that the command line reads both without SUMO). A simulation has
+# 150 s of traffic after its warm-up, so its windows overlap in time: at 200, each scored vehicle
+# of u23's first 2,000 windows is a sample 4.25 times (5,356 vehicles, 22,778 samples, 10
+# networks). Fewer per simulation spread a set of one size over more networks and vehicles.
+WINDOWS_PER_SIMULATION = 200
 FREEWAY_SPEED_LIMIT_MPS = (24.6, 31.3)  # 55-70 mph; ramps get RAMP_SPEED_MPS
 RAMP_SPEED_MPS = 16.7
 CURVE_MIN_LENGTH_M = 80.0

@@ -65,6 +65,8 @@ def test_bad_input_exits_2_with_one_clear_line(tmp_path):
     assert missing.returncode == 2 and "nowhere" in missing.stderr
     share = macformer("generate", "--out", tmp_path / "sim", "--scenarios", "1", "--freeway-share", "1.5")
     assert share.returncode == 2 and share.stderr.strip() == "error: --freeway-share: must be between 0 and 1, got 1.5"
+    windows = macformer("generate", "--out", tmp_path / "sim", "--scenarios", "1", "--windows-per-simulation", "0")
+    assert windows.returncode == 2 and windows.stderr.strip() == "error: --windows-per-simulation: must be at least 1, got 0"
     assert not (tmp_path / "sim").exists()
 
 

@@ -281,16 +281,18 @@ def test_lane_map_of_a_network(simulation):
 def test_generate_command(tmp_path):
     summary_file = tmp_path / "summary.json"
     result = subprocess.run(
-        [sys.executable, "-m", "macformer", "generate", "--out", str(tmp_path / "d"), "--scenarios", "3", "--seed", "4",
-         "--workers", "1", "--freeway-share", "0", "--summary", str(summary_file)],
+        [sys.executable, "-m", "macformer", "generate", "--out", str(tmp_path / "d"), "--scenarios", "3", "--seed", "6",
+         "--workers", "1", "--freeway-share", "0", "--windows-per-simulation", "2", "--summary", str(summary_file)],
         capture_output=True, text=True, timeout=300,
     )
     assert result.returncode == 0, result.stderr
-    assert "wrote 3 av1 scenarios" in result.stdout
+    assert "wrote 3 av1 scenarios from 2 simulations" in result.stdout
     summary = json.loads(summary_file.read_text())
     assert summary["scenarios"] == 3 and summary["scenarios_per_cpu_minute"] > 0
     assert summary["networks"]["freeway"] == 0 and sum(summary["networks"].values()) == summary["simulations"]
-    assert len(list(iter_scenario_dirs(tmp_path / "d"))) == 3
+    # Two windows from the first simulation, the third from the second: scenario ids sumo-SEED-SIMULATION-WINDOW.
+    names = sorted(folder.name for folder in iter_scenario_dirs(tmp_path / "d"))
+    assert names == ["sumo-6-00000-000", "sumo-6-00000-001", "sumo-6-00001-000"]
 
 
 def test_generated_scenarios_load_with_the_official_av2_devkit(dataset):
