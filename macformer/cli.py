@@ -351,7 +351,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--split", choices=sorted(SPLITS), help="only the scenarios of this split by recording")
     evaluate.add_argument("--exclude-split", choices=sorted(SPLITS), help="leave out the scenarios of this split")
     evaluate.add_argument("--by-motion", action="store_true",
-                          help="also a table by current speed (standing, 0.5-3, 3-8, >= 8 m/s; standing split into stays and starts)")
+                          help="also a table by current speed (standing, 0.5-3, 3-8, >= 8 m/s; standing split into stays and "
+                               "starts) and moving agents split into turns (> 30 deg by the horizon) and straight on")
     evaluate.add_argument("--json", help="write the results to this JSON file")
     evaluate.add_argument("--submission", help="write the first model's predictions as an AV2 submission parquet")
     evaluate.set_defaults(run=cmd_eval)

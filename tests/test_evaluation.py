@@ -37,10 +37,12 @@ def test_metrics_by_hand():
 def test_motion_groups_by_hand():
     speed = np.array([0.0, 0.3, 0.49, 0.5, 2.9, 3.0, 7.9, 8.0, 30.0])  # m/s at the prediction time
     moved = np.array([0.0, 0.99, 1.0, 5.0, 5.0, 20.0, 20.0, 30.0, 90.0])  # m by the horizon
-    groups = {name: np.flatnonzero(mask).tolist() for name, mask in motion_groups(speed, moved).items()}
-    assert list(groups.values()) == [[0, 1, 2], [0, 1], [2], [3, 4], [5, 6], [7, 8]]
+    turned = np.radians([90.0, 0.0, 0.0, 31.0, 29.0, 90.0, 0.0, 30.0, 180.0])  # heading change by the horizon
+    groups = {name: np.flatnonzero(mask).tolist() for name, mask in motion_groups(speed, moved, turned).items()}
+    # Standing agents (0-2) are neither turning nor straight on: a standing agent's heading is noise.
+    assert list(groups.values()) == [[0, 1, 2], [0, 1], [2], [3, 4], [5, 6], [7, 8], [3, 5, 8], [4, 6, 7]]
     per_agent = {"minFDE": np.arange(9.0), "FDE1": np.arange(9.0) * 2}
-    summary = by_motion({"model": per_agent}, speed, moved, 6)["3-8 m/s"]["model"]
+    summary = by_motion({"model": per_agent}, speed, moved, turned, 6)["3-8 m/s"]["model"]
     assert summary["minFDE6"] == pytest.approx(5.5) and summary["minFDE1"] == pytest.approx(11.0)
     assert summary["agents"] == 2 and summary["share"] == pytest.approx(2 / 9)
 
@@ -169,6 +171,8 @@ def test_eval_command_prints_a_table_and_writes_json_and_submission(tmp_path):
         assert sum(groups[g][name]["share"] for g in speed_groups) == pytest.approx(1.0)
         standing = [groups[g][name]["agents"] for g in groups if g.startswith("standing")]
         assert standing[0] == standing[1] + standing[2]
+        moving = [groups[g][name]["agents"] for g in groups if g.startswith("moving")]  # turns, straight on
+        assert sum(moving) == row["agents"] - standing[0]
         mean = sum(groups[g][name]["minFDE6"] * groups[g][name]["agents"] for g in speed_groups if groups[g][name]["agents"])
         assert mean / row["agents"] == pytest.approx(row["minFDE6"])
     table = pq.read_table(submission)

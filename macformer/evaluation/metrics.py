@@ -10,9 +10,11 @@ For each agent the *best* mode is the one with the smallest endpoint error; then
 The K = 1 metrics use the most probable mode. Agents whose ground truth lacks the final
 future step have no endpoint and are not scored.
 
-`by_motion` splits the agents by their speed at the latest observed step, and the standing
-ones by whether they start (cover STARTS_M or more by the horizon): urban sets are over half
-standing agents, whose errors are centimetres, so a mean over all agents hides the moving ones.
+`by_motion` splits the agents by their speed at the latest observed step, the standing
+ones by whether they start (cover STARTS_M or more by the horizon), and the moving ones by
+whether they turn (heading change over TURN_DEG by the horizon): urban sets are over half
+standing agents, whose errors are centimetres, and most moving agents drive straight on, so a
+mean over all agents hides both the moving ones and the turns at junctions.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ MISS_THRESHOLD_M = 2.0
 STANDING_MPS = 0.5  # below this an agent counts as standing
 SPEED_BOUNDS_MPS = (STANDING_MPS, 3.0, 8.0)  # standing | creeping or starting | slow urban | fast
 STARTS_M = 1.0  # a standing agent that covers this much by the horizon starts
+TURN_DEG = 30.0  # a moving agent whose heading changes by more by the horizon turns (sim/windows.py's threshold)
 
 
 def displacement_errors(trajectories: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -70,10 +73,12 @@ def summarise(per_agent: dict[str, np.ndarray], num_modes: int) -> dict[str, flo
     return summary
 
 
-def motion_groups(speed: np.ndarray, moved: np.ndarray) -> dict[str, np.ndarray]:
-    """Boolean masks [N] by current speed (m/s) and, for standing agents, the distance moved by the horizon (m)."""
+def motion_groups(speed: np.ndarray, moved: np.ndarray, turned: np.ndarray) -> dict[str, np.ndarray]:
+    """Boolean masks [N] by current speed (m/s); standing agents by the distance moved by the horizon (m),
+    moving ones by the absolute heading change by the horizon (rad)."""
     slow, urban, fast = SPEED_BOUNDS_MPS
     standing = speed < slow
+    turns = turned > np.radians(TURN_DEG)
     return {
         f"standing (< {slow:g} m/s)": standing,
         f"standing, stays (< {STARTS_M:g} m in the horizon)": standing & (moved < STARTS_M),
@@ -81,13 +86,15 @@ def motion_groups(speed: np.ndarray, moved: np.ndarray) -> dict[str, np.ndarray]
         f"{slow:g}-{urban:g} m/s": ~standing & (speed < urban),
         f"{urban:g}-{fast:g} m/s": (speed >= urban) & (speed < fast),
         f">= {fast:g} m/s": speed >= fast,
+        f"moving, turns (> {TURN_DEG:g} deg by the horizon)": ~standing & turns,
+        f"moving, straight on (<= {TURN_DEG:g} deg)": ~standing & ~turns,
     }
 
 
-def by_motion(per_predictor: dict[str, dict[str, np.ndarray]], speed: np.ndarray, moved: np.ndarray,
+def by_motion(per_predictor: dict[str, dict[str, np.ndarray]], speed: np.ndarray, moved: np.ndarray, turned: np.ndarray,
               num_modes: int) -> dict[str, dict[str, dict]]:
     """group -> predictor -> `summarise` of its per-agent metrics within the group, with the group's share of the agents."""
     return {group: {name: summarise({key: values[mask] for key, values in metrics.items()}, num_modes)
                     | {"share": float(mask.mean()) if len(mask) else float("nan")}
                     for name, metrics in per_predictor.items()}
-            for group, mask in motion_groups(speed, moved).items()}
+            for group, mask in motion_groups(speed, moved, turned).items()}

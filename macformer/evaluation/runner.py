@@ -109,7 +109,8 @@ def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: st
     """Every predictor on every window; `corrupt(window, index)` degrades the history first (robustness);
     `motion_groups` adds the same table within each group of `metrics.motion_groups` (report["by_motion"])."""
     per_agent = {p.name: [] for p in predictors}
-    speeds, moved = [], []  # [N] per scored agent: speed at the latest observed step, distance to its final position
+    # [N] per scored agent: speed at the latest observed step, distance to its final position, heading change to it
+    speeds, moved, turned = [], [], []
     seconds = {p.name: 0.0 for p in predictors}
     predictions = {p.name: {} for p in predictors}  # scenario_id -> {track_id: Prediction}
     scored = 0  # windows with at least one agent to score
@@ -125,6 +126,8 @@ def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: st
         latest = latest_observed_step(window.tracks.valid[rows, : window.num_observed])  # [N]
         speeds.append(np.linalg.norm(window.tracks.velocity[rows, latest], axis=-1))
         moved.append(np.linalg.norm(truth[:, -1] - window.tracks.position[rows, latest], axis=-1))
+        heading_change = window.tracks.heading[rows, -1] - window.tracks.heading[rows, latest]
+        turned.append(np.abs(np.arctan2(np.sin(heading_change), np.cos(heading_change))))
         if corrupt is not None:
             window = corrupt(window, index)
         for predictor in predictors:
@@ -147,7 +150,7 @@ def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: st
             "modes": predictor.num_modes, "seconds_per_scenario": seconds[predictor.name] / max(len(paths), 1)}
     report = {"protocol": protocol.name, "agents": agents, "scenarios": len(paths), "results": results, "_predictions": predictions}
     if motion_groups:
-        report["by_motion"] = by_motion(metrics, np.concatenate(speeds), np.concatenate(moved), TABLE_MODES)
+        report["by_motion"] = by_motion(metrics, np.concatenate(speeds), np.concatenate(moved), np.concatenate(turned), TABLE_MODES)
     return report
 
 
