@@ -22,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from macformer.data import cut_window, get_protocol, load_scenario
+from macformer.evaluation.metrics import heading_change, turning
 from macformer.evaluation.runner import evaluation_targets, scenario_paths
 from macformer.runtime.batching import pack_batches
 from macformer.runtime.geometry import agent_frames, latest_observed_step, select_segments
@@ -64,6 +65,23 @@ def repeated_indices(manifest: dict, repeats: list[int] | None) -> np.ndarray:
         raise ValueError(f"--repeat gives {len(repeats)} counts for {len(counts)} --data folders; give one per folder")
     folder = np.repeat(np.arange(len(counts)), counts)  # [n] the --data folder of each sample
     return np.repeat(np.arange(len(folder)), np.asarray(repeats)[folder])
+
+
+def turning_targets(samples: "SampleSet") -> np.ndarray:
+    """[n] whether each sample's target turns by the horizon, as `macformer eval --by-motion` groups them
+    (moving at the latest observed step, heading change over metrics.TURN_DEG to the last future step)."""
+    first = samples.agent_offsets[:-1]  # the target is each sample's first agent slot
+    history, valid = samples.arrays["agent_history"][first], samples.arrays["agent_valid"][first]  # [n, h, 5], [n, h]
+    future, future_valid = samples.arrays["agent_future"][first], samples.arrays["future_valid"][first]  # [n, f, 5], [n, f]
+    current = history[np.arange(len(first)), latest_observed_step(valid)]  # [n, 5]: x, y, heading, vx, vy
+    speed = np.hypot(current[:, 3], current[:, 4])
+    turned = heading_change(current[:, 2], future[:, -1, 2])
+    return turning(speed, turned) & future_valid[:, -1]
+
+
+def repeat_turns(indices: np.ndarray, turns: np.ndarray, repeat: int) -> np.ndarray:
+    """Epoch indices in which every sample whose target turns (`turns` [n]) comes `repeat` times as often."""
+    return np.repeat(indices, np.where(turns[indices], repeat, 1))
 
 
 def _write_shard(path: Path, samples: list[dict]) -> None:

@@ -23,10 +23,11 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from macformer.data.splits import SPLITS
-from macformer.evaluation.metrics import agent_metrics, merge, summarise
+from macformer.evaluation.metrics import TURN_DEG, agent_metrics, merge, summarise
 from macformer.model.checkpoint import load_checkpoint, load_compatible, save_checkpoint
 from macformer.model.config import RECIPES, REGRESSION_LOSSES, MacFormerConfig, preset
-from macformer.model.dataset import Augmentation, SampleSet, build_cache, collate, repeated_indices
+from macformer.model.dataset import (Augmentation, SampleSet, build_cache, collate, repeat_turns, repeated_indices,
+                                     turning_targets)
 from macformer.model.losses import mtos_loss
 from macformer.model.macformer import MacFormer, count_parameters
 
@@ -64,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeat", type=int, nargs="+", default=None, metavar="N",
                    help="one count per --data folder: each epoch sees that folder's samples N times (e.g. weight scarce "
                         "real recordings against plentiful simulation)")
+    p.add_argument("--turn-repeat", type=int, default=1, metavar="N",
+                   help=f"each epoch sees samples whose target turns (moving, more than {TURN_DEG:g} deg by the horizon) N times "
+                        "as often: turns are about 5 %% of SUMO's samples and where the model loses to lane following")
     p.add_argument("--exclude-split", choices=sorted(SPLITS), default=None,
                    help="leave this split's recordings out of --data (e.g. us101-heldout, validated on instead)")
     p.add_argument("--drop-frames", type=float, default=0.0, help="augmentation: drop each history frame with this probability")
@@ -330,6 +334,8 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"error: --time-budget must be a positive number of minutes, got {args.time_budget}")
     if args.trainable == "ranking_head" and not args.init:
         raise SystemExit("--trainable ranking_head re-trains the ranking of a trained model: give it --init CHECKPOINT")
+    if args.turn_repeat < 1:
+        raise SystemExit(f"error: --turn-repeat must be at least 1, got {args.turn_repeat}")
     if args.threads:
         torch.set_num_threads(args.threads)
     rank, world = _distributed(args.device)
@@ -346,10 +352,16 @@ def main(argv: list[str] | None = None) -> None:
         epoch_indices = repeated_indices(json.loads((cache / "train" / "manifest.json").read_text()), args.repeat)
     except ValueError as error:
         raise SystemExit(f"error: {error}") from None
-    val_set = SampleSet.load(cache / "val")
+    train_set, val_set = SampleSet.load(cache / "train"), SampleSet.load(cache / "val")
+    if args.turn_repeat > 1:
+        turns = turning_targets(train_set)  # [n]
+        epoch_indices = repeat_turns(epoch_indices, turns, args.turn_repeat)
+        if rank == 0:
+            print(f"--turn-repeat {args.turn_repeat}: {int(turns.sum())} of {len(turns)} samples turn "
+                  f"({turns.mean():.1%}); {len(epoch_indices)} samples per epoch")
     if args.val_limit:
         val_set = val_set.head(args.val_limit)
-    trainer = Trainer(args, config, SampleSet.load(cache / "train"), val_set, rank, world, epoch_indices)
+    trainer = Trainer(args, config, train_set, val_set, rank, world, epoch_indices)
     final = trainer.train()
     if rank == 0:
         print(json.dumps({"step": trainer.step, "final_loss": final, "best_val_minFDE": trainer.best}))

@@ -11,7 +11,12 @@ import torch
 
 from conftest import NGSIM_TRAIN, NGSIM_VAL
 from macformer.model import dataset
-from macformer.model.dataset import Augmentation, SampleSet, build_cache, collate, repeated_indices, samples_of_scenario
+from macformer.data import cut_window, get_protocol, load_scenario
+from macformer.evaluation.metrics import heading_change, turning
+from macformer.evaluation.runner import evaluation_targets
+from macformer.model.dataset import (Augmentation, SampleSet, build_cache, collate, repeat_turns, repeated_indices,
+                                     samples_of_scenario, turning_targets)
+from macformer.runtime.geometry import latest_observed_step
 from macformer.model.train import CALIBRATION_STEPS, Trainer, build_parser, model_config
 from macformer.model import train as train_module
 from macformer.model.train import main as train_main
@@ -76,6 +81,25 @@ def test_repeat_weights_each_data_folder(tmp_path):
         repeated_indices(manifest, [2])
     with pytest.raises(ValueError, match="predates"):
         repeated_indices({"samples": a + b}, [3, 1])
+
+
+def test_turning_targets_are_the_evaluation_turns_and_repeat_in_the_epoch(cache, tmp_path):
+    """A cached sample turns exactly when `macformer eval --by-motion` counts its agent as turning
+    (from world tracks, before packing); --turn-repeat multiplies only those samples."""
+    expected = []
+    for folder in sorted(NGSIM_VAL.iterdir()):  # the val cache: the focal agent of each window, in this order
+        window = cut_window(load_scenario(folder), get_protocol("av1"))
+        rows = [window.tracks.index(t) for t in evaluation_targets(window, "focal")]
+        latest = latest_observed_step(window.tracks.valid[rows, : window.num_observed])
+        speed = np.linalg.norm(window.tracks.velocity[rows, latest], axis=-1)
+        expected.extend(turning(speed, heading_change(window.tracks.heading[rows, latest], window.tracks.heading[rows, -1])))
+    turns = turning_targets(SampleSet.load(cache / "val"))
+    np.testing.assert_array_equal(turns, expected)
+    assert 0 < turns.sum() < len(turns)  # Lankershim's focal agents: some turn at its junctions, most do not
+    epoch = repeat_turns(np.arange(len(turns)), turns, 4)
+    np.testing.assert_array_equal(np.bincount(epoch, minlength=len(turns)), np.where(turns, 4, 1))
+    with pytest.raises(SystemExit, match="--turn-repeat must be at least 1, got 0"):
+        train_main(COMMON + ["--cache", str(cache), "--out", str(tmp_path / "none"), "--turn-repeat", "0"])
 
 
 def test_limit_applies_to_each_data_folder(tmp_path):

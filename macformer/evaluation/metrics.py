@@ -73,12 +73,23 @@ def summarise(per_agent: dict[str, np.ndarray], num_modes: int) -> dict[str, flo
     return summary
 
 
+def heading_change(start: np.ndarray, end: np.ndarray) -> np.ndarray:
+    """[N] absolute change (rad, 0 to pi) from heading `start` to heading `end`."""
+    change = end - start
+    return np.abs(np.arctan2(np.sin(change), np.cos(change)))
+
+
+def turning(speed: np.ndarray, turned: np.ndarray) -> np.ndarray:
+    """[N] moving agents (speed in m/s) whose heading changes by more than TURN_DEG (`turned`, rad) by the horizon."""
+    return (speed >= STANDING_MPS) & (turned > np.radians(TURN_DEG))
+
+
 def motion_groups(speed: np.ndarray, moved: np.ndarray, turned: np.ndarray) -> dict[str, np.ndarray]:
     """Boolean masks [N] by current speed (m/s); standing agents by the distance moved by the horizon (m),
     moving ones by the absolute heading change by the horizon (rad)."""
     slow, urban, fast = SPEED_BOUNDS_MPS
     standing = speed < slow
-    turns = turned > np.radians(TURN_DEG)
+    turns = turning(speed, turned)
     return {
         f"standing (< {slow:g} m/s)": standing,
         f"standing, stays (< {STARTS_M:g} m in the horizon)": standing & (moved < STARTS_M),
@@ -86,7 +97,7 @@ def motion_groups(speed: np.ndarray, moved: np.ndarray, turned: np.ndarray) -> d
         f"{slow:g}-{urban:g} m/s": ~standing & (speed < urban),
         f"{urban:g}-{fast:g} m/s": (speed >= urban) & (speed < fast),
         f">= {fast:g} m/s": speed >= fast,
-        f"moving, turns (> {TURN_DEG:g} deg by the horizon)": ~standing & turns,
+        f"moving, turns (> {TURN_DEG:g} deg by the horizon)": turns,
         f"moving, straight on (<= {TURN_DEG:g} deg)": ~standing & ~turns,
     }
 

@@ -16,7 +16,7 @@ from macformer.data.errors import ScenarioError
 from macformer.data.protocol import Protocol
 from macformer.data.scenario import FOCAL_CATEGORY, SCORED_CATEGORY, Scenario
 from macformer.evaluation.baselines import BASELINES
-from macformer.evaluation.metrics import agent_metrics, by_motion, merge, summarise
+from macformer.evaluation.metrics import agent_metrics, by_motion, heading_change, merge, summarise
 from macformer.runtime.geometry import latest_observed_step
 
 TABLE_MODES = 6
@@ -126,8 +126,7 @@ def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: st
         latest = latest_observed_step(window.tracks.valid[rows, : window.num_observed])  # [N]
         speeds.append(np.linalg.norm(window.tracks.velocity[rows, latest], axis=-1))
         moved.append(np.linalg.norm(truth[:, -1] - window.tracks.position[rows, latest], axis=-1))
-        heading_change = window.tracks.heading[rows, -1] - window.tracks.heading[rows, latest]
-        turned.append(np.abs(np.arctan2(np.sin(heading_change), np.cos(heading_change))))
+        turned.append(heading_change(window.tracks.heading[rows, latest], window.tracks.heading[rows, -1]))
         if corrupt is not None:
             window = corrupt(window, index)
         for predictor in predictors:
