@@ -7,7 +7,10 @@ from macformer.benchmarks import release_rule
 from macformer.benchmarks.release_rule import RESULTS, decide, goal_rule, trajectory_rule
 
 
-RELEASE_7860D2D = "accuracy_deploy_v6.json"  # the release (git 7860d2d) the committed candidates were decided against
+RELEASE_7860D2D = "accuracy_deploy_v6.json"  # the release (git 7860d2d) the candidates of sessions 15-21 were decided against
+# The release of git ffb3e2d, which session 22's candidates were decided against; the session that
+# replaces it keeps this file under a versioned name (as accuracy_deploy_v6.json) and points here.
+RELEASE_FFB3E2D = "accuracy.json"
 
 
 def _report(name: str) -> dict:
@@ -54,6 +57,20 @@ def test_session_21_ships_the_average_of_r23_and_r24_for_the_reasons_the_model_c
     assert not _failed(clauses) and abs(mean - 0.9828) < 5e-5
     # The average with the release: its freeway scored top mode is level with cv's, not below.
     assert _failed(verdicts["goal rule (session 14)"]["r23_r24_release_average"][0]) == ["minFDE1 below cv on all four real rows"]
+
+
+def test_session_22_candidates_all_fail_and_the_release_stands():
+    names = ("r25", "r26", "r25_r26_average", "r25_r26_release_average")
+    pick, verdicts = decide({name: _report(f"accuracy_candidate_{name}.json") for name in names}, _report(RELEASE_FFB3E2D))
+    assert pick is None
+    goal, trajectory = verdicts["goal rule (session 14)"], verdicts["trajectory rule (session 10)"]
+    # The goal rule: every candidate's top mode is worse on the mean of the two scored rows.
+    for name in names:
+        assert "mean scored minFDE1 ratio below 1" in _failed(goal[name][0]), name
+    # r25 passes the trajectory rule's mean, but its Lankershim scored top mode is 3.0 % worse (limit 1 %).
+    clauses, mean = trajectory["r25"]
+    assert abs(mean - 0.9946) < 5e-5
+    assert "minFDE1 on lankershim-scored and us101-scored at most 1% worse" in _failed(clauses)
 
 
 def test_the_release_against_itself_passes_neither_rule():
