@@ -38,6 +38,10 @@ class MacFormerConfig:
     # Positions = learned offsets from each target's own rollout: "none" (the paper), one
     # constant-velocity rollout for every mode, or one kinematic rollout per mode (baseline:cv6's six).
     anchor: str = "none"  # "none" | "constant_velocity" | "kinematic"
+    # Anchored decoders only: each step's offset from its anchor is shortened by this many metres and is zero when
+    # shorter (a deadzone), so the anchor itself (stand still on the braking rollout, keep going) is an exact output
+    # rather than one the offsets must cancel to the centimetre. 0 = off.
+    offset_deadzone: float = 0.0
     ranking_head: str = "paper"  # "paper": MLP(mean F_psi) | "mode_state": also the target, each mode's decoder state and endpoint
     # mode_state ranking only: the head also sees the nearest agent ahead in the target's lane (gap, its speed), the
     # queue state that decides whether a standing car starts or a moving one brakes.
@@ -63,6 +67,10 @@ class MacFormerConfig:
             raise ValueError(f"anchor must be one of {ANCHORS}, not {self.anchor!r}")
         if self.anchor == "kinematic" and self.num_modes != len(KINEMATIC_MODES):
             raise ValueError(f"anchor 'kinematic' has {len(KINEMATIC_MODES)} rollouts; num_modes is {self.num_modes}")
+        if self.offset_deadzone < 0:
+            raise ValueError(f"offset_deadzone must be >= 0 metres, not {self.offset_deadzone}")
+        if self.offset_deadzone and self.anchor == "none":
+            raise ValueError("offset_deadzone shortens offsets from an anchor; anchor is 'none'")
         if self.ranking_head not in ("paper", "mode_state"):
             raise ValueError(f"ranking_head must be 'paper' or 'mode_state', not {self.ranking_head!r}")
         if self.lead_vehicle and self.ranking_head != "mode_state":

@@ -204,3 +204,12 @@ def kinematic_rollouts(
     index = index[:, :, None, :, None].expand(-1, -1, paths.shape[2], -1, 2)
     unseen = (last < 0)[..., None]
     return torch.gather(paths, 3, index).masked_fill(unseen[..., None, None], 0.0), velocity.masked_fill(unseen, 0.0)
+
+
+def deadzone(offsets: Tensor, radius: float) -> Tensor:
+    """Offsets [..., 2] each shortened by `radius` metres along itself, zero where shorter (a vector soft threshold).
+
+    The length has a tiny floor inside the square root, so an offset of exactly zero has a zero gradient, not NaN.
+    """
+    length = torch.sqrt(torch.sum(offsets * offsets, dim=-1, keepdim=True) + 1e-12)  # [..., 1]
+    return offsets * (torch.clamp(length - radius, min=0.0) / length)

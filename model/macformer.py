@@ -292,6 +292,8 @@ class MacFormer(nn.Module):
         positions = torch.cumsum(steps[..., :2], dim=-2)  # [G, Bt, K, f, 2]
         attributes = steps[..., 2:]  # [G, Bt, K, f, 3] = cos a, sin a, v
         if cfg.anchor != "none":  # the outputs are corrections to the anchors: zero = keep going, or stand still
+            if cfg.offset_deadzone:
+                positions = geometry.deadzone(positions, cfg.offset_deadzone)
             positions = positions + geo["anchors"]  # [G, Bt, 1 or K, f, 2] broadcast over the K modes
             speed = torch.linalg.vector_norm(geo["velocity"], dim=-1)  # [G, Bt]
             held = torch.stack([torch.ones_like(speed), torch.zeros_like(speed), speed], dim=-1)  # heading and speed held

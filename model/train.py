@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="balanced losses: the best mode's position error as smooth-L1 (beta 1 m) or as Euclidean metres per step")
     p.add_argument("--top1-weight", type=float, default=0.0, metavar="W",
                    help="balanced losses: add W x the regression term of the most probable mode (the one minFDE1 scores)")
+    p.add_argument("--offset-deadzone", type=float, default=0.0, metavar="M",
+                   help="anchored decoders: shorten each step's offset from its anchor by M metres, zero when shorter, "
+                        "so standing still and keeping going are exact outputs (0: off)")
     p.add_argument("--trainable", choices=("all", "ranking_head"), default="all",
                    help="ranking_head: train only the mode probabilities from --init; the trajectories stay exactly the same")
     p.add_argument("--no-couple-loss", action="store_true", help="MTOS ablation: without L_couple")
@@ -146,7 +149,7 @@ def model_config(args) -> MacFormerConfig:
         return preset(args.preset, args.recipe, protocol=args.protocol, couple_loss=not args.no_couple_loss,
                       capture_loss=not args.no_capture_loss, ranking_temperature=args.ranking_temperature,
                       regression_loss=args.regression_loss, top1_weight=args.top1_weight, lead_vehicle=args.lead_vehicle,
-                      **overrides)
+                      offset_deadzone=args.offset_deadzone, **overrides)
     except ValueError as error:  # e.g. --ranking-temperature with the paper's losses
         raise SystemExit(f"error: {error}") from None
 

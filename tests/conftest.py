@@ -28,17 +28,18 @@ def ngsim_val_dirs():
     return sorted(p for p in NGSIM_VAL.iterdir() if p.is_dir())
 
 
-def tiny_deploy_model():
+def tiny_deploy_model(**changes):
     """A small random-weight model of the shipped recipe (in-graph kinematic anchors, mode-state ranking head) with
     the ranking's lead-vehicle input: offsets large enough that the anchors alone would not pass, and a lead-vehicle
-    input that changes the ranking. The paper's graph is conftest's tiny_onnx."""
+    input that changes the ranking; `changes` sets other config fields. The paper's graph is conftest's tiny_onnx."""
     import torch
 
     from macformer.model.config import RECIPES, MacFormerConfig
     from macformer.model.macformer import MacFormer
 
     torch.manual_seed(0)
-    model = MacFormer(MacFormerConfig(dim=16, attention_dim=16, ffn_multiplier=2, lead_vehicle=True, **RECIPES["deploy"]))
+    model = MacFormer(MacFormerConfig(dim=16, attention_dim=16, ffn_multiplier=2, lead_vehicle=True,
+                                      **{**RECIPES["deploy"], **changes}))
     torch.nn.init.normal_(model.decoder_out.weight, std=0.3)
     torch.nn.init.normal_(model.lead_embed[-1].weight)
     return model

@@ -433,6 +433,34 @@ def test_anchored_decoder_with_zero_corrections_is_its_baseline(av1_window, anch
     assert (speed >= 0).all() and speed.std(dim=-1).max() < 1e-5
 
 
+def test_offset_deadzone_makes_the_anchor_an_exact_output(av1_window):
+    """Offsets shorter than the deadzone are zero (a random network inside a wide one gives baseline:cv6 exactly);
+    longer ones lose its length along themselves; an offset of zero has a finite gradient."""
+    from macformer.evaluation.baselines import Kinematic
+    from macformer.model.geometry import deadzone
+
+    offsets = torch.tensor([[0.3, 0.4], [0.03, 0.04], [0.0, 0.0]], requires_grad=True)
+    shrunk = deadzone(offsets, 0.1)
+    torch.testing.assert_close(shrunk, torch.tensor([[0.24, 0.32], [0.0, 0.0], [0.0, 0.0]]))
+    shrunk.sum().backward()
+    assert torch.isfinite(offsets.grad).all() and offsets.grad[1:].abs().max() == 0
+
+    batch, inputs = _inputs(av1_window)
+    wide = MacFormer(DEPLOY.with_(offset_deadzone=1e3)).eval()
+    with torch.no_grad():
+        out, free = wide(*inputs), MacFormer(DEPLOY).eval()(*inputs)
+    targets = [av1_window.tracks.ids[i] for i in batch.track_index if i >= 0]
+    expected = Kinematic().predict(av1_window, targets)
+    for slot, track in enumerate(targets):
+        trajectories = out["trajectories"][0, slot].double().numpy() + batch.origin  # packing frame -> world
+        np.testing.assert_allclose(trajectories, expected[track].trajectories, atol=2e-3, err_msg=track)
+    assert (free["trajectories"] - out["trajectories"]).abs().max() > 0.01  # without it the random offsets show
+    with pytest.raises(ValueError, match="offset_deadzone must be >= 0"):
+        DEPLOY.with_(offset_deadzone=-0.1)
+    with pytest.raises(ValueError, match="anchor is 'none'"):
+        TINY.with_(offset_deadzone=0.1)
+
+
 def test_ranking_head_sees_each_mode_but_does_not_move_it(av1_window):
     model = MacFormer(DEPLOY)
     _, inputs = _inputs(av1_window)
