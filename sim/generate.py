@@ -35,7 +35,8 @@ class SimulationResult:
     turning: int
     seconds: float
     network: str
-    crashed: bool = False
+    crashed: bool = False  # twice: skipped
+    retried: bool = False  # SUMO crashed once and ran again
 
 
 def simulation_seconds(protocol: Protocol, warmup_s: float = WARMUP_S) -> float:
@@ -60,13 +61,12 @@ def run_simulation(index: int, seed: int, quota: int, protocol: Protocol, out: P
         warmup_s = FREEWAY_WARMUP_S if freeway else WARMUP_S
         traffic = random_traffic(rng, simulation_seconds(protocol, warmup_s), freeway=freeway)
         try:
-            vehicles, persons = simulate(net, traffic, workdir)
+            vehicles, persons, retried = _simulate_retrying_once(net, traffic, workdir, index)
         except SimulatorCrash as crash:
-            # SUMO's sublane model segfaults on a few random networks (1 of the first 33 simulations); that
-            # simulation gives no windows and the next round makes up its quota (the same seed crashes again).
+            # Crashed twice: that simulation gives no windows and the next round makes up its quota.
             tqdm.write(f"simulation {index} skipped: {crash}")
             cpu = time.process_time() - start + _children_cpu_seconds() - children_start
-            return SimulationResult(index, 0, 0, 0, cpu, spec.kind, crashed=True)
+            return SimulationResult(index, 0, 0, 0, cpu, spec.kind, crashed=True, retried=True)
         lane_map, _ = lane_map_from_net(net)
         tracks = tracks_from_fcd(vehicles, persons, traffic.lengths)
     windows = choose_windows(tracks, protocol, quota, rng, warmup_s)
@@ -78,7 +78,18 @@ def run_simulation(index: int, seed: int, quota: int, protocol: Protocol, out: P
         write_scenario(scenario, out)
         agents += scenario.tracks.num_tracks
     cpu = time.process_time() - start + _children_cpu_seconds() - children_start  # a worker runs many simulations
-    return SimulationResult(index, len(windows), agents, sum(w.turning for w in windows), cpu, spec.kind)
+    return SimulationResult(index, len(windows), agents, sum(w.turning for w in windows), cpu, spec.kind, retried=retried)
+
+
+def _simulate_retrying_once(net: Path, traffic, workdir: Path, index: int) -> tuple[Path, Path, bool]:
+    """(vehicle FCD, person FCD, whether SUMO was retried). SUMO's sublane model segfaults on a few random
+    networks, and not always on the same ones: `--seed 25` skipped one simulation in one run and two
+    (18 and 33) in another. A rerun that does not crash writes what a first run would have."""
+    try:
+        return *simulate(net, traffic, workdir), False
+    except SimulatorCrash as crash:
+        tqdm.write(f"simulation {index} crashed, running it again: {crash}")
+    return *simulate(net, traffic, workdir), True
 
 
 def generate(out: Path, scenarios: int, seed: int, protocol: Protocol, workers: int = 1, progress: bool = True,
@@ -121,6 +132,7 @@ def generate(out: Path, scenarios: int, seed: int, protocol: Protocol, workers: 
         "turning_share": sum(r.turning for r in results) / max(total, 1),
         "networks": {kind: sum(r.network == kind for r in results) for kind in NETWORK_KINDS},
         "crashed_simulations": sum(r.crashed for r in results),
+        "retried_simulations": sum(r.retried for r in results),
         "cpu_seconds": cpu,
         "wall_seconds": time.perf_counter() - wall,
         "scenarios_per_cpu_minute": total / (cpu / 60) if cpu else float("nan"),

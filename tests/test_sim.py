@@ -5,6 +5,7 @@ import json
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -155,13 +156,16 @@ def test_fast_share_counts_moving_vehicles_only():
     assert summarize(stats | {"speed_mps": np.zeros(5)})["fast_share_of_moving"] is None
 
 
+def digest(root: Path) -> dict[str, str]:
+    """Each file under root, by relative path, to its SHA-256."""
+    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
 def test_same_seed_gives_byte_identical_files_whatever_the_workers(dataset, tmp_path):
     out, _ = dataset
     again = tmp_path / "again"
     generate(again, 8, seed=12, protocol=AV1, workers=2, progress=False)
-
-    def digest(root):
-        return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
 
     assert digest(again) == digest(out)
     other = tmp_path / "other"
@@ -183,6 +187,30 @@ def test_a_crashed_simulation_is_skipped_and_its_quota_made_up(tmp_path, monkeyp
     summary = generate(tmp_path / "data", 3, seed=9, protocol=AV1, workers=1, progress=False)
     assert summary["scenarios"] == 3 and summary["crashed_simulations"] == 1 and summary["simulations"] == 2
     assert not any(path.name.startswith("sumo-9-00000") for path in (tmp_path / "data").iterdir())
+
+
+def test_a_simulation_that_crashes_once_is_run_again_and_writes_what_a_clean_run_writes(tmp_path, monkeypatch):
+    """SUMO's crashes are not repeatable (`--seed 25` skipped 1 simulation in one run, 2 in another): one retry
+    makes the data a seed gives independent of whether SUMO crashed on the way."""
+    import macformer.sim.generate as generate_module
+    from macformer.sim.tools import SimulatorCrash
+
+    # seed 12: one spider network, 4 s (seed 9's first network crashed SUMO for real, twice, in one run)
+    clean = generate(tmp_path / "clean", 3, seed=12, protocol=AV1, workers=1, progress=False)
+    calls = []
+
+    def crash_first_try_of_sim0(net, traffic, workdir):
+        calls.append(workdir)
+        if "sim0-" in str(workdir) and len(calls) == 1:
+            raise SimulatorCrash("sumo was killed by signal 11")
+        return simulate(net, traffic, workdir)
+
+    monkeypatch.setattr(generate_module, "simulate", crash_first_try_of_sim0)
+    retried = generate(tmp_path / "retried", 3, seed=12, protocol=AV1, workers=1, progress=False)
+    assert retried["crashed_simulations"] == 0 and retried["retried_simulations"] == 1
+    assert retried["simulations"] == clean["simulations"] == 1
+    clean_files = digest(tmp_path / "clean")
+    assert len(clean_files) >= 3 and digest(tmp_path / "retried") == clean_files
 
 
 def test_an_internal_sumo_error_mid_run_counts_as_a_crash(simulation, tmp_path, monkeypatch):
