@@ -73,6 +73,20 @@ def test_session_22_candidates_all_fail_and_the_release_stands():
     assert "minFDE1 on lankershim-scored and us101-scored at most 1% worse" in _failed(clauses)
 
 
+def test_session_25_turn_repeat_candidates_all_fail_and_the_release_stands():
+    names = ("r27", "r28", "r27_r28_average")
+    pick, verdicts = decide({name: _report(f"accuracy_candidate_{name}.json") for name in names}, _report(RELEASE_FFB3E2D))
+    assert pick is None
+    trajectory = verdicts["trajectory rule (session 10)"]
+    # Each loses 1.3 % or more on a scored best of six (limit 1 %), whatever the turns gain.
+    for name, expected_mean in (("r27", 1.0103), ("r28", 1.0243), ("r27_r28_average", 1.0132)):
+        clauses, mean = trajectory[name]
+        assert abs(mean - expected_mean) < 5e-5, name
+        assert "minFDE6 on lankershim-scored and us101-scored at most 1% worse" in _failed(clauses), name
+    # r28's freeway scored top mode is no longer below constant velocity's (2.376 against 2.353).
+    assert "minFDE1 below cv on all four real rows" in _failed(verdicts["goal rule (session 14)"]["r28"][0])
+
+
 def test_the_release_against_itself_passes_neither_rule():
     release = release_rule.model_rows(_report(RELEASE_7860D2D))
     # Its US-101 top-1 is above cv's, and a ratio of exactly 1 is not an improvement.
