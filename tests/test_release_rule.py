@@ -87,6 +87,20 @@ def test_session_25_turn_repeat_candidates_all_fail_and_the_release_stands():
     assert "minFDE1 below cv on all four real rows" in _failed(verdicts["goal rule (session 14)"]["r28"][0])
 
 
+def test_session_26_deadzone_candidates_all_fail_and_the_release_stands():
+    names = ("r29", "r30", "r29_r30_average")
+    pick, verdicts = decide({name: _report(f"accuracy_candidate_{name}.json") for name in names}, _report(RELEASE_FFB3E2D))
+    assert pick is None
+    goal = verdicts["goal rule (session 14)"]
+    # r29 fails the goal rule on one clause only: the freeway's 18 focal agents, best of six 6.1 % worse (limit 5 %).
+    clauses, mean = goal["r29"]
+    assert _failed(clauses) == ["minFDE6 on lankershim-focal and us101-focal at most 5% worse"]
+    assert abs(mean - 0.9947) < 5e-5
+    # r30 and the average lose the SUMO top-1 hit goal that the release meets.
+    for name in ("r30", "r29_r30_average"):
+        assert "keeps every goal the release meets" in _failed(goal[name][0]), name
+
+
 def test_the_release_against_itself_passes_neither_rule():
     release = release_rule.model_rows(_report(RELEASE_7860D2D))
     # Its US-101 top-1 is above cv's, and a ratio of exactly 1 is not an improvement.
