@@ -17,6 +17,11 @@ def _report(name: str) -> dict:
     return json.loads((RESULTS / name).read_text())
 
 
+def _decide(names: tuple[str, ...], release: str) -> tuple[str | None, dict]:
+    """The rule on the committed candidates `results/accuracy_candidate_<name>.json` against the release file."""
+    return decide({name: _report(f"accuracy_candidate_{name}.json") for name in names}, _report(release))
+
+
 def _failed(clauses) -> list[str]:
     return [clause.name for clause in clauses if not clause.passed]
 
@@ -40,7 +45,7 @@ def test_session_15_candidates_fail_for_the_reasons_the_model_card_gives():
     # r15: the Lankershim focal best of six 5.5 % worse (limit 5 %).
     assert _failed(goal_rule(r15, release)[0]) == ["minFDE6 on lankershim-focal and us101-focal at most 5% worse"]
     names = ("r17", "r18", "r17_r18_average", "r17_r18_release_average")
-    pick, _ = decide({name: _report(f"accuracy_candidate_{name}.json") for name in names}, _report(RELEASE_7860D2D))
+    pick, _ = _decide(names, RELEASE_7860D2D)
     assert pick is None
 
 
@@ -51,7 +56,7 @@ def test_session_21_ships_the_average_of_r23_and_r24_for_the_reasons_the_model_c
     assert _failed(goal_rule(r23, release)[0]) == ["minFDE6 on lankershim-focal and us101-focal at most 5% worse"]
     assert _failed(trajectory_rule(r23, release)[0]) == ["minFDE6 on lankershim-focal and us101-focal at most 5% worse"]
     names = ("r23", "r24", "r23_r24_average", "r23_r24_release_average")
-    pick, verdicts = decide({name: _report(f"accuracy_candidate_{name}.json") for name in names}, _report(RELEASE_7860D2D))
+    pick, verdicts = _decide(names, RELEASE_7860D2D)
     assert pick == "r23_r24_average"
     clauses, mean = verdicts["goal rule (session 14)"]["r23_r24_average"]
     assert not _failed(clauses) and abs(mean - 0.9828) < 5e-5
@@ -61,7 +66,7 @@ def test_session_21_ships_the_average_of_r23_and_r24_for_the_reasons_the_model_c
 
 def test_session_22_candidates_all_fail_and_the_release_stands():
     names = ("r25", "r26", "r25_r26_average", "r25_r26_release_average")
-    pick, verdicts = decide({name: _report(f"accuracy_candidate_{name}.json") for name in names}, _report(RELEASE_FFB3E2D))
+    pick, verdicts = _decide(names, RELEASE_FFB3E2D)
     assert pick is None
     goal, trajectory = verdicts["goal rule (session 14)"], verdicts["trajectory rule (session 10)"]
     # The goal rule: every candidate's top mode is worse on the mean of the two scored rows.
@@ -75,7 +80,7 @@ def test_session_22_candidates_all_fail_and_the_release_stands():
 
 def test_session_25_turn_repeat_candidates_all_fail_and_the_release_stands():
     names = ("r27", "r28", "r27_r28_average")
-    pick, verdicts = decide({name: _report(f"accuracy_candidate_{name}.json") for name in names}, _report(RELEASE_FFB3E2D))
+    pick, verdicts = _decide(names, RELEASE_FFB3E2D)
     assert pick is None
     trajectory = verdicts["trajectory rule (session 10)"]
     # Each loses 1.3 % or more on a scored best of six (limit 1 %), whatever the turns gain.
@@ -89,7 +94,7 @@ def test_session_25_turn_repeat_candidates_all_fail_and_the_release_stands():
 
 def test_session_26_deadzone_candidates_all_fail_and_the_release_stands():
     names = ("r29", "r30", "r29_r30_average")
-    pick, verdicts = decide({name: _report(f"accuracy_candidate_{name}.json") for name in names}, _report(RELEASE_FFB3E2D))
+    pick, verdicts = _decide(names, RELEASE_FFB3E2D)
     assert pick is None
     goal = verdicts["goal rule (session 14)"]
     # r29 fails the goal rule on one clause only: the freeway's 18 focal agents, best of six 6.1 % worse (limit 5 %).
