@@ -42,6 +42,9 @@ class MacFormerConfig:
     # shorter (a deadzone), so the anchor itself (stand still on the braking rollout, keep going) is an exact output
     # rather than one the offsets must cancel to the centimetre. 0 = off.
     offset_deadzone: float = 0.0
+    # Kinematic anchors only: for a target slower than MOVING_SPEED_MPS at its last observed step, the braking mode's
+    # offset is zero, so one mode is the braking rollout exactly (standing still) however the others move.
+    stay_mode: bool = False
     ranking_head: str = "paper"  # "paper": MLP(mean F_psi) | "mode_state": also the target, each mode's decoder state and endpoint
     # mode_state ranking only: the head also sees the nearest agent ahead in the target's lane (gap, its speed), the
     # queue state that decides whether a standing car starts or a moving one brakes.
@@ -71,6 +74,8 @@ class MacFormerConfig:
             raise ValueError(f"offset_deadzone must be >= 0 metres, not {self.offset_deadzone}")
         if self.offset_deadzone and self.anchor == "none":
             raise ValueError("offset_deadzone shortens offsets from an anchor; anchor is 'none'")
+        if self.stay_mode and self.anchor != "kinematic":
+            raise ValueError(f"stay_mode keeps the kinematic anchors' braking mode; anchor is {self.anchor!r}")
         if self.ranking_head not in ("paper", "mode_state"):
             raise ValueError(f"ranking_head must be 'paper' or 'mode_state', not {self.ranking_head!r}")
         if self.lead_vehicle and self.ranking_head != "mode_state":

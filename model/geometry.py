@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from macformer.evaluation.baselines import KINEMATIC_MODES
 from macformer.runtime.contract import FRAME_DEPENDENT_ATTRIBUTES, MAP_RADIUS_M
 
 
@@ -204,6 +205,19 @@ def kinematic_rollouts(
     index = index[:, :, None, :, None].expand(-1, -1, paths.shape[2], -1, 2)
     unseen = (last < 0)[..., None]
     return torch.gather(paths, 3, index).masked_fill(unseen[..., None, None], 0.0), velocity.masked_fill(unseen, 0.0)
+
+
+BRAKING_MODE = next(i for i, (acceleration, _, _) in enumerate(KINEMATIC_MODES) if acceleration < 0)
+
+
+def stay_gate(speed: Tensor, num_modes: int) -> Tensor:
+    """[G, B, K, 1, 1]: 0 for the braking mode of a standing target (speed [G, B] <= MOVING_SPEED_MPS), 1 elsewhere.
+
+    Multiplied into the offsets from the kinematic anchors, it makes that mode the braking rollout itself: standing still.
+    """
+    braking = torch.arange(num_modes, device=speed.device) == BRAKING_MODE  # [K]
+    standing = speed <= MOVING_SPEED_MPS  # [G, B]
+    return (~(standing[..., None] & braking)).to(speed.dtype)[..., None, None]
 
 
 def deadzone(offsets: Tensor, radius: float) -> Tensor:

@@ -292,10 +292,12 @@ class MacFormer(nn.Module):
         positions = torch.cumsum(steps[..., :2], dim=-2)  # [G, Bt, K, f, 2]
         attributes = steps[..., 2:]  # [G, Bt, K, f, 3] = cos a, sin a, v
         if cfg.anchor != "none":  # the outputs are corrections to the anchors: zero = keep going, or stand still
+            speed = torch.linalg.vector_norm(geo["velocity"], dim=-1)  # [G, Bt]
             if cfg.offset_deadzone:
                 positions = geometry.deadzone(positions, cfg.offset_deadzone)
+            if cfg.stay_mode:  # a standing target's braking mode stands still exactly, whatever the other modes do
+                positions = positions * geometry.stay_gate(speed, k)
             positions = positions + geo["anchors"]  # [G, Bt, 1 or K, f, 2] broadcast over the K modes
-            speed = torch.linalg.vector_norm(geo["velocity"], dim=-1)  # [G, Bt]
             held = torch.stack([torch.ones_like(speed), torch.zeros_like(speed), speed], dim=-1)  # heading and speed held
             attributes = attributes + held[:, :, None, None]
         local_states = torch.cat([positions, attributes], dim=-1)  # Y in each target's frame

@@ -95,6 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--offset-deadzone", type=float, default=0.0, metavar="M",
                    help="anchored decoders: shorten each step's offset from its anchor by M metres, zero when shorter, "
                         "so standing still and keeping going are exact outputs (0: off)")
+    p.add_argument("--stay-mode", action="store_true",
+                   help="kinematic anchors: a target slower than 0.5 m/s keeps its braking mode's anchor exactly "
+                        "(standing still)")
     p.add_argument("--trainable", choices=("all", "ranking_head"), default="all",
                    help="ranking_head: train only the mode probabilities from --init; the trajectories stay exactly the same")
     p.add_argument("--no-couple-loss", action="store_true", help="MTOS ablation: without L_couple")
@@ -149,7 +152,7 @@ def model_config(args) -> MacFormerConfig:
         return preset(args.preset, args.recipe, protocol=args.protocol, couple_loss=not args.no_couple_loss,
                       capture_loss=not args.no_capture_loss, ranking_temperature=args.ranking_temperature,
                       regression_loss=args.regression_loss, top1_weight=args.top1_weight, lead_vehicle=args.lead_vehicle,
-                      offset_deadzone=args.offset_deadzone, **overrides)
+                      offset_deadzone=args.offset_deadzone, stay_mode=args.stay_mode, **overrides)
     except ValueError as error:  # e.g. --ranking-temperature with the paper's losses
         raise SystemExit(f"error: {error}") from None
 

@@ -461,6 +461,37 @@ def test_offset_deadzone_makes_the_anchor_an_exact_output(av1_window):
         TINY.with_(offset_deadzone=0.1)
 
 
+def test_stay_mode_makes_a_standing_targets_braking_mode_stand_still(av1_window):
+    """With stay_mode a standing target's braking mode is baseline:cv6's braking rollout exactly; every other mode,
+    and every mode of a moving target, is what the same weights give without it."""
+    from macformer.evaluation.baselines import Kinematic
+    from macformer.model.geometry import BRAKING_MODE, MOVING_SPEED_MPS
+
+    batch, inputs = _inputs(av1_window)
+    free = MacFormer(DEPLOY).eval()
+    staying = MacFormer(DEPLOY.with_(stay_mode=True)).eval()
+    staying.load_state_dict(free.state_dict())
+    with torch.no_grad():
+        out, free_out = staying(*inputs), free(*inputs)
+    targets = [av1_window.tracks.ids[i] for i in batch.track_index if i >= 0]
+    braking = Kinematic().predict(av1_window, targets)
+    scene = batch.scene_inputs()
+    last = scene["agent_valid"].shape[-1] - 1 - np.argmax(scene["agent_valid"][:, ::-1], axis=-1)  # [A] last observed step
+    velocity = scene["agent_history"][np.arange(len(last)), last, 3:5]  # [A, 2]
+    standing = np.linalg.norm(velocity, axis=-1)[:len(targets)] <= MOVING_SPEED_MPS
+    assert standing.any() and not standing.all()  # the window has both kinds
+    for slot, track in enumerate(targets):
+        trajectories = out["trajectories"][0, slot].double().numpy() + batch.origin  # packing frame -> world
+        others = [mode for mode in range(6) if not (standing[slot] and mode == BRAKING_MODE)]
+        torch.testing.assert_close(out["trajectories"][0, slot, others], free_out["trajectories"][0, slot, others])
+        if standing[slot]:
+            np.testing.assert_allclose(trajectories[BRAKING_MODE], braking[track].trajectories[BRAKING_MODE], atol=2e-3)
+            moved = free_out["trajectories"][0, slot, BRAKING_MODE] - out["trajectories"][0, slot, BRAKING_MODE]
+            assert moved.abs().max() > 0.01  # without it the random offsets show
+    with pytest.raises(ValueError, match="stay_mode keeps the kinematic anchors' braking mode"):
+        DEPLOY.with_(anchor="constant_velocity", stay_mode=True)
+
+
 def test_ranking_head_sees_each_mode_but_does_not_move_it(av1_window):
     model = MacFormer(DEPLOY)
     _, inputs = _inputs(av1_window)
