@@ -12,6 +12,7 @@ from conftest import NGSIM_VAL
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.evaluation.baselines import ConstantVelocity, Kinematic, LaneFollowing
 from macformer.evaluation.metrics import agent_metrics, by_motion, motion_groups, summarise
+from macformer.evaluation.runner import format_motion_table
 from synthetic import make_scenario, straight_lane
 
 
@@ -45,6 +46,10 @@ def test_motion_groups_by_hand():
     summary = by_motion({"model": per_agent}, speed, moved, turned, 6)["3-8 m/s"]["model"]
     assert summary["minFDE6"] == pytest.approx(5.5) and summary["minFDE1"] == pytest.approx(11.0)
     assert summary["agents"] == 2 and summary["share"] == pytest.approx(2 / 9)
+    # A group without agents (no standing agent starts here) gets dashes in the table, not nan.
+    moving_only = {"model": {name: value[3:] for name, value in per_agent.items()}}
+    table = format_motion_table({"by_motion": by_motion(moving_only, speed[3:], moved[3:], turned[3:], 6)}).splitlines()
+    assert "| standing (< 0.5 m/s) | 0.000 | 0 | - |" in table and "| 3-8 m/s | 0.333 | 2 | 5.500 / 11.000 |" in table
 
 
 def test_metrics_match_the_official_av2_functions():

@@ -8,9 +8,10 @@ from macformer.benchmarks.release_rule import RESULTS, decide, goal_rule, trajec
 
 
 RELEASE_7860D2D = "accuracy_deploy_v6.json"  # the release (git 7860d2d) the candidates of sessions 15-21 were decided against
-# The release of git ffb3e2d, which session 22's candidates were decided against; the session that
-# replaces it keeps this file under a versioned name (as accuracy_deploy_v6.json) and points here.
-RELEASE_FFB3E2D = "accuracy.json"
+RELEASE_FFB3E2D = "accuracy_deploy_v7.json"  # the release (git ffb3e2d) the candidates of sessions 22-27 were decided against
+# The release of session 27 (ffb3e2d's weights with the stay mode); the session that replaces it keeps
+# this file under a versioned name (as accuracy_deploy_v7.json) and points here.
+RELEASE_STAY = "accuracy.json"
 
 
 def _report(name: str) -> dict:
@@ -104,6 +105,25 @@ def test_session_26_deadzone_candidates_all_fail_and_the_release_stands():
     # r30 and the average lose the SUMO top-1 hit goal that the release meets.
     for name in ("r30", "r29_r30_average"):
         assert "keeps every goal the release meets" in _failed(goal[name][0]), name
+
+
+def test_session_27_the_stay_mode_on_the_release_ships():
+    """The release's weights with --stay-mode, not retrained, pass both rules; r31 (turn repeat and deadzone) fails."""
+    pick, verdicts = _decide(("release_stay", "r31"), RELEASE_FFB3E2D)
+    assert pick == "release_stay"
+    for rule, expected_mean in (("goal rule (session 14)", 0.9930), ("trajectory rule (session 10)", 0.9876)):
+        clauses, mean = verdicts[rule]["release_stay"]
+        assert not _failed(clauses) and abs(mean - expected_mean) < 5e-5, rule
+    # r31 loses 2.5 % on the freeway's scored best of six (limit 1 %) and the SUMO top-1 hit goal.
+    failed = _failed(verdicts["goal rule (session 14)"]["r31"][0])
+    assert {"minFDE6 on lankershim-scored and us101-scored at most 1% worse", "keeps every goal the release meets"} <= set(failed)
+    # What shipped is that candidate, measured again under the shipped checkpoint's path.
+    shipped = release_rule.model_rows(_report(RELEASE_STAY))
+    candidate = release_rule.model_rows(_report("accuracy_candidate_release_stay.json"))
+    for row, results in shipped.items():
+        for name, metrics in results.items():
+            assert {k: v for k, v in metrics.items() if k != "seconds_per_scenario"} == \
+                {k: v for k, v in candidate[row][name].items() if k != "seconds_per_scenario"}, (row, name)
 
 
 def test_the_release_against_itself_passes_neither_rule():

@@ -174,7 +174,7 @@ def format_motion_table(report: dict) -> str:
              "|" + "---|" * (len(names) + 3)]
     for group, rows in groups.items():
         first = rows[names[0]]
-        cells = [f"{rows[name][f'minFDE{k}']:.3f} / {rows[name]['minFDE1']:.3f}" for name in names]
+        cells = [f"{rows[name][f'minFDE{k}']:.3f} / {rows[name]['minFDE1']:.3f}" if first["agents"] else "-" for name in names]
         lines.append(f"| {group} | {first['share']:.3f} | {first['agents']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
