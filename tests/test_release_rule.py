@@ -126,6 +126,20 @@ def test_session_27_the_stay_mode_on_the_release_ships():
                 {k: v for k, v in candidate[row][name].items() if k != "seconds_per_scenario"}, (row, name)
 
 
+def test_session_27_turn_repeat_with_deadzone_candidates_all_fail_against_either_release():
+    names = ("r31", "r32", "r31_r32_average")
+    for release, expected in ((RELEASE_FFB3E2D, (1.0175, 1.0179, 1.0166)), (RELEASE_STAY, (1.0304, 1.0306, 1.0294))):
+        pick, verdicts = _decide(names, release)
+        assert pick is None, release
+        for name, expected_mean in zip(names, expected):
+            clauses, mean = verdicts["trajectory rule (session 10)"][name]
+            assert abs(mean - expected_mean) < 5e-5, (release, name)
+            # Each loses 2.5 % or more on the freeway's scored best of six (limit 1 %) and the SUMO top-1 hit goal.
+            failed = _failed(clauses)
+            assert "minFDE6 on lankershim-scored and us101-scored at most 1% worse" in failed, (release, name)
+            assert "keeps every goal the release meets" in failed, (release, name)
+
+
 def test_the_release_against_itself_passes_neither_rule():
     release = release_rule.model_rows(_report(RELEASE_7860D2D))
     # Its US-101 top-1 is above cv's, and a ratio of exactly 1 is not an improvement.
