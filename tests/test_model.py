@@ -10,7 +10,7 @@ from macformer.model.config import PAPER_PARAMETERS, MacFormerConfig, preset
 from macformer.model.layers import MLP, Attention, BilateralQuery, MultiScaleNode, StackAttention, attend
 from macformer.model.macformer import MacFormer, count_parameters
 from macformer.runtime.batching import pack_batches
-from macformer.runtime.geometry import agent_centric_features
+from macformer.runtime.geometry import agent_centric_features, latest_observed_step
 from synthetic import transformed
 
 torch.manual_seed(0)
@@ -476,7 +476,7 @@ def test_stay_mode_makes_a_standing_targets_braking_mode_stand_still(av1_window)
     targets = [av1_window.tracks.ids[i] for i in batch.track_index if i >= 0]
     braking = Kinematic().predict(av1_window, targets)
     scene = batch.scene_inputs()
-    last = scene["agent_valid"].shape[-1] - 1 - np.argmax(scene["agent_valid"][:, ::-1], axis=-1)  # [A] last observed step
+    last = latest_observed_step(scene["agent_valid"])  # [A]
     velocity = scene["agent_history"][np.arange(len(last)), last, 3:5]  # [A, 2]
     standing = np.linalg.norm(velocity, axis=-1)[:len(targets)] <= MOVING_SPEED_MPS
     assert standing.any() and not standing.all()  # the window has both kinds
