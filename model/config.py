@@ -45,6 +45,9 @@ class MacFormerConfig:
     # Kinematic anchors only: for a target slower than MOVING_SPEED_MPS at its last observed step, the braking mode's
     # offset is zero, so one mode is the braking rollout exactly (standing still) however the others move.
     stay_mode: bool = False
+    # Kinematic anchors only: the turn-left and turn-right rollouts follow the target's lanes where the map has them,
+    # taking a junction's left (right) turn lane, instead of turning at a fixed extra 0.15 rad/s (geometry.lane_snapped).
+    lane_turns: bool = False
     ranking_head: str = "paper"  # "paper": MLP(mean F_psi) | "mode_state": also the target, each mode's decoder state and endpoint
     # mode_state ranking only: the head also sees the nearest agent ahead in the target's lane (gap, its speed), the
     # queue state that decides whether a standing car starts or a moving one brakes.
@@ -76,6 +79,8 @@ class MacFormerConfig:
             raise ValueError("offset_deadzone shortens offsets from an anchor; anchor is 'none'")
         if self.stay_mode and self.anchor != "kinematic":
             raise ValueError(f"stay_mode keeps the kinematic anchors' braking mode; anchor is {self.anchor!r}")
+        if self.lane_turns and self.anchor != "kinematic":
+            raise ValueError(f"lane_turns snaps the kinematic anchors' turn modes onto lanes; anchor is {self.anchor!r}")
         if self.ranking_head not in ("paper", "mode_state"):
             raise ValueError(f"ranking_head must be 'paper' or 'mode_state', not {self.ranking_head!r}")
         if self.lead_vehicle and self.ranking_head != "mode_state":

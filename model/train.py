@@ -98,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stay-mode", action="store_true",
                    help="kinematic anchors: a target slower than 0.5 m/s keeps its braking mode's anchor exactly "
                         "(standing still)")
+    p.add_argument("--lane-turns", action="store_true",
+                   help="kinematic anchors: the turn-left and turn-right rollouts follow the lanes, taking a junction's "
+                        "turn lanes, instead of turning at a fixed rate")
     p.add_argument("--trainable", choices=("all", "ranking_head"), default="all",
                    help="ranking_head: train only the mode probabilities from --init; the trajectories stay exactly the same")
     p.add_argument("--no-couple-loss", action="store_true", help="MTOS ablation: without L_couple")
@@ -152,7 +155,8 @@ def model_config(args) -> MacFormerConfig:
         return preset(args.preset, args.recipe, protocol=args.protocol, couple_loss=not args.no_couple_loss,
                       capture_loss=not args.no_capture_loss, ranking_temperature=args.ranking_temperature,
                       regression_loss=args.regression_loss, top1_weight=args.top1_weight, lead_vehicle=args.lead_vehicle,
-                      offset_deadzone=args.offset_deadzone, stay_mode=args.stay_mode, **overrides)
+                      offset_deadzone=args.offset_deadzone, stay_mode=args.stay_mode,
+                      lane_turns=args.lane_turns, **overrides)
     except ValueError as error:  # e.g. --ranking-temperature with the paper's losses
         raise SystemExit(f"error: {error}") from None
 
