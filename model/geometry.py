@@ -214,47 +214,48 @@ SNAP_RADIUS_M, SNAP_MAX_ANGLE_RAD, SNAP_LOOKAHEAD_M = 5.0, np.pi / 4, 5.0
 _POINT = {name: i for i, name in enumerate(POINT_ATTRIBUTES)}
 
 
-def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, turn_attribute: str) -> Tensor:
-    """One kinematic rollout per target [G, B, f, 2] made to follow the target's lanes; the same shape.
+def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, turn_attributes: tuple[str, ...]) -> Tensor:
+    """R kinematic rollouts per target [G, B, R, f, 2] made to follow the target's lanes; the same shape.
 
     Steps as long as the rollout's own (its speed profile and any observation gap are kept). At each
     step the heading is that of the nearest lane point (map_points [G, B, M, P, 15] in the target's
     frame, map_valid [G, B, M, P]) within SNAP_RADIUS_M and SNAP_MAX_ANGLE_RAD of the current heading,
-    steered toward that point; inside a junction only lanes with `turn_attribute` ("turns_left" or
-    "turns_right") count, so the rollout takes that turn where the map has one. With no such point
-    (off the map, an empty map) the step turns as the kinematic rollout does.
+    steered toward that point; inside a junction only lanes with rollout r's `turn_attributes[r]`
+    ("turns_left" or "turns_right") count, so the rollout takes that turn where the map has one. With
+    no such point (off the map, an empty map) the step turns as the kinematic rollout does.
     """
-    g, b, f = anchors.shape[:3]
-    points = map_points.reshape(g, b, -1, map_points.shape[-1])  # [G, B, MP, 15]
-    xy, direction = points[..., 0:2], points[..., 2:4]  # [G, B, MP, 2] each
-    inside = points[..., _POINT["is_intersection"]] > 0.5
-    allowed = map_valid.reshape(g, b, -1) & (~inside | (points[..., _POINT[turn_attribute]] > 0.5))  # [G, B, MP]
-    lane_heading = torch.atan2(direction[..., 1], direction[..., 0])  # [G, B, MP]
-    previous = torch.cat([torch.zeros_like(anchors[:, :, :1]), anchors[:, :, :-1]], dim=2)  # [G, B, f, 2]
-    step = anchors - previous  # [G, B, f, 2]
-    step_length = torch.linalg.vector_norm(step, dim=-1)  # [G, B, f]
-    step_heading = torch.atan2(step[..., 1], step[..., 0])  # [G, B, f]
+    g, b, r, f = anchors.shape[:4]
+    points = map_points.reshape(g, b, 1, -1, map_points.shape[-1])  # [G, B, 1, MP, 15]
+    xy, direction = points[..., 0:2], points[..., 2:4]  # [G, B, 1, MP, 2] each
+    inside = points[..., _POINT["is_intersection"]] > 0.5  # [G, B, 1, MP]
+    turning = torch.cat([points[..., _POINT[name]] > 0.5 for name in turn_attributes], dim=2)  # [G, B, R, MP]
+    allowed = map_valid.reshape(g, b, 1, -1) & (~inside | turning)  # [G, B, R, MP]
+    lane_heading = torch.atan2(direction[..., 1], direction[..., 0])  # [G, B, 1, MP]
+    previous = torch.cat([torch.zeros_like(anchors[..., :1, :]), anchors[..., :-1, :]], dim=-2)  # [G, B, R, f, 2]
+    step = anchors - previous
+    step_length = torch.linalg.vector_norm(step, dim=-1)  # [G, B, R, f]
+    step_heading = torch.atan2(step[..., 1], step[..., 0])  # [G, B, R, f]
     # The kinematic turn of each step (the first step's heading is its own), applied where no lane is found.
-    turn = torch.cat([step_heading[:, :, :1], step_heading[:, :, 1:] - step_heading[:, :, :-1]], dim=2)  # [G, B, f]
-    position = torch.zeros_like(anchors[:, :, 0])  # [G, B, 2]
-    heading = torch.zeros_like(step_length[:, :, 0])  # [G, B]
+    turn = torch.cat([step_heading[..., :1], step_heading[..., 1:] - step_heading[..., :-1]], dim=-1)  # [G, B, R, f]
+    position = torch.zeros_like(anchors[..., 0, :])  # [G, B, R, 2]
+    heading = torch.zeros_like(step_length[..., 0])  # [G, B, R]
     path = []
     for t in range(f):
-        kinematic = heading + turn[:, :, t] if t else turn[:, :, 0]
-        offset = xy - position[:, :, None]  # [G, B, MP, 2]
-        distance = torch.linalg.vector_norm(offset, dim=-1)  # [G, B, MP]
+        kinematic = heading + turn[..., t]
+        offset = xy - position[..., None, :]  # [G, B, R, MP, 2]
+        distance = torch.linalg.vector_norm(offset, dim=-1)  # [G, B, R, MP]
         aligned = torch.cos(lane_heading - kinematic[..., None]) > np.cos(SNAP_MAX_ANGLE_RAD)
         candidate = allowed & aligned & (distance < SNAP_RADIUS_M)
-        nearest = torch.argmin(distance.masked_fill(~candidate, float("inf")), dim=-1, keepdim=True)  # [G, B, 1]
-        found = torch.gather(candidate, 2, nearest)[..., 0]  # [G, B]
-        along = torch.gather(lane_heading, 2, nearest)[..., 0]  # [G, B]
-        to_lane = torch.gather(offset, 2, nearest[..., None].expand(-1, -1, 1, 2))[:, :, 0]  # [G, B, 2]
-        cross_track = torch.cos(along) * to_lane[..., 1] - torch.sin(along) * to_lane[..., 0]  # left of the lane's tangent > 0
+        nearest = torch.argmin(distance.masked_fill(~candidate, float("inf")), dim=-1, keepdim=True)  # [G, B, R, 1]
+        found = torch.gather(candidate, 3, nearest)[..., 0]  # [G, B, R]
+        along = torch.gather(lane_heading.expand(-1, -1, r, -1), 3, nearest)[..., 0]  # [G, B, R]
+        to_lane = torch.gather(offset, 3, nearest[..., None].expand(-1, -1, -1, 1, 2))[..., 0, :]  # [G, B, R, 2]
+        cross_track = torch.cos(along) * to_lane[..., 1] - torch.sin(along) * to_lane[..., 0]  # lane to the left > 0
         snapped = along + torch.atan2(cross_track, torch.full_like(cross_track, SNAP_LOOKAHEAD_M))
         heading = torch.where(found, snapped, kinematic)
-        position = position + step_length[:, :, t, None] * torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
+        position = position + step_length[..., t, None] * torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
         path.append(position)
-    return torch.stack(path, dim=2)
+    return torch.stack(path, dim=-2)
 
 
 BRAKING_MODE = next(i for i, (acceleration, _, _) in enumerate(KINEMATIC_MODES) if acceleration < 0)
@@ -264,9 +265,9 @@ RIGHT_MODE = next(i for i, (_, yaw_offset, _) in enumerate(KINEMATIC_MODES) if y
 
 def with_lane_turns(anchors: Tensor, map_points: Tensor, map_valid: Tensor) -> Tensor:
     """The kinematic anchors [G, B, K, f, 2] with the turn-left and turn-right modes snapped onto the lanes."""
-    modes = list(anchors.unbind(dim=2))
-    modes[LEFT_MODE] = lane_snapped(modes[LEFT_MODE], map_points, map_valid, "turns_left")
-    modes[RIGHT_MODE] = lane_snapped(modes[RIGHT_MODE], map_points, map_valid, "turns_right")
+    turns = (LEFT_MODE, RIGHT_MODE)
+    snapped = lane_snapped(anchors[:, :, list(turns)], map_points, map_valid, ("turns_left", "turns_right"))  # [G, B, 2, f, 2]
+    modes = [snapped[:, :, turns.index(k)] if k in turns else anchors[:, :, k] for k in range(anchors.shape[2])]
     return torch.stack(modes, dim=2)
 
 

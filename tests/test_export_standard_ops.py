@@ -17,7 +17,7 @@ def test_standard_ops_export_has_no_contrib_operator_and_answers_like_pytorch(tm
     from macformer.export.onnx_export import export
     from macformer.model.checkpoint import save_checkpoint
 
-    save_checkpoint(tmp_path / "tiny.pt", tiny_deploy_model(offset_deadzone=0.05, stay_mode=True))
+    save_checkpoint(tmp_path / "tiny.pt", tiny_deploy_model(offset_deadzone=0.05, stay_mode=True, lane_turns=True))
     standard = export(tmp_path / "tiny.pt", tmp_path / "standard.onnx", standard_ops=True, validate_on=[AV2_FIXTURE])
     assert standard.passed, standard.checks
     assert standard.max_difference["trajectories"] <= 1e-4 and "on 2 scene(s)" in " ".join(standard.checks)

@@ -492,6 +492,94 @@ def test_stay_mode_makes_a_standing_targets_braking_mode_stand_still(av1_window)
         DEPLOY.with_(anchor="constant_velocity", stay_mode=True)
 
 
+def _lane_map(lanes) -> tuple[torch.Tensor, torch.Tensor]:
+    """map_points [1, 1, M, 31, 15] and map_valid in one target's frame from (polyline [P, 2], attributes) pairs,
+    each polyline cut into segments of at most 31 points; only x, y, the tangent and the attributes are set."""
+    from macformer.runtime.contract import POINT_ATTRIBUTES
+
+    column = {name: i for i, name in enumerate(POINT_ATTRIBUTES)}
+    segments = []
+    for line, attributes in lanes:
+        tangent = np.gradient(line, axis=0)
+        tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+        for start in range(0, len(line) - 1, 30):
+            points = np.zeros((31, len(POINT_ATTRIBUTES)))
+            piece = slice(start, min(start + 31, len(line)))
+            count = piece.stop - piece.start
+            points[:count, 0:2], points[:count, 2:4] = line[piece], tangent[piece]
+            for name in attributes:
+                points[:count, column[name]] = 1.0
+            segments.append((points, np.arange(31) < count))
+    return (torch.tensor(np.stack([p for p, _ in segments]), dtype=torch.float32)[None, None],
+            torch.tensor(np.stack([v for _, v in segments]))[None, None])
+
+
+def _rollout(step_m: float, yaw_per_step: float, steps: int = 30) -> torch.Tensor:
+    """A kinematic rollout [1, 1, 1, f, 2] from the origin along +x: `step_m` per step, turning `yaw_per_step` each."""
+    heading = yaw_per_step * np.arange(1, steps + 1)
+    moves = step_m * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+    return torch.tensor(np.cumsum(moves, axis=0), dtype=torch.float32)[None, None, None]
+
+
+def _straight(start, end) -> np.ndarray:
+    count = int(round(np.linalg.norm(np.subtract(end, start)))) + 1
+    return np.linspace(start, end, count)
+
+
+def test_lane_snapped_rollout_follows_a_lane_and_takes_the_junctions_turn_lane():
+    from macformer.model.geometry import lane_snapped
+
+    quarter = np.linspace(0, np.pi / 2, 17)
+    left_turn = np.stack([5 + 10 * np.sin(quarter), 10 - 10 * np.cos(quarter)], axis=-1)  # (5, 0) -> (15, 10), +90 deg
+    junction = [
+        (_straight((-10, 0), (5, 0)), ()),  # the target's approach lane along +x
+        (_straight((5, 0), (25, 0)), ("is_intersection",)),  # straight on through the junction
+        (left_turn, ("is_intersection", "turns_left")),
+        (_straight((15, 10), (15, 40)), ()),  # the exit lane after the left turn
+    ]
+    points, valid = _lane_map(junction)
+    straight_on = _rollout(1.0, 0.0)  # 30 m, no turn of its own
+    left = lane_snapped(straight_on, points, valid, ("turns_left",))[0, 0, 0].numpy()
+    end_heading = np.degrees(np.arctan2(*(left[-1] - left[-2])[::-1]))
+    assert abs(left[-1, 0] - 15) < 0.5 and left[-1, 1] > 15 and abs(end_heading - 90) < 5  # on the exit lane, going up it
+    np.testing.assert_allclose(np.linalg.norm(np.diff(left, axis=0), axis=1), 1.0, atol=1e-4)  # the rollout's speed is kept
+    # No right-turn lane: inside the junction nothing counts, so the rollout goes on as it was (straight on).
+    right = lane_snapped(straight_on, points, valid, ("turns_right",))
+    torch.testing.assert_close(right, straight_on, atol=1e-4, rtol=0)
+
+    # A rollout that drifts left on a straight road is held on its lane, and pulled back onto it from 1 m beside it.
+    drifting = _rollout(1.0, 0.02) + torch.tensor([0.0, 1.0])
+    points, valid = _lane_map([(_straight((-10, 0), (60, 0)), ())])
+    held = lane_snapped(drifting, points, valid, ("turns_left",))[0, 0, 0].numpy()
+    assert drifting[0, 0, 0, -1, 1] > 8 and abs(held[-1, 1]) < 0.2
+
+
+def test_lane_snapped_rollout_without_lanes_is_the_kinematic_rollout():
+    from macformer.model.geometry import lane_snapped
+
+    turning = _rollout(0.8, 0.01)
+    points, valid = _lane_map([(_straight((-10, 0), (40, 0)), ())])
+    torch.testing.assert_close(lane_snapped(turning, points, torch.zeros_like(valid), ("turns_left",)), turning, atol=1e-4, rtol=0)  # empty map
+    standing = torch.zeros(1, 1, 1, 30, 2)
+    torch.testing.assert_close(lane_snapped(standing, points, valid, ("turns_left",)), standing)
+
+
+def test_lane_turns_changes_only_the_turn_modes(av1_window):
+    from macformer.model.geometry import LEFT_MODE, RIGHT_MODE
+
+    _, inputs = _inputs(av1_window)
+    free = MacFormer(DEPLOY).eval()
+    snapped = MacFormer(DEPLOY.with_(lane_turns=True)).eval()
+    snapped.load_state_dict(free.state_dict())
+    with torch.no_grad():
+        out, free_out = snapped(*inputs), free(*inputs)
+    others = [mode for mode in range(6) if mode not in (LEFT_MODE, RIGHT_MODE)]
+    torch.testing.assert_close(out["trajectories"][:, :, others], free_out["trajectories"][:, :, others])
+    assert (out["trajectories"][:, :, [LEFT_MODE, RIGHT_MODE]] - free_out["trajectories"][:, :, [LEFT_MODE, RIGHT_MODE]]).abs().max() > 0.1
+    with pytest.raises(ValueError, match="lane_turns snaps the kinematic anchors' turn modes"):
+        DEPLOY.with_(anchor="constant_velocity", lane_turns=True)
+
+
 def test_ranking_head_sees_each_mode_but_does_not_move_it(av1_window):
     model = MacFormer(DEPLOY)
     _, inputs = _inputs(av1_window)
