@@ -208,9 +208,11 @@ def kinematic_rollouts(
     return torch.gather(paths, 3, index).masked_fill(unseen[..., None, None], 0.0), velocity.masked_fill(unseen, 0.0)
 
 
-# Lane-snapped turn anchors: a rollout follows the nearest lane point within this distance whose driving
-# direction is within this angle of the rollout's heading; pure pursuit closes the cross-track error over the look-ahead.
-SNAP_RADIUS_M, SNAP_MAX_ANGLE_RAD, SNAP_LOOKAHEAD_M = 5.0, np.pi / 4, 5.0
+# Lane-snapped turn anchors: a rollout steers along the lane points near it (Gaussian weights, SNAP_SIGMA_M) that run
+# within SNAP_MAX_ANGLE_RAD of its heading; pure pursuit closes the cross-track error over SNAP_LOOKAHEAD_M. Every
+# weight is continuous in the inputs, so float rounding (PyTorch against onnxruntime) cannot flip which lane is followed.
+SNAP_SIGMA_M, SNAP_MAX_ANGLE_RAD, SNAP_LOOKAHEAD_M = 2.0, np.pi / 4, 5.0
+SNAP_HALF_WEIGHT = 0.1  # the summed point weight at which the lanes and the kinematic turn count equally
 _POINT = {name: i for i, name in enumerate(POINT_ATTRIBUTES)}
 
 
@@ -218,41 +220,43 @@ def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, turn_at
     """R kinematic rollouts per target [G, B, R, f, 2] made to follow the target's lanes; the same shape.
 
     Steps as long as the rollout's own (its speed profile and any observation gap are kept). At each
-    step the heading is that of the nearest lane point (map_points [G, B, M, P, 15] in the target's
-    frame, map_valid [G, B, M, P]) within SNAP_RADIUS_M and SNAP_MAX_ANGLE_RAD of the current heading,
-    steered toward that point; inside a junction only lanes with rollout r's `turn_attributes[r]`
-    ("turns_left" or "turns_right") count, so the rollout takes that turn where the map has one. With
-    no such point (off the map, an empty map) the step turns as the kinematic rollout does.
+    step the heading is that of the lane points (map_points [G, B, M, P, 15] in the target's frame,
+    map_valid [G, B, M, P]) near the rollout and running within SNAP_MAX_ANGLE_RAD of its heading,
+    steered toward them; inside a junction only lanes with rollout r's `turn_attributes[r]`
+    ("turns_left" or "turns_right") count, so the rollout takes that turn where the map has one.
+    Far from any such point (off the map, an empty map) the step turns as the kinematic rollout does.
     """
     g, b, r, f = anchors.shape[:4]
     points = map_points.reshape(g, b, 1, -1, map_points.shape[-1])  # [G, B, 1, MP, 15]
     xy, direction = points[..., 0:2], points[..., 2:4]  # [G, B, 1, MP, 2] each
     inside = points[..., _POINT["is_intersection"]] > 0.5  # [G, B, 1, MP]
     turning = torch.cat([points[..., _POINT[name]] > 0.5 for name in turn_attributes], dim=2)  # [G, B, R, MP]
-    allowed = map_valid.reshape(g, b, 1, -1) & (~inside | turning)  # [G, B, R, MP]
-    lane_heading = torch.atan2(direction[..., 1], direction[..., 0])  # [G, B, 1, MP]
+    allowed = (map_valid.reshape(g, b, 1, -1) & (~inside | turning)).to(anchors.dtype)  # [G, B, R, MP]
     previous = torch.cat([torch.zeros_like(anchors[..., :1, :]), anchors[..., :-1, :]], dim=-2)  # [G, B, R, f, 2]
     step = anchors - previous
     step_length = torch.linalg.vector_norm(step, dim=-1)  # [G, B, R, f]
     step_heading = torch.atan2(step[..., 1], step[..., 0])  # [G, B, R, f]
-    # The kinematic turn of each step (the first step's heading is its own), applied where no lane is found.
+    # The kinematic turn of each step (the first step's heading is its own), applied where no lane is near.
     turn = torch.cat([step_heading[..., :1], step_heading[..., 1:] - step_heading[..., :-1]], dim=-1)  # [G, B, R, f]
+    min_alignment = float(np.cos(SNAP_MAX_ANGLE_RAD))
     position = torch.zeros_like(anchors[..., 0, :])  # [G, B, R, 2]
     heading = torch.zeros_like(step_length[..., 0])  # [G, B, R]
     path = []
     for t in range(f):
         kinematic = heading + turn[..., t]
-        offset = xy - position[..., None, :]  # [G, B, R, MP, 2]
-        distance = torch.linalg.vector_norm(offset, dim=-1)  # [G, B, R, MP]
-        aligned = torch.cos(lane_heading - kinematic[..., None]) > np.cos(SNAP_MAX_ANGLE_RAD)
-        candidate = allowed & aligned & (distance < SNAP_RADIUS_M)
-        nearest = torch.argmin(distance.masked_fill(~candidate, float("inf")), dim=-1, keepdim=True)  # [G, B, R, 1]
-        found = torch.gather(candidate, 3, nearest)[..., 0]  # [G, B, R]
-        along = torch.gather(lane_heading.expand(-1, -1, r, -1), 3, nearest)[..., 0]  # [G, B, R]
-        to_lane = torch.gather(offset, 3, nearest[..., None].expand(-1, -1, -1, 1, 2))[..., 0, :]  # [G, B, R, 2]
-        cross_track = torch.cos(along) * to_lane[..., 1] - torch.sin(along) * to_lane[..., 0]  # lane to the left > 0
-        snapped = along + torch.atan2(cross_track, torch.full_like(cross_track, SNAP_LOOKAHEAD_M))
-        heading = torch.where(found, snapped, kinematic)
+        ahead = torch.stack([torch.cos(kinematic), torch.sin(kinematic)], dim=-1)  # [G, B, R, 2]
+        alignment = torch.sum(direction * ahead[..., None, :], dim=-1)  # [G, B, R, MP]: cos of the angle between them
+        offset = xy - position[..., None, :]  # [G, B, R, MP, 2]: rollout -> lane point
+        closeness = torch.exp(-torch.sum(offset * offset, dim=-1) / SNAP_SIGMA_M**2)  # [G, B, R, MP]
+        weight = allowed * closeness * torch.clamp((alignment - min_alignment) / (1 - min_alignment), min=0.0)
+        total = torch.sum(weight, dim=-1)  # [G, B, R]
+        along = torch.sum(weight[..., None] * direction, dim=-2)  # [G, B, R, 2]: the lanes' mean direction
+        cross = direction[..., 0] * offset[..., 1] - direction[..., 1] * offset[..., 0]  # [G, B, R, MP]: lane to the left > 0
+        cross_track = torch.sum(weight * cross, dim=-1) / torch.clamp(total, min=1e-6)  # [G, B, R]
+        lane_heading = torch.atan2(along[..., 1], along[..., 0]) + torch.atan2(cross_track, torch.full_like(total, SNAP_LOOKAHEAD_M))
+        share = total / (total + SNAP_HALF_WEIGHT)  # [G, B, R]: 0 far from every lane, -> 1 on one
+        steered = share[..., None] * torch.stack([torch.cos(lane_heading), torch.sin(lane_heading)], dim=-1) + (1 - share[..., None]) * ahead
+        heading = torch.atan2(steered[..., 1], steered[..., 0])
         position = position + step_length[..., t, None] * torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
         path.append(position)
     return torch.stack(path, dim=-2)
