@@ -143,7 +143,8 @@ def test_session_27_turn_repeat_with_deadzone_candidates_all_fail_against_either
 def test_session_28_only_the_interpolation_with_the_turn_repeat_passes_a_rule():
     """r33/r34 (the stay mode trained in), their average, both interpolations with the release (WiSE-FT, a = 0.5), and
     the release's weights with lane-following turn modes, not retrained, against the release of session 27."""
-    names = ("r33", "r34", "r33_r34_average", "release_r33_r34_wise", "release_r27_r28_wise", "release_lane")
+    names = ("r33", "r34", "r33_r34_average", "release_r33_r34_wise", "release_r27_r28_wise", "release_lane_nearest",
+             "release_lane")
     pick, verdicts = _decide(names, RELEASE_STAY)
     assert pick == "release_r27_r28_wise"
     goal, trajectory = verdicts["goal rule (session 14)"], verdicts["trajectory rule (session 10)"]
@@ -152,16 +153,19 @@ def test_session_28_only_the_interpolation_with_the_turn_repeat_passes_a_rule():
     assert not _failed(clauses) and abs(mean - 0.9999) < 5e-5
     assert [name for name in names if not _failed(goal[name][0])] == ["release_r27_r28_wise"]
     assert all(_failed(trajectory[name][0]) for name in names)
-    for name, expected_mean in zip(names, (1.0102, 1.0166, 1.0112, 1.0037, 1.0040, 0.8942)):
+    for name, expected_mean in zip(names, (1.0102, 1.0166, 1.0112, 1.0037, 1.0040, 0.8942, 0.8953)):
         assert abs(trajectory[name][1] - expected_mean) < 5e-5, name
-    # Lane-following turn modes: best of six 5 % (Lankershim) and 16 % (US-101) better on the scored agents, but the
-    # ranking, never trained with them, loses the top-1 hit goal on the freeway's focal agents and on SUMO.
-    clauses, _ = goal["release_lane"]
-    assert _failed(clauses) == ["mean scored minFDE1 ratio below 1", "keeps every goal the release meets"]
-    assert "us101-focal top1-hit >= 0.35" in clauses[-1].detail and "sumo top1-hit >= 0.35" in clauses[-1].detail
-    lane, release = (release_rule.model_rows(_report(name)) for name in ("accuracy_candidate_release_lane.json", RELEASE_STAY))
-    for row, better_than in (("lankershim-scored", 0.95), ("us101-scored", 0.85)):
-        assert lane[row]["model"]["minFDE6"] < better_than * release[row]["model"]["minFDE6"], row
+    # Lane-following turn modes (both versions: the nearest lane point, and the continuous weights that r35 trains with):
+    # best of six 5 % (Lankershim) and 15 % (US-101) better on the scored agents, but the ranking, never trained with
+    # them, loses the top-1 hit goal on the freeway's focal agents and on SUMO.
+    release = release_rule.model_rows(_report(RELEASE_STAY))
+    for name in ("release_lane_nearest", "release_lane"):
+        clauses, _ = goal[name]
+        assert _failed(clauses) == ["mean scored minFDE1 ratio below 1", "keeps every goal the release meets"], name
+        assert "us101-focal top1-hit >= 0.35" in clauses[-1].detail and "sumo top1-hit >= 0.35" in clauses[-1].detail
+        lane = release_rule.model_rows(_report(f"accuracy_candidate_{name}.json"))
+        for row, better_than in (("lankershim-scored", 0.95), ("us101-scored", 0.85)):
+            assert lane[row]["model"]["minFDE6"] < better_than * release[row]["model"]["minFDE6"], (name, row)
 
 
 def test_the_release_against_itself_passes_neither_rule():
