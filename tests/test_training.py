@@ -277,11 +277,15 @@ def test_trainable_ranking_head_changes_only_the_ranking(tmp_path):
         train_main(args + ["--out", str(ranking), "--offset-deadzone", "0.1", *unbuilt])  # paper recipe: no anchor
     with pytest.raises(SystemExit, match="stay_mode keeps the kinematic anchors"):
         train_main(args + ["--out", str(ranking), "--stay-mode", *unbuilt])
+    with pytest.raises(SystemExit, match="lane_turns snaps the kinematic anchors' turn modes"):
+        train_main(args + ["--out", str(ranking), "--lane-turns", *unbuilt])
     assert not (tmp_path / "unbuilt").exists()
     assert model_config(build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", "--recipe", "deploy",
                                                    "--offset-deadzone", "0.1"])).offset_deadzone == 0.1
     assert model_config(build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", "--recipe", "deploy",
                                                    "--stay-mode"])).stay_mode
+    assert model_config(build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", "--recipe", "deploy",
+                                                   "--lane-turns"])).lane_turns
     train_main(args + ["--out", str(ranking), "--recipe", "deploy", "--init", str(deploy / "last.pt"), "--epochs", "20",
                        "--trainable", "ranking_head", "--ranking-temperature", "1.0"])
     assert json.loads((ranking / "config.json").read_text())["model"]["ranking_temperature"] == 1.0
