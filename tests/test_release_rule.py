@@ -141,10 +141,11 @@ def test_session_27_turn_repeat_with_deadzone_candidates_all_fail_against_either
 
 
 def test_session_28_only_the_interpolation_with_the_turn_repeat_passes_a_rule():
-    """r33/r34 (the stay mode trained in), their average, both interpolations with the release (WiSE-FT, a = 0.5), and
-    the release's weights with lane-following turn modes, not retrained, against the release of session 27."""
+    """r33/r34 (the stay mode trained in), their average, both interpolations with the release (WiSE-FT, a = 0.5), the
+    release's weights with lane-following turn modes, not retrained, and r35 (trained with them), against the release
+    of session 27."""
     names = ("r33", "r34", "r33_r34_average", "release_r33_r34_wise", "release_r27_r28_wise", "release_lane_nearest",
-             "release_lane")
+             "release_lane", "r35")
     pick, verdicts = _decide(names, RELEASE_STAY)
     assert pick == "release_r27_r28_wise"
     goal, trajectory = verdicts["goal rule (session 14)"], verdicts["trajectory rule (session 10)"]
@@ -153,7 +154,7 @@ def test_session_28_only_the_interpolation_with_the_turn_repeat_passes_a_rule():
     assert not _failed(clauses) and abs(mean - 0.9999) < 5e-5
     assert [name for name in names if not _failed(goal[name][0])] == ["release_r27_r28_wise"]
     assert all(_failed(trajectory[name][0]) for name in names)
-    for name, expected_mean in zip(names, (1.0102, 1.0166, 1.0112, 1.0037, 1.0040, 0.8942, 0.8953)):
+    for name, expected_mean in zip(names, (1.0102, 1.0166, 1.0112, 1.0037, 1.0040, 0.8942, 0.8953, 0.8464)):
         assert abs(trajectory[name][1] - expected_mean) < 5e-5, name
     # Lane-following turn modes (both versions: the nearest lane point, and the continuous weights that r35 trains with):
     # best of six 5 % (Lankershim) and 15 % (US-101) better on the scored agents, but the ranking, never trained with
@@ -166,6 +167,15 @@ def test_session_28_only_the_interpolation_with_the_turn_repeat_passes_a_rule():
         lane = release_rule.model_rows(_report(f"accuracy_candidate_{name}.json"))
         for row, better_than in (("lankershim-scored", 0.95), ("us101-scored", 0.85)):
             assert lane[row]["model"]["minFDE6"] < better_than * release[row]["model"]["minFDE6"], (name, row)
+    # r35: best of six 9.5 % and 21 % better on the scored agents, but its top mode loses to constant velocity on the
+    # freeway (focal and scored) and more than 3 % to the release there: the ranking has not learnt the new modes.
+    clauses, _ = goal["r35"]
+    assert "minFDE1 below cv on all four real rows" in _failed(clauses)
+    assert "us101-focal minFDE1 < cv" in clauses[-1].detail
+    trained = release_rule.model_rows(_report("accuracy_candidate_r35.json"))
+    for row, better_than in (("lankershim-scored", 0.91), ("us101-scored", 0.8)):
+        assert trained[row]["model"]["minFDE6"] < better_than * release[row]["model"]["minFDE6"], row
+    assert trained["us101-scored"]["model"]["minFDE1"] > trained["us101-scored"]["baseline:cv"]["minFDE1"]
 
 
 def test_the_release_against_itself_passes_neither_rule():
