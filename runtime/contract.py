@@ -47,6 +47,7 @@ POINT_ATTRIBUTES = (
     "has_successor",
 )
 NUM_POINT_ATTRIBUTES = len(POINT_ATTRIBUTES)
+POINT_ATTRIBUTE_INDEX = {name: i for i, name in enumerate(POINT_ATTRIBUTES)}  # attribute name -> its column
 FRAME_DEPENDENT_ATTRIBUTES = 4  # x, y, dir_cos, dir_sin
 
 # Agent motion per timestamp as the model sees it, in each target's frame (paper: s).

@@ -19,12 +19,11 @@ from macformer.runtime.contract import (
     LANE_RESAMPLE_STEP_M,
     NUM_LANE_SLOTS,
     NUM_POINT_ATTRIBUTES,
-    POINT_ATTRIBUTES,
+    POINT_ATTRIBUTE_INDEX,
     POINTS_PER_SEGMENT,
     TURN_THRESHOLD_RAD,
 )
 
-_ATTR = {name: i for i, name in enumerate(POINT_ATTRIBUTES)}
 _LANE_TYPE_ATTRIBUTE = {"VEHICLE": "is_vehicle_lane", "BIKE": "is_bike_lane", "BUS": "is_bus_lane"}
 
 
@@ -113,24 +112,24 @@ def segment_lanes(lane_map: LaneMap) -> LaneSegments:
     # Per-lane attributes, broadcast to the lane's points.
     lane_attributes = np.zeros((len(lanes), NUM_POINT_ATTRIBUTES))
     for i, lane in enumerate(lanes):
-        lane_attributes[i, _ATTR[_LANE_TYPE_ATTRIBUTE[lane.lane_type]]] = 1.0
-        lane_attributes[i, _ATTR["is_intersection"]] = float(lane.is_intersection)
-        lane_attributes[i, _ATTR["has_left_neighbor"]] = float(lane.left_neighbor_id is not None)
-        lane_attributes[i, _ATTR["has_right_neighbor"]] = float(lane.right_neighbor_id is not None)
-        lane_attributes[i, _ATTR["has_predecessor"]] = float(bool(lane.predecessors))
-        lane_attributes[i, _ATTR["has_successor"]] = float(bool(lane.successors))
+        lane_attributes[i, POINT_ATTRIBUTE_INDEX[_LANE_TYPE_ATTRIBUTE[lane.lane_type]]] = 1.0
+        lane_attributes[i, POINT_ATTRIBUTE_INDEX["is_intersection"]] = float(lane.is_intersection)
+        lane_attributes[i, POINT_ATTRIBUTE_INDEX["has_left_neighbor"]] = float(lane.left_neighbor_id is not None)
+        lane_attributes[i, POINT_ATTRIBUTE_INDEX["has_right_neighbor"]] = float(lane.right_neighbor_id is not None)
+        lane_attributes[i, POINT_ATTRIBUTE_INDEX["has_predecessor"]] = float(bool(lane.predecessors))
+        lane_attributes[i, POINT_ATTRIBUTE_INDEX["has_successor"]] = float(bool(lane.successors))
     start_angle = np.arctan2(tangent[first, 1], tangent[first, 0])
     end_angle = np.arctan2(tangent[last, 1], tangent[last, 0])
     turn = np.angle(np.exp(1j * (end_angle - start_angle)))  # wrapped to (-pi, pi]
-    lane_attributes[:, _ATTR["turns_left"]] = turn > TURN_THRESHOLD_RAD
-    lane_attributes[:, _ATTR["turns_right"]] = turn < -TURN_THRESHOLD_RAD
+    lane_attributes[:, POINT_ATTRIBUTE_INDEX["turns_left"]] = turn > TURN_THRESHOLD_RAD
+    lane_attributes[:, POINT_ATTRIBUTE_INDEX["turns_right"]] = turn < -TURN_THRESHOLD_RAD
 
     point_attributes = lane_attributes[lane_of_point]  # [Q, 15]
-    point_attributes[:, _ATTR["x"]] = points[:, 0]
-    point_attributes[:, _ATTR["y"]] = points[:, 1]
-    point_attributes[:, _ATTR["dir_cos"]] = tangent[:, 0]
-    point_attributes[:, _ATTR["dir_sin"]] = tangent[:, 1]
-    point_attributes[:, _ATTR["width"]] = width
+    point_attributes[:, POINT_ATTRIBUTE_INDEX["x"]] = points[:, 0]
+    point_attributes[:, POINT_ATTRIBUTE_INDEX["y"]] = points[:, 1]
+    point_attributes[:, POINT_ATTRIBUTE_INDEX["dir_cos"]] = tangent[:, 0]
+    point_attributes[:, POINT_ATTRIBUTE_INDEX["dir_sin"]] = tangent[:, 1]
+    point_attributes[:, POINT_ATTRIBUTE_INDEX["width"]] = width
 
     # Split: a lane of n points gives ceil((n-1)/(P_m-1)) segments; segment j of a lane
     # takes the lane's points (P_m-1)*j .. (P_m-1)*j + P_m-1 (shared end point).

@@ -10,6 +10,7 @@ from macformer.runtime.contract import (
     LANE_RESAMPLE_STEP_M,
     MAP_RADIUS_M,
     NUM_AGENTS,
+    POINT_ATTRIBUTE_INDEX,
     POINT_ATTRIBUTES,
     POINTS_PER_SEGMENT,
     SEGMENTS_PER_AGENT,
@@ -19,7 +20,6 @@ from macformer.runtime.geometry import agent_centric_features, from_frame, relat
 from macformer.runtime.lanes import resample_polylines, segment_lanes
 from synthetic import make_scenario, straight_lane, transformed
 
-ATTR = {name: i for i, name in enumerate(POINT_ATTRIBUTES)}
 
 
 def _features(window, dtype=np.float64, targets=None):
@@ -71,7 +71,8 @@ def test_lane_segments_of_the_real_map(av2_scenario):
         assert np.linalg.norm(np.diff(xy, axis=0), axis=1).max() <= LANE_RESAMPLE_STEP_M + 1e-9
         tangent = segments.points[s, : counts[s], 2:4]
         np.testing.assert_allclose(np.linalg.norm(tangent, axis=1), 1.0)
-        one_hot = segments.points[s, : counts[s], ATTR["is_vehicle_lane"] : ATTR["is_bus_lane"] + 1]
+        types = slice(POINT_ATTRIBUTE_INDEX["is_vehicle_lane"], POINT_ATTRIBUTE_INDEX["is_bus_lane"] + 1)
+        one_hot = segments.points[s, : counts[s], types]
         np.testing.assert_array_equal(one_hot.sum(1), 1.0)
     assert (segments.points[~segments.valid] == 0).all()
     # Consecutive segments of one lane share their end point: no gap along the lane.
@@ -91,12 +92,12 @@ def test_lane_attributes_of_a_hand_made_map():
     assert segments.lane_ids.tolist() == [1, 1, 1, 2, 3, 3, 3]  # 75 m -> 76 points -> 3 segments of <= 31
     assert segments.valid.sum(1).tolist() == [31, 31, 16, 6, 31, 31, 16]
     first = segments.points[:, 0]
-    np.testing.assert_allclose(first[:, ATTR["width"]], 3.5)
-    assert first[0, ATTR["has_successor"]] == 1 and first[0, ATTR["has_predecessor"]] == 0
-    assert first[0, ATTR["has_left_neighbor"]] == 1 and first[4, ATTR["has_left_neighbor"]] == 0
-    assert first[3, ATTR["is_bus_lane"]] == 1 and first[3, ATTR["is_intersection"]] == 1
-    assert first[4, ATTR["is_bike_lane"]] == 1
-    assert (first[:, ATTR["turns_left"]] == 0).all()
+    np.testing.assert_allclose(first[:, POINT_ATTRIBUTE_INDEX["width"]], 3.5)
+    assert first[0, POINT_ATTRIBUTE_INDEX["has_successor"]] == 1 and first[0, POINT_ATTRIBUTE_INDEX["has_predecessor"]] == 0
+    assert first[0, POINT_ATTRIBUTE_INDEX["has_left_neighbor"]] == 1 and first[4, POINT_ATTRIBUTE_INDEX["has_left_neighbor"]] == 0
+    assert first[3, POINT_ATTRIBUTE_INDEX["is_bus_lane"]] == 1 and first[3, POINT_ATTRIBUTE_INDEX["is_intersection"]] == 1
+    assert first[4, POINT_ATTRIBUTE_INDEX["is_bike_lane"]] == 1
+    assert (first[:, POINT_ATTRIBUTE_INDEX["turns_left"]] == 0).all()
 
 
 def test_turn_flags_follow_the_lane_heading_change():
@@ -106,8 +107,8 @@ def test_turn_flags_follow_the_lane_heading_change():
     right_turn.centerline = np.array([[0, 0, 0], [10, 0, 0], [15, -5, 0], [15, -15, 0]], float)
     segments = segment_lanes(make_scenario(np.zeros((1, 4, 2)), lanes=[left_turn, right_turn]).lane_map)
     by_lane = {lane: segments.points[segments.lane_ids == lane][0, 0] for lane in (1, 2)}
-    assert by_lane[1][ATTR["turns_left"]] == 1 and by_lane[1][ATTR["turns_right"]] == 0
-    assert by_lane[2][ATTR["turns_right"]] == 1 and by_lane[2][ATTR["turns_left"]] == 0
+    assert by_lane[1][POINT_ATTRIBUTE_INDEX["turns_left"]] == 1 and by_lane[1][POINT_ATTRIBUTE_INDEX["turns_right"]] == 0
+    assert by_lane[2][POINT_ATTRIBUTE_INDEX["turns_right"]] == 1 and by_lane[2][POINT_ATTRIBUTE_INDEX["turns_left"]] == 0
 
 
 # --- packing, masks and padding ---------------------------------------------------------
