@@ -13,7 +13,7 @@ import torch
 from torch import Tensor
 
 from macformer.evaluation.baselines import KINEMATIC_MODES
-from macformer.runtime.contract import FRAME_DEPENDENT_ATTRIBUTES, MAP_RADIUS_M, POINT_ATTRIBUTES
+from macformer.runtime.contract import FRAME_DEPENDENT_ATTRIBUTES, MAP_RADIUS_M, POINT_ATTRIBUTE_INDEX
 
 
 def _lead(values: Tensor, ndim: int) -> Tensor:
@@ -213,7 +213,6 @@ def kinematic_rollouts(
 # weight is continuous in the inputs, so float rounding (PyTorch against onnxruntime) cannot flip which lane is followed.
 SNAP_SIGMA_M, SNAP_MAX_ANGLE_RAD, SNAP_LOOKAHEAD_M = 2.0, np.pi / 4, 5.0
 SNAP_HALF_WEIGHT = 0.1  # the summed point weight at which the lanes and the kinematic turn count equally
-_POINT = {name: i for i, name in enumerate(POINT_ATTRIBUTES)}
 
 
 def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, turn_attributes: tuple[str, ...]) -> Tensor:
@@ -229,8 +228,8 @@ def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, turn_at
     g, b, r, f = anchors.shape[:4]
     points = map_points.reshape(g, b, 1, -1, map_points.shape[-1])  # [G, B, 1, MP, 15]
     xy, direction = points[..., 0:2], points[..., 2:4]  # [G, B, 1, MP, 2] each
-    inside = points[..., _POINT["is_intersection"]] > 0.5  # [G, B, 1, MP]
-    turning = torch.cat([points[..., _POINT[name]] > 0.5 for name in turn_attributes], dim=2)  # [G, B, R, MP]
+    inside = points[..., POINT_ATTRIBUTE_INDEX["is_intersection"]] > 0.5  # [G, B, 1, MP]
+    turning = torch.cat([points[..., POINT_ATTRIBUTE_INDEX[name]] > 0.5 for name in turn_attributes], dim=2)  # [G, B, R, MP]
     allowed = (map_valid.reshape(g, b, 1, -1) & (~inside | turning)).to(anchors.dtype)  # [G, B, R, MP]
     previous = torch.cat([torch.zeros_like(anchors[..., :1, :]), anchors[..., :-1, :]], dim=-2)  # [G, B, R, f, 2]
     step = anchors - previous
@@ -253,9 +252,11 @@ def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, turn_at
         along = torch.sum(weight[..., None] * direction, dim=-2)  # [G, B, R, 2]: the lanes' mean direction
         cross = direction[..., 0] * offset[..., 1] - direction[..., 1] * offset[..., 0]  # [G, B, R, MP]: lane to the left > 0
         cross_track = torch.sum(weight * cross, dim=-1) / torch.clamp(total, min=1e-6)  # [G, B, R]
-        lane_heading = torch.atan2(along[..., 1], along[..., 0]) + torch.atan2(cross_track, torch.full_like(total, SNAP_LOOKAHEAD_M))
+        pursuit = torch.atan2(cross_track, torch.full_like(total, SNAP_LOOKAHEAD_M))  # [G, B, R]: toward the lanes
+        lane_heading = torch.atan2(along[..., 1], along[..., 0]) + pursuit
         share = total / (total + SNAP_HALF_WEIGHT)  # [G, B, R]: 0 far from every lane, -> 1 on one
-        steered = share[..., None] * torch.stack([torch.cos(lane_heading), torch.sin(lane_heading)], dim=-1) + (1 - share[..., None]) * ahead
+        on_lane = torch.stack([torch.cos(lane_heading), torch.sin(lane_heading)], dim=-1)  # [G, B, R, 2]
+        steered = share[..., None] * on_lane + (1 - share[..., None]) * ahead
         heading = torch.atan2(steered[..., 1], steered[..., 0])
         position = position + step_length[..., t, None] * torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
         path.append(position)
