@@ -461,6 +461,15 @@ def test_offset_deadzone_makes_the_anchor_an_exact_output(av1_window):
         TINY.with_(offset_deadzone=0.1)
 
 
+def _same_weights_with_and_without(inputs, **change) -> tuple[dict, dict]:
+    """The outputs of one random-weight DEPLOY network with the config `change` and without it."""
+    free = MacFormer(DEPLOY).eval()
+    changed = MacFormer(DEPLOY.with_(**change)).eval()
+    changed.load_state_dict(free.state_dict())
+    with torch.no_grad():
+        return changed(*inputs), free(*inputs)
+
+
 def test_stay_mode_makes_a_standing_targets_braking_mode_stand_still(av1_window):
     """With stay_mode a standing target's braking mode is baseline:cv6's braking rollout exactly; every other mode,
     and every mode of a moving target, is what the same weights give without it."""
@@ -468,11 +477,7 @@ def test_stay_mode_makes_a_standing_targets_braking_mode_stand_still(av1_window)
     from macformer.model.geometry import BRAKING_MODE, MOVING_SPEED_MPS
 
     batch, inputs = _inputs(av1_window)
-    free = MacFormer(DEPLOY).eval()
-    staying = MacFormer(DEPLOY.with_(stay_mode=True)).eval()
-    staying.load_state_dict(free.state_dict())
-    with torch.no_grad():
-        out, free_out = staying(*inputs), free(*inputs)
+    out, free_out = _same_weights_with_and_without(inputs, stay_mode=True)
     targets = [av1_window.tracks.ids[i] for i in batch.track_index if i >= 0]
     braking = Kinematic().predict(av1_window, targets)
     scene = batch.scene_inputs()
@@ -492,26 +497,17 @@ def test_stay_mode_makes_a_standing_targets_braking_mode_stand_still(av1_window)
         DEPLOY.with_(anchor="constant_velocity", stay_mode=True)
 
 
-def _lane_map(lanes) -> tuple[torch.Tensor, torch.Tensor]:
-    """map_points [1, 1, M, 31, 15] and map_valid in one target's frame from (polyline [P, 2], attributes) pairs,
-    each polyline cut into segments of at most 31 points; only x, y, the tangent and the attributes are set."""
-    from macformer.runtime.contract import POINT_ATTRIBUTES
+def _lane_map(*lanes) -> tuple[torch.Tensor, torch.Tensor]:
+    """map_points [1, 1, M, 31, 15] and map_valid of (centerline [P, 2], is_intersection) lanes, segmented by the
+    runtime (runtime.lanes.segment_lanes: resampling, turn attributes), for a target at the origin heading along +x."""
+    from macformer.data.scenario import LaneMap, LaneSegment
+    from macformer.runtime.lanes import segment_lanes
 
-    column = {name: i for i, name in enumerate(POINT_ATTRIBUTES)}
-    segments = []
-    for line, attributes in lanes:
-        tangent = np.gradient(line, axis=0)
-        tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
-        for start in range(0, len(line) - 1, 30):
-            points = np.zeros((31, len(POINT_ATTRIBUTES)))
-            piece = slice(start, min(start + 31, len(line)))
-            count = piece.stop - piece.start
-            points[:count, 0:2], points[:count, 2:4] = line[piece], tangent[piece]
-            for name in attributes:
-                points[:count, column[name]] = 1.0
-            segments.append((points, np.arange(31) < count))
-    return (torch.tensor(np.stack([p for p, _ in segments]), dtype=torch.float32)[None, None],
-            torch.tensor(np.stack([v for _, v in segments]))[None, None])
+    no_boundary = np.zeros((0, 3))
+    lane_map = LaneMap({i: LaneSegment(i, np.c_[line, np.zeros(len(line))], no_boundary, no_boundary, is_intersection=inside)
+                        for i, (line, inside) in enumerate(lanes)})
+    segments = segment_lanes(lane_map)
+    return torch.tensor(segments.points, dtype=torch.float32)[None, None], torch.tensor(segments.valid)[None, None]
 
 
 def _rollout(step_m: float, yaw_per_step: float, steps: int = 30) -> torch.Tensor:
@@ -521,23 +517,17 @@ def _rollout(step_m: float, yaw_per_step: float, steps: int = 30) -> torch.Tenso
     return torch.tensor(np.cumsum(moves, axis=0), dtype=torch.float32)[None, None, None]
 
 
-def _straight(start, end) -> np.ndarray:
-    count = int(round(np.linalg.norm(np.subtract(end, start)))) + 1
-    return np.linspace(start, end, count)
-
-
 def test_lane_snapped_rollout_follows_a_lane_and_takes_the_junctions_turn_lane():
     from macformer.model.geometry import lane_snapped
 
     quarter = np.linspace(0, np.pi / 2, 17)
     left_turn = np.stack([5 + 10 * np.sin(quarter), 10 - 10 * np.cos(quarter)], axis=-1)  # (5, 0) -> (15, 10), +90 deg
-    junction = [
-        (_straight((-10, 0), (5, 0)), ()),  # the target's approach lane along +x
-        (_straight((5, 0), (25, 0)), ("is_intersection",)),  # straight on through the junction
-        (left_turn, ("is_intersection", "turns_left")),
-        (_straight((15, 10), (15, 40)), ()),  # the exit lane after the left turn
-    ]
-    points, valid = _lane_map(junction)
+    points, valid = _lane_map(
+        (np.array([(-10, 0), (5, 0)]), False),  # the target's approach lane along +x
+        (np.array([(5, 0), (25, 0)]), True),  # straight on through the junction
+        (left_turn, True),  # the junction's left turn (the runtime marks it turns_left)
+        (np.array([(15, 10), (15, 40)]), False),  # the exit lane after the left turn
+    )
     straight_on = _rollout(1.0, 0.0)  # 30 m, no turn of its own
     left = lane_snapped(straight_on, points, valid, ("turns_left",))[0, 0, 0].numpy()
     end_heading = np.degrees(np.arctan2(*(left[-1] - left[-2])[::-1]))
@@ -549,7 +539,7 @@ def test_lane_snapped_rollout_follows_a_lane_and_takes_the_junctions_turn_lane()
 
     # A rollout that drifts left on a straight road is held on its lane, and pulled back onto it from 1 m beside it.
     drifting = _rollout(1.0, 0.02) + torch.tensor([0.0, 1.0])
-    points, valid = _lane_map([(_straight((-10, 0), (60, 0)), ())])
+    points, valid = _lane_map((np.array([(-10, 0), (60, 0)]), False))
     held = lane_snapped(drifting, points, valid, ("turns_left",))[0, 0, 0].numpy()
     assert drifting[0, 0, 0, -1, 1] > 8 and abs(held[-1, 1]) < 0.2
 
@@ -558,8 +548,9 @@ def test_lane_snapped_rollout_without_lanes_is_the_kinematic_rollout():
     from macformer.model.geometry import lane_snapped
 
     turning = _rollout(0.8, 0.01)
-    points, valid = _lane_map([(_straight((-10, 0), (40, 0)), ())])
-    torch.testing.assert_close(lane_snapped(turning, points, torch.zeros_like(valid), ("turns_left",)), turning, atol=1e-4, rtol=0)  # empty map
+    points, valid = _lane_map((np.array([(-10, 0), (40, 0)]), False))
+    empty = torch.zeros_like(valid)
+    torch.testing.assert_close(lane_snapped(turning, points, empty, ("turns_left",)), turning, atol=1e-4, rtol=0)
     standing = torch.zeros(1, 1, 1, 30, 2)
     torch.testing.assert_close(lane_snapped(standing, points, valid, ("turns_left",)), standing)
 
@@ -568,14 +559,11 @@ def test_lane_turns_changes_only_the_turn_modes(av1_window):
     from macformer.model.geometry import LEFT_MODE, RIGHT_MODE
 
     _, inputs = _inputs(av1_window)
-    free = MacFormer(DEPLOY).eval()
-    snapped = MacFormer(DEPLOY.with_(lane_turns=True)).eval()
-    snapped.load_state_dict(free.state_dict())
-    with torch.no_grad():
-        out, free_out = snapped(*inputs), free(*inputs)
+    out, free_out = _same_weights_with_and_without(inputs, lane_turns=True)
     others = [mode for mode in range(6) if mode not in (LEFT_MODE, RIGHT_MODE)]
     torch.testing.assert_close(out["trajectories"][:, :, others], free_out["trajectories"][:, :, others])
-    assert (out["trajectories"][:, :, [LEFT_MODE, RIGHT_MODE]] - free_out["trajectories"][:, :, [LEFT_MODE, RIGHT_MODE]]).abs().max() > 0.1
+    turns = [LEFT_MODE, RIGHT_MODE]
+    assert (out["trajectories"][:, :, turns] - free_out["trajectories"][:, :, turns]).abs().max() > 0.1
     with pytest.raises(ValueError, match="lane_turns snaps the kinematic anchors' turn modes"):
         DEPLOY.with_(anchor="constant_velocity", lane_turns=True)
 
