@@ -192,3 +192,27 @@ def test_realism_compares_sets_side_by_side(tmp_path):
     assert 0 < real["lateral_offset_moving_m"]["p50"] < 2 and real["jitter_m"]["p50"] < 0.05
     with pytest.raises(SystemExit):
         realism.main(["no-equals-sign", "--json", str(out)])
+
+
+def test_the_least_risk_top_mode_is_the_one_least_far_from_the_mixture():
+    """Two modes that end 0.2 m apart split 0.6 of the probability; a third, far off, holds 0.4 and is the head's top:
+    the least-risk choice is one of the pair, and the wrapper only swaps which probability each mode carries."""
+    from macformer.benchmarks.top_mode import LeastRiskTop, least_risk_mode
+    from macformer.data.prediction import Prediction
+
+    steps = np.linspace(0.1, 1.0, 30)[:, None]
+    trajectories = np.stack([steps * [30.0, 0.0], steps * [30.0, 0.2], steps * [20.0, 10.0]])  # [3, 30, 2]
+    probabilities = np.array([0.3, 0.3, 0.4])
+    assert least_risk_mode(trajectories, probabilities) in (0, 1)
+    assert least_risk_mode(trajectories, np.array([0.05, 0.05, 0.9])) == 2  # a mode that holds most of it stays first
+
+    class Fixed:
+        name, num_modes = "fixed", 3
+
+        def predict(self, window, targets):
+            return {t: Prediction(trajectories, probabilities) for t in targets}
+
+    ranked = LeastRiskTop(Fixed()).predict(None, ["a"])["a"]
+    assert ranked.trajectories is trajectories
+    assert int(np.argmax(ranked.probabilities)) in (0, 1) and sorted(ranked.probabilities) == sorted(probabilities)
+    assert probabilities.tolist() == [0.3, 0.3, 0.4]  # the model's own answer is not changed in place

@@ -9,9 +9,10 @@ from macformer.benchmarks.release_rule import RESULTS, decide, goal_rule, trajec
 
 RELEASE_7860D2D = "accuracy_deploy_v6.json"  # the release (git 7860d2d) the candidates of sessions 15-21 were decided against
 RELEASE_FFB3E2D = "accuracy_deploy_v7.json"  # the release (git ffb3e2d) the candidates of sessions 22-27 were decided against
-# The release of session 27 (ffb3e2d's weights with the stay mode); the session that replaces it keeps
-# this file under a versioned name (as accuracy_deploy_v7.json) and points here.
-RELEASE_STAY = "accuracy.json"
+RELEASE_STAY = "accuracy_deploy_v8.json"  # the release of session 27 (ffb3e2d's weights with the stay mode), sessions 28-29
+# The release of session 29 (the interpolation of RELEASE_STAY with r27/r28); the session that replaces it keeps
+# this file under a versioned name (as accuracy_deploy_v8.json) and points here.
+RELEASE_WISE = "accuracy.json"
 
 
 def _report(name: str) -> dict:
@@ -35,6 +36,15 @@ def _scaled(report: dict, factor: float) -> dict:
         for metric in ("minFDE1", "minFDE6"):
             result["results"][model][metric] *= factor
     return scaled
+
+
+def _assert_same_results(shipped_file: str, candidate_file: str) -> None:
+    """Every row's metrics, model and baselines, equal in the two files (the timings aside)."""
+    shipped, candidate = release_rule.model_rows(_report(shipped_file)), release_rule.model_rows(_report(candidate_file))
+    for row, results in shipped.items():
+        for name, metrics in results.items():
+            assert {k: v for k, v in metrics.items() if k != "seconds_per_scenario"} == \
+                {k: v for k, v in candidate[row][name].items() if k != "seconds_per_scenario"}, (row, name)
 
 
 def test_session_15_candidates_fail_for_the_reasons_the_model_card_gives():
@@ -118,12 +128,7 @@ def test_session_27_the_stay_mode_on_the_release_ships():
     failed = _failed(verdicts["goal rule (session 14)"]["r31"][0])
     assert {"minFDE6 on lankershim-scored and us101-scored at most 1% worse", "keeps every goal the release meets"} <= set(failed)
     # What shipped is that candidate, measured again under the shipped checkpoint's path.
-    shipped = release_rule.model_rows(_report(RELEASE_STAY))
-    candidate = release_rule.model_rows(_report("accuracy_candidate_release_stay.json"))
-    for row, results in shipped.items():
-        for name, metrics in results.items():
-            assert {k: v for k, v in metrics.items() if k != "seconds_per_scenario"} == \
-                {k: v for k, v in candidate[row][name].items() if k != "seconds_per_scenario"}, (row, name)
+    _assert_same_results(RELEASE_STAY, "accuracy_candidate_release_stay.json")
 
 
 def test_session_27_turn_repeat_with_deadzone_candidates_all_fail_against_either_release():
@@ -176,6 +181,11 @@ def test_session_28_only_the_interpolation_with_the_turn_repeat_passes_a_rule():
     for row, better_than in (("lankershim-scored", 0.91), ("us101-scored", 0.8)):
         assert trained[row]["model"]["minFDE6"] < better_than * release[row]["model"]["minFDE6"], row
     assert trained["us101-scored"]["model"]["minFDE1"] > trained["us101-scored"]["baseline:cv"]["minFDE1"]
+
+
+def test_session_29_the_interpolation_with_the_turn_repeat_ships():
+    """Session 28's pick shipped in session 29, measured again under the shipped checkpoint's path."""
+    _assert_same_results(RELEASE_WISE, "accuracy_candidate_release_r27_r28_wise.json")
 
 
 def test_the_release_against_itself_passes_neither_rule():
