@@ -48,6 +48,10 @@ class MacFormerConfig:
     # Kinematic anchors only: the turn-left and turn-right rollouts follow the target's lanes where the map has them,
     # taking a junction's left (right) turn lane, instead of turning at a fixed extra 0.15 rad/s (geometry.lane_snapped).
     lane_turns: bool = False
+    # lane_turns only: where the target's lane has a same-direction neighbour on that side (outside a junction), the turn
+    # mode changes into it instead of keeping the lane (geometry.lane_changed), so on a multi-lane road the two turn modes
+    # are not a second and third copy of lane keeping.
+    lane_changes: bool = False
     ranking_head: str = "paper"  # "paper": MLP(mean F_psi) | "mode_state": also the target, each mode's decoder state and endpoint
     # mode_state ranking only: the head also sees the nearest agent ahead in the target's lane (gap, its speed), the
     # queue state that decides whether a standing car starts or a moving one brakes.
@@ -81,6 +85,8 @@ class MacFormerConfig:
             raise ValueError(f"stay_mode keeps the kinematic anchors' braking mode; anchor is {self.anchor!r}")
         if self.lane_turns and self.anchor != "kinematic":
             raise ValueError(f"lane_turns snaps the kinematic anchors' turn modes onto lanes; anchor is {self.anchor!r}")
+        if self.lane_changes and not self.lane_turns:
+            raise ValueError("lane_changes moves the lane-following turn modes into the neighbouring lanes; lane_turns is off")
         if self.ranking_head not in ("paper", "mode_state"):
             raise ValueError(f"ranking_head must be 'paper' or 'mode_state', not {self.ranking_head!r}")
         if self.lead_vehicle and self.ranking_head != "mode_state":

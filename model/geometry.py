@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from macformer.data.scenario import TIMESTEP_S
 from macformer.evaluation.baselines import KINEMATIC_MODES
 from macformer.runtime.contract import FRAME_DEPENDENT_ATTRIBUTES, MAP_RADIUS_M, POINT_ATTRIBUTE_INDEX
 
@@ -268,10 +269,56 @@ LEFT_MODE = next(i for i, (_, yaw_offset, _) in enumerate(KINEMATIC_MODES) if ya
 RIGHT_MODE = next(i for i, (_, yaw_offset, _) in enumerate(KINEMATIC_MODES) if yaw_offset < 0)
 
 
-def with_lane_turns(anchors: Tensor, map_points: Tensor, map_valid: Tensor) -> Tensor:
-    """The kinematic anchors [G, B, K, f, 2] with the turn-left and turn-right modes snapped onto the lanes."""
+# Lane changes (MacFormerConfig.lane_changes): where the target's own lane, outside a junction, has a same-direction
+# neighbour on the left (right), the turn-left (turn-right) mode changes into it: its lane-following path moved sideways
+# by the lane's width along a half cosine over LANE_CHANGE_S (freeway lane changes last about 4-5 s), so it ends about
+# three quarters of the way across at a 3 s horizon. A target that covers less than LANE_CHANGE_MIN_TRAVEL_M over the
+# horizon does not change lanes (the shift scales down with the distance travelled). The own lane is read from the
+# points within about LANE_CHANGE_SIGMA_M of the target: a neighbour's centreline a lane width away weighs ~1e-5.
+LANE_CHANGE_S, LANE_CHANGE_MIN_TRAVEL_M, LANE_CHANGE_SIGMA_M = 4.5, 10.0, 1.0
+
+
+def lane_changed(paths: Tensor, map_points: Tensor, map_valid: Tensor, neighbours: tuple[str, ...], timestep_s: float) -> Tensor:
+    """Lane-following paths [G, B, R, f, 2] (target's frame) moved one lane width towards path r's
+    `neighbours[r]` ("has_left_neighbor": left, "has_right_neighbor": right) where the target's lane has
+    that neighbour and is outside a junction; elsewhere the path itself. The same shape.
+
+    The target's lane is read from the lane points near the origin (map_points [G, B, M, P, 15],
+    map_valid [G, B, M, P]) that run within SNAP_MAX_ANGLE_RAD of the target's heading (+x), with
+    continuous weights as in lane_snapped, so the shift fades in (between two lanes, half of it) rather than switching.
+    """
+    g, b, r, f = paths.shape[:4]
+    points = map_points.reshape(g, b, -1, map_points.shape[-1])  # [G, B, MP, 15]
+    min_alignment = float(np.cos(SNAP_MAX_ANGLE_RAD))
+    closeness = torch.exp(-torch.sum(points[..., :2] ** 2, dim=-1) / LANE_CHANGE_SIGMA_M**2)  # [G, B, MP]
+    alignment = torch.clamp((points[..., 2] - min_alignment) / (1 - min_alignment), min=0.0)  # dir_cos: heading is +x
+    outside = 1.0 - points[..., POINT_ATTRIBUTE_INDEX["is_intersection"]]
+    weight = map_valid.reshape(g, b, -1).to(paths.dtype) * closeness * alignment * outside  # [G, B, MP]: the own lane
+    total = torch.sum(weight, dim=-1)  # [G, B]
+    width = torch.sum(weight * points[..., POINT_ATTRIBUTE_INDEX["width"]], dim=-1) / torch.clamp(total, min=1e-6)  # [G, B]
+    has = torch.stack([points[..., POINT_ATTRIBUTE_INDEX[name]] for name in neighbours], dim=2)  # [G, B, R, MP]
+    share = torch.sum(weight[:, :, None] * has, dim=-1) / (total + SNAP_HALF_WEIGHT)[..., None]  # [G, B, R]: 0 without one
+    travel = torch.linalg.vector_norm(paths[..., -1, :], dim=-1)  # [G, B, R]
+    moving = torch.clamp(travel / LANE_CHANGE_MIN_TRAVEL_M, max=1.0)
+    side = paths.new_tensor([1.0 if name == "has_left_neighbor" else -1.0 for name in neighbours])  # [R]: left is +
+    seconds = timestep_s * torch.arange(1, f + 1, device=paths.device, dtype=paths.dtype)  # [f]
+    progress = (1 - torch.cos(np.pi * torch.clamp(seconds / LANE_CHANGE_S, max=1.0))) / 2  # [f]: 0 -> 1
+    shift = (side * share * moving * width[..., None])[..., None] * progress  # [G, B, R, f] metres to the left
+    previous = torch.cat([torch.zeros_like(paths[..., :1, :]), paths[..., :-1, :]], dim=-2)
+    step = paths - previous  # [G, B, R, f, 2]
+    heading = torch.atan2(step[..., 1], step[..., 0])  # [G, B, R, f]
+    left = torch.stack([-torch.sin(heading), torch.cos(heading)], dim=-1)  # [G, B, R, f, 2]: the path's left normal
+    return paths + shift[..., None] * left
+
+
+def with_lane_turns(anchors: Tensor, map_points: Tensor, map_valid: Tensor, lane_changes: bool = False,
+                    timestep_s: float = TIMESTEP_S) -> Tensor:
+    """The kinematic anchors [G, B, K, f, 2] with the turn-left and turn-right modes snapped onto the lanes
+    (and, with `lane_changes`, changing into the neighbouring lane where there is one)."""
     turns = (LEFT_MODE, RIGHT_MODE)
     snapped = lane_snapped(anchors[:, :, list(turns)], map_points, map_valid, ("turns_left", "turns_right"))  # [G, B, 2, f, 2]
+    if lane_changes:
+        snapped = lane_changed(snapped, map_points, map_valid, ("has_left_neighbor", "has_right_neighbor"), timestep_s)
     modes = [snapped[:, :, turns.index(k)] if k in turns else anchors[:, :, k] for k in range(anchors.shape[2])]
     return torch.stack(modes, dim=2)
 

@@ -101,6 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lane-turns", action="store_true",
                    help="kinematic anchors: the turn-left and turn-right rollouts follow the lanes, taking a junction's "
                         "turn lanes, instead of turning at a fixed rate")
+    p.add_argument("--lane-changes", action="store_true",
+                   help="with --lane-turns: where the target's lane has a neighbour on that side (outside a junction), the "
+                        "turn mode changes into it instead of keeping the lane")
     p.add_argument("--trainable", choices=("all", "ranking_head"), default="all",
                    help="ranking_head: train only the mode probabilities from --init; the trajectories stay exactly the same")
     p.add_argument("--no-couple-loss", action="store_true", help="MTOS ablation: without L_couple")
@@ -156,7 +159,7 @@ def model_config(args) -> MacFormerConfig:
                       capture_loss=not args.no_capture_loss, ranking_temperature=args.ranking_temperature,
                       regression_loss=args.regression_loss, top1_weight=args.top1_weight, lead_vehicle=args.lead_vehicle,
                       offset_deadzone=args.offset_deadzone, stay_mode=args.stay_mode,
-                      lane_turns=args.lane_turns, **overrides)
+                      lane_turns=args.lane_turns, lane_changes=args.lane_changes, **overrides)
     except ValueError as error:  # e.g. --ranking-temperature with the paper's losses
         raise SystemExit(f"error: {error}") from None
 

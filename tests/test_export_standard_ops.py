@@ -10,14 +10,15 @@ torch = pytest.importorskip("torch")
 
 def test_standard_ops_export_has_no_contrib_operator_and_answers_like_pytorch(tmp_path):
     """Like the fused export (test_export_runtime), within 1e-4 of PyTorch on a real scene, so the two agree; the model
-    also has the offset deadzone (--offset-deadzone) and the stay mode (--stay-mode; the scene has standing agents), so
-    their operators are covered too."""
+    also has the offset deadzone (--offset-deadzone), the stay mode (--stay-mode; the scene has standing agents) and the
+    lane-following turn modes with lane changes (--lane-turns --lane-changes), so their operators are covered too."""
     import onnx
 
     from macformer.export.onnx_export import export
     from macformer.model.checkpoint import save_checkpoint
 
-    save_checkpoint(tmp_path / "tiny.pt", tiny_deploy_model(offset_deadzone=0.05, stay_mode=True, lane_turns=True))
+    model = tiny_deploy_model(offset_deadzone=0.05, stay_mode=True, lane_turns=True, lane_changes=True)
+    save_checkpoint(tmp_path / "tiny.pt", model)
     standard = export(tmp_path / "tiny.pt", tmp_path / "standard.onnx", standard_ops=True, validate_on=[AV2_FIXTURE])
     assert standard.passed, standard.checks
     assert standard.max_difference["trajectories"] <= 1e-4 and "on 2 scene(s)" in " ".join(standard.checks)

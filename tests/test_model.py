@@ -498,14 +498,19 @@ def test_stay_mode_makes_a_standing_targets_braking_mode_stand_still(av1_window)
 
 
 def _lane_map(*lanes) -> tuple[torch.Tensor, torch.Tensor]:
-    """map_points [1, 1, M, 31, 15] and map_valid of (centerline [P, 2], is_intersection) lanes, segmented by the
-    runtime (runtime.lanes.segment_lanes: resampling, turn attributes), for a target at the origin heading along +x."""
+    """map_points [1, 1, M, 31, 15] and map_valid of (centerline [P, 2], is_intersection[, left id, right id]) lanes,
+    segmented by the runtime (runtime.lanes.segment_lanes: resampling, turn and neighbour attributes), for a target at
+    the origin heading along +x."""
     from macformer.data.scenario import LaneMap, LaneSegment
     from macformer.runtime.lanes import segment_lanes
 
     no_boundary = np.zeros((0, 3))
-    lane_map = LaneMap({i: LaneSegment(i, np.c_[line, np.zeros(len(line))], no_boundary, no_boundary, is_intersection=inside)
-                        for i, (line, inside) in enumerate(lanes)})
+    segments = {}
+    for i, (line, inside, *neighbours) in enumerate(lanes):
+        left, right = (*neighbours, None, None)[:2]
+        segments[i] = LaneSegment(i, np.c_[line, np.zeros(len(line))], no_boundary, no_boundary, is_intersection=inside,
+                                  left_neighbor_id=left, right_neighbor_id=right)
+    lane_map = LaneMap(segments)
     segments = segment_lanes(lane_map)
     return torch.tensor(segments.points, dtype=torch.float32)[None, None], torch.tensor(segments.valid)[None, None]
 
@@ -566,6 +571,46 @@ def test_lane_turns_changes_only_the_turn_modes(av1_window):
     assert (out["trajectories"][:, :, turns] - free_out["trajectories"][:, :, turns]).abs().max() > 0.1
     with pytest.raises(ValueError, match="lane_turns snaps the kinematic anchors' turn modes"):
         DEPLOY.with_(anchor="constant_velocity", lane_turns=True)
+
+
+def test_lane_change_moves_the_turn_mode_into_the_neighbouring_lane_only():
+    """On the right lane of a two-lane road the left mode changes lanes: 0.75 of the lane's width across at 3 s, the
+    half cosine of LANE_CHANGE_S; the right mode (no lane there) keeps its lane. Not inside a junction, not standing."""
+    from macformer.model.geometry import LANE_CHANGE_S, lane_changed, lane_snapped
+    from macformer.runtime.contract import DEFAULT_LANE_WIDTH_M
+
+    road = [(np.array([(-20, 0), (60, 0)]), False, 1, None), (np.array([(-20, 3.5), (60, 3.5)]), False, None, 0)]
+    points, valid = _lane_map(*road)
+    paths = lane_snapped(_rollout(1.0, 0.0).expand(1, 1, 2, 30, 2), points, valid, ("turns_left", "turns_right"))
+    sides = ("has_left_neighbor", "has_right_neighbor")
+    changed = lane_changed(paths, points, valid, sides, 0.1)[0, 0].numpy()  # [2, f, 2]
+    across = (1 - np.cos(np.pi * 3.0 / LANE_CHANGE_S)) / 2 * DEFAULT_LANE_WIDTH_M
+    moved = changed[0, :, 1] - paths[0, 0, 0, :, 1].numpy()  # [f] sideways from the lane-following path
+    assert 0.9 * across < moved[-1] < across and np.all(np.diff(moved) > 0)  # moves over, never back
+    np.testing.assert_allclose(changed[0, :, 0], paths[0, 0, 0, :, 0].numpy(), atol=0.05)  # along the road as before
+    torch.testing.assert_close(torch.tensor(changed[1]), paths[0, 0, 1], atol=1e-3, rtol=0)  # no right lane: kept
+    # In a junction, or covering 3 m in 3 s, there is no lane change.
+    junction = _lane_map(*[(line, True, *neighbours) for line, _, *neighbours in road])
+    torch.testing.assert_close(lane_changed(paths, *junction, sides, 0.1), paths, atol=1e-3, rtol=0)
+    slow = paths * 0.1
+    assert lane_changed(slow, points, valid, sides, 0.1)[0, 0, 0, -1, 1] < 0.35 * across
+    with pytest.raises(ValueError, match="lane_changes moves the lane-following turn modes"):
+        DEPLOY.with_(lane_changes=True)
+
+
+def test_lane_changes_change_only_the_turn_modes_of_lane_turns(av1_window):
+    from macformer.model.geometry import LEFT_MODE, RIGHT_MODE
+
+    _, inputs = _inputs(av1_window)
+    lanes = MacFormer(DEPLOY.with_(lane_turns=True)).eval()
+    changes = MacFormer(DEPLOY.with_(lane_turns=True, lane_changes=True)).eval()
+    changes.load_state_dict(lanes.state_dict())
+    with torch.no_grad():
+        out, lane_out = changes(*inputs), lanes(*inputs)
+    others = [mode for mode in range(6) if mode not in (LEFT_MODE, RIGHT_MODE)]
+    torch.testing.assert_close(out["trajectories"][:, :, others], lane_out["trajectories"][:, :, others])
+    turns = [LEFT_MODE, RIGHT_MODE]
+    assert (out["trajectories"][:, :, turns] - lane_out["trajectories"][:, :, turns]).abs().max() > 0.5  # a real scene's lanes
 
 
 def test_ranking_head_sees_each_mode_but_does_not_move_it(av1_window):

@@ -286,6 +286,11 @@ def test_trainable_ranking_head_changes_only_the_ranking(tmp_path):
                                                    "--stay-mode"])).stay_mode
     assert model_config(build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", "--recipe", "deploy",
                                                    "--lane-turns"])).lane_turns
+    assert model_config(build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", "--recipe", "deploy",
+                                                   "--lane-turns", "--lane-changes"])).lane_changes
+    with pytest.raises(SystemExit, match="lane_changes moves the lane-following turn modes"):
+        model_config(build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", "--recipe", "deploy",
+                                                "--lane-changes"]))
     train_main(args + ["--out", str(ranking), "--recipe", "deploy", "--init", str(deploy / "last.pt"), "--epochs", "20",
                        "--trainable", "ranking_head", "--ranking-temperature", "1.0"])
     assert json.loads((ranking / "config.json").read_text())["model"]["ranking_temperature"] == 1.0
