@@ -188,6 +188,18 @@ def test_session_29_the_interpolation_with_the_turn_repeat_ships():
     _assert_same_results(RELEASE_WISE, "accuracy_candidate_release_r27_r28_wise.json")
 
 
+def test_session_29_lane_changes_r37_fails_on_its_top_mode():
+    """r37 (r35's command with --lane-changes, from this release): every best of six better, every scored top mode worse."""
+    pick, verdicts = _decide(("r37",), RELEASE_WISE)
+    assert pick is None
+    goal, trajectory = verdicts["goal rule (session 14)"]["r37"], verdicts["trajectory rule (session 10)"]["r37"]
+    assert abs(goal[1] - 1.0354) < 5e-5 and abs(trajectory[1] - 0.9466) < 5e-5
+    assert "minFDE1 below cv on all four real rows" in _failed(goal[0])
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
+                                      "keeps every goal the release meets"]
+    assert "us101-focal top1-hit >= 0.35" in trajectory[0][-1].detail and "sumo top1-hit >= 0.35" in trajectory[0][-1].detail
+
+
 def test_the_release_against_itself_passes_neither_rule():
     release = release_rule.model_rows(_report(RELEASE_7860D2D))
     # Its US-101 top-1 is above cv's, and a ratio of exactly 1 is not an improvement.
