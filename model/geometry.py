@@ -216,6 +216,19 @@ SNAP_SIGMA_M, SNAP_MAX_ANGLE_RAD, SNAP_LOOKAHEAD_M = 2.0, np.pi / 4, 5.0
 SNAP_HALF_WEIGHT = 0.1  # the summed point weight at which the lanes and the kinematic turn count equally
 
 
+def _steps(paths: Tensor) -> tuple[Tensor, Tensor]:
+    """Each step's length and heading [..., f] along paths [..., f, 2] that start at the origin."""
+    previous = torch.cat([torch.zeros_like(paths[..., :1, :]), paths[..., :-1, :]], dim=-2)
+    step = paths - previous  # [..., f, 2]
+    return torch.linalg.vector_norm(step, dim=-1), torch.atan2(step[..., 1], step[..., 0])
+
+
+def _alignment_weight(cos_angle: Tensor) -> Tensor:
+    """A lane point's weight for its angle to a heading: 1 running along it, falling to 0 at SNAP_MAX_ANGLE_RAD."""
+    min_alignment = float(np.cos(SNAP_MAX_ANGLE_RAD))
+    return torch.clamp((cos_angle - min_alignment) / (1 - min_alignment), min=0.0)
+
+
 def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, turn_attributes: tuple[str, ...]) -> Tensor:
     """R kinematic rollouts per target [G, B, R, f, 2] made to follow the target's lanes; the same shape.
 
@@ -232,13 +245,9 @@ def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, turn_at
     inside = points[..., POINT_ATTRIBUTE_INDEX["is_intersection"]] > 0.5  # [G, B, 1, MP]
     turning = torch.cat([points[..., POINT_ATTRIBUTE_INDEX[name]] > 0.5 for name in turn_attributes], dim=2)  # [G, B, R, MP]
     allowed = (map_valid.reshape(g, b, 1, -1) & (~inside | turning)).to(anchors.dtype)  # [G, B, R, MP]
-    previous = torch.cat([torch.zeros_like(anchors[..., :1, :]), anchors[..., :-1, :]], dim=-2)  # [G, B, R, f, 2]
-    step = anchors - previous
-    step_length = torch.linalg.vector_norm(step, dim=-1)  # [G, B, R, f]
-    step_heading = torch.atan2(step[..., 1], step[..., 0])  # [G, B, R, f]
+    step_length, step_heading = _steps(anchors)  # [G, B, R, f] each
     # The kinematic turn of each step (the first step's heading is its own), applied where no lane is near.
     turn = torch.cat([step_heading[..., :1], step_heading[..., 1:] - step_heading[..., :-1]], dim=-1)  # [G, B, R, f]
-    min_alignment = float(np.cos(SNAP_MAX_ANGLE_RAD))
     position = torch.zeros_like(anchors[..., 0, :])  # [G, B, R, 2]
     heading = torch.zeros_like(step_length[..., 0])  # [G, B, R]
     path = []
@@ -248,7 +257,7 @@ def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, turn_at
         alignment = torch.sum(direction * ahead[..., None, :], dim=-1)  # [G, B, R, MP]: cos of the angle between them
         offset = xy - position[..., None, :]  # [G, B, R, MP, 2]: rollout -> lane point
         closeness = torch.exp(-torch.sum(offset * offset, dim=-1) / SNAP_SIGMA_M**2)  # [G, B, R, MP]
-        weight = allowed * closeness * torch.clamp((alignment - min_alignment) / (1 - min_alignment), min=0.0)
+        weight = allowed * closeness * _alignment_weight(alignment)
         total = torch.sum(weight, dim=-1)  # [G, B, R]
         along = torch.sum(weight[..., None] * direction, dim=-2)  # [G, B, R, 2]: the lanes' mean direction
         cross = direction[..., 0] * offset[..., 1] - direction[..., 1] * offset[..., 0]  # [G, B, R, MP]: lane to the left > 0
@@ -289,9 +298,8 @@ def lane_changed(paths: Tensor, map_points: Tensor, map_valid: Tensor, neighbour
     """
     g, b, r, f = paths.shape[:4]
     points = map_points.reshape(g, b, -1, map_points.shape[-1])  # [G, B, MP, 15]
-    min_alignment = float(np.cos(SNAP_MAX_ANGLE_RAD))
     closeness = torch.exp(-torch.sum(points[..., :2] ** 2, dim=-1) / LANE_CHANGE_SIGMA_M**2)  # [G, B, MP]
-    alignment = torch.clamp((points[..., 2] - min_alignment) / (1 - min_alignment), min=0.0)  # dir_cos: heading is +x
+    alignment = _alignment_weight(points[..., POINT_ATTRIBUTE_INDEX["dir_cos"]])  # the target's heading is +x
     outside = 1.0 - points[..., POINT_ATTRIBUTE_INDEX["is_intersection"]]
     weight = map_valid.reshape(g, b, -1).to(paths.dtype) * closeness * alignment * outside  # [G, B, MP]: the own lane
     total = torch.sum(weight, dim=-1)  # [G, B]
@@ -304,21 +312,18 @@ def lane_changed(paths: Tensor, map_points: Tensor, map_valid: Tensor, neighbour
     seconds = timestep_s * torch.arange(1, f + 1, device=paths.device, dtype=paths.dtype)  # [f]
     progress = (1 - torch.cos(np.pi * torch.clamp(seconds / LANE_CHANGE_S, max=1.0))) / 2  # [f]: 0 -> 1
     shift = (side * share * moving * width[..., None])[..., None] * progress  # [G, B, R, f] metres to the left
-    previous = torch.cat([torch.zeros_like(paths[..., :1, :]), paths[..., :-1, :]], dim=-2)
-    step = paths - previous  # [G, B, R, f, 2]
-    heading = torch.atan2(step[..., 1], step[..., 0])  # [G, B, R, f]
+    _, heading = _steps(paths)  # [G, B, R, f]
     left = torch.stack([-torch.sin(heading), torch.cos(heading)], dim=-1)  # [G, B, R, f, 2]: the path's left normal
     return paths + shift[..., None] * left
 
 
-def with_lane_turns(anchors: Tensor, map_points: Tensor, map_valid: Tensor, lane_changes: bool = False,
-                    timestep_s: float = TIMESTEP_S) -> Tensor:
+def with_lane_turns(anchors: Tensor, map_points: Tensor, map_valid: Tensor, lane_changes: bool = False) -> Tensor:
     """The kinematic anchors [G, B, K, f, 2] with the turn-left and turn-right modes snapped onto the lanes
     (and, with `lane_changes`, changing into the neighbouring lane where there is one)."""
     turns = (LEFT_MODE, RIGHT_MODE)
     snapped = lane_snapped(anchors[:, :, list(turns)], map_points, map_valid, ("turns_left", "turns_right"))  # [G, B, 2, f, 2]
     if lane_changes:
-        snapped = lane_changed(snapped, map_points, map_valid, ("has_left_neighbor", "has_right_neighbor"), timestep_s)
+        snapped = lane_changed(snapped, map_points, map_valid, ("has_left_neighbor", "has_right_neighbor"), TIMESTEP_S)
     modes = [snapped[:, :, turns.index(k)] if k in turns else anchors[:, :, k] for k in range(anchors.shape[2])]
     return torch.stack(modes, dim=2)
 
