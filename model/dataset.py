@@ -8,11 +8,12 @@ Batches pad agents and segments to the largest sample in the batch; masked slots
 change the target's outputs.
 
 Shards are compressed .npz files of concatenated samples with offsets; building them runs
-in parallel with a progress bar, and a finished cache is reused (its settings are checked).
+in parallel with a progress bar, and a finished cache is reused (its settings and its files' names and sizes are checked).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -91,6 +92,17 @@ def _write_shard(path: Path, samples: list[dict]) -> None:
     np.savez_compressed(path, **arrays)
 
 
+def data_fingerprint(paths: list[Path]) -> str:
+    """sha256 of every scenario file's name and size: a cache is keyed by its folders' paths, and a folder
+    regenerated in place (another generator, another seed) must not be read through an old cache of it."""
+    digest = hashlib.sha256()
+    for path in paths:
+        for file in sorted(path.rglob("*")) if path.is_dir() else [path]:
+            if file.is_file():
+                digest.update(f"{file.relative_to(path.parent)}\t{file.stat().st_size}\n".encode())
+    return digest.hexdigest()
+
+
 def build_cache(data: list[str | Path], cache: Path, protocol: str, targets: str = "focal", workers: int = 1,
                 limit: int | None = None, exclude_split: str | None = None) -> dict:
     """Preprocess every scenario under `data` (less `exclude_split`'s recordings) once; returns the cache's manifest."""
@@ -100,15 +112,19 @@ def build_cache(data: list[str | Path], cache: Path, protocol: str, targets: str
         settings["exclude_split"] = exclude_split
     if limit:  # caches built before limited all folders together: they no longer match
         settings["limit_per_folder"] = True
+    per_folder = [scenario_paths([folder], limit, exclude_split=exclude_split) for folder in data]  # limit: per folder
+    paths = [path for folder_paths in per_folder for path in folder_paths]
+    files = data_fingerprint(paths)
     manifest_path = cache / "manifest.json"
     if manifest_path.exists():
         manifest = json.loads(manifest_path.read_text())
-        if manifest["settings"] == settings:
-            return manifest
-        raise ValueError(f"{cache} holds a cache built with other settings ({manifest['settings']}); use another --cache folder")
+        if manifest["settings"] != settings:
+            raise ValueError(f"{cache} holds a cache built with other settings ({manifest['settings']}); use another --cache folder")
+        if manifest.get("data_fingerprint") != files:
+            raise ValueError(f"{cache} was built from other files under {settings['data']} (they were regenerated or "
+                             "changed since); delete the cache folder or use another --cache folder")
+        return manifest
     cache.mkdir(parents=True, exist_ok=True)
-    per_folder = [scenario_paths([folder], limit, exclude_split=exclude_split) for folder in data]  # limit: per folder
-    paths = [path for folder_paths in per_folder for path in folder_paths]
     folder_of_path = [i for i, folder_paths in enumerate(per_folder) for _ in folder_paths]
     samples_per_folder = [0] * len(data)  # samples stay in --data order, so these counts say where each came from
     buffer, shards, count = [], [], 0
@@ -126,8 +142,8 @@ def build_cache(data: list[str | Path], cache: Path, protocol: str, targets: str
         shards.append(f"shard-{len(shards):04d}.npz")
         _write_shard(cache / shards[-1], buffer)
         count += len(buffer)
-    manifest = {"settings": settings, "scenarios": len(paths), "samples": count, "samples_per_folder": samples_per_folder,
-                "shards": shards}
+    manifest = {"settings": settings, "data_fingerprint": files, "scenarios": len(paths), "samples": count,
+                "samples_per_folder": samples_per_folder, "shards": shards}
     manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
 

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -52,6 +53,18 @@ def test_cache_round_trip(cache):
     assert build_cache([NGSIM_TRAIN], cache / "train", "av1", "scored", workers=1, limit=2)["samples"] == len(samples)
     with pytest.raises(ValueError, match="other settings"):
         build_cache([NGSIM_TRAIN], cache / "train", "av1", "focal", workers=1, limit=2)
+
+
+def test_a_cache_of_a_regenerated_folder_is_refused(tmp_path):
+    """The cache is keyed by folder path; a folder whose files changed since (regenerated) must not reuse it."""
+    data = tmp_path / "data"
+    shutil.copytree(sorted(NGSIM_TRAIN.iterdir())[0], data / "scenario")
+    build_cache([data], tmp_path / "cache", "av1", "focal", workers=1)
+    assert build_cache([data], tmp_path / "cache", "av1", "focal", workers=1)["scenarios"] == 1  # unchanged: reused
+    scenario_file = next((data / "scenario").glob("scenario_*.parquet"))
+    scenario_file.write_bytes(scenario_file.read_bytes() + b"\0")
+    with pytest.raises(ValueError, match="regenerated or changed"):
+        build_cache([data], tmp_path / "cache", "av1", "focal", workers=1)
 
 
 def test_a_cache_of_many_shards_loads_every_sample_in_order(tmp_path, monkeypatch):
