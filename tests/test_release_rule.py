@@ -232,3 +232,19 @@ def test_the_command_prints_each_clause_and_the_decision(capsys):
     out = capsys.readouterr().out
     assert "[ ] minFDE6 on lankershim-scored and us101-scored at most 1% worse: lankershim-scored -0.1%, us101-scored +1.4%" in out
     assert out.rstrip().endswith("none passes: the release stands")
+
+
+def test_session_30_r35_with_its_ranking_retrained_alone_fails():
+    """r35's head re-trained alone (seed 1): r35's best of six exactly, its top mode still above cv on the freeway."""
+    r35, retrained = release_rule.model_rows(_report("accuracy_candidate_r35.json")), \
+        release_rule.model_rows(_report("accuracy_candidate_r35_ranking_s1.json"))
+    for row in retrained:
+        # The trajectories were frozen: equal up to float rounding (another session's threads).
+        assert abs(retrained[row]["model"]["minFDE6"] - r35[row]["model"]["minFDE6"]) < 1e-6, row
+    pick, verdicts = _decide(("r35_ranking_s1",), RELEASE_WISE)
+    assert pick is None
+    goal, trajectory = verdicts["goal rule (session 14)"]["r35_ranking_s1"], verdicts["trajectory rule (session 10)"]["r35_ranking_s1"]
+    assert abs(goal[1] - 1.0652) < 5e-5 and abs(trajectory[1] - 0.8432) < 5e-5
+    assert "minFDE1 below cv on all four real rows" in _failed(goal[0])
+    lost = trajectory[0][-1].detail
+    assert all(f"{row} top1-hit >= 0.35" in lost for row in ("lankershim-focal", "us101-focal", "sumo"))
