@@ -52,6 +52,10 @@ class MacFormerConfig:
     # mode changes into it instead of keeping the lane (geometry.lane_changed), so on a multi-lane road the two turn modes
     # are not a second and third copy of lane keeping.
     lane_changes: bool = False
+    # lane_turns only: a turn mode follows the lanes only where that takes it into a junction's turn lane within the
+    # horizon (elsewhere it turns kinematically), and the keep-speed-and-turn-rate mode keeps the lane instead
+    # (geometry.with_lane_turns), so lane keeping is one mode, not three, where no junction is ahead.
+    junction_turns: bool = False
     ranking_head: str = "paper"  # "paper": MLP(mean F_psi) | "mode_state": also the target, each mode's decoder state and endpoint
     # mode_state ranking only: the head also sees the nearest agent ahead in the target's lane (gap, its speed), the
     # queue state that decides whether a standing car starts or a moving one brakes.
@@ -87,6 +91,10 @@ class MacFormerConfig:
             raise ValueError(f"lane_turns snaps the kinematic anchors' turn modes onto lanes; anchor is {self.anchor!r}")
         if self.lane_changes and not self.lane_turns:
             raise ValueError("lane_changes moves the lane-following turn modes into the neighbouring lanes; lane_turns is off")
+        if self.junction_turns and not self.lane_turns:
+            raise ValueError("junction_turns keeps the lane-following turn modes for a junction's turns; lane_turns is off")
+        if self.junction_turns and self.lane_changes:
+            raise ValueError("junction_turns and lane_changes are two uses of the turn modes away from a junction; choose one")
         if self.ranking_head not in ("paper", "mode_state"):
             raise ValueError(f"ranking_head must be 'paper' or 'mode_state', not {self.ranking_head!r}")
         if self.lead_vehicle and self.ranking_head != "mode_state":

@@ -229,27 +229,37 @@ def _alignment_weight(cos_angle: Tensor) -> Tensor:
     return torch.clamp((cos_angle - min_alignment) / (1 - min_alignment), min=0.0)
 
 
-def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, turn_attributes: tuple[str, ...]) -> Tensor:
-    """R kinematic rollouts per target [G, B, R, f, 2] made to follow the target's lanes; the same shape.
+def _junction_lanes(points: Tensor, kind: str) -> Tensor:
+    """Which lane points [..., MP] of points [..., MP, 15] are of a junction lane of this kind:
+    "turns_left", "turns_right" or "straight" (turning neither way)."""
+    left, right = (points[..., POINT_ATTRIBUTE_INDEX[name]] > 0.5 for name in ("turns_left", "turns_right"))
+    return {"turns_left": left, "turns_right": right, "straight": ~(left | right)}[kind]
+
+
+def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, junction_lanes: tuple[str, ...]) -> tuple[Tensor, Tensor]:
+    """R kinematic rollouts per target [G, B, R, f, 2] made to follow the target's lanes (the same shape), and how far
+    each took a junction lane [G, B, R] (0 never near one, -> 1 on one).
 
     Steps as long as the rollout's own (its speed profile and any observation gap are kept). At each
     step the heading is that of the lane points (map_points [G, B, M, P, 15] in the target's frame,
     map_valid [G, B, M, P]) near the rollout and running within SNAP_MAX_ANGLE_RAD of its heading,
-    steered toward them; inside a junction only lanes with rollout r's `turn_attributes[r]`
-    ("turns_left" or "turns_right") count, so the rollout takes that turn where the map has one.
+    steered toward them; inside a junction only lanes of rollout r's `junction_lanes[r]` kind
+    ("turns_left", "turns_right" or "straight") count, so the rollout takes that turn where the map has one.
     Far from any such point (off the map, an empty map) the step turns as the kinematic rollout does.
     """
     g, b, r, f = anchors.shape[:4]
     points = map_points.reshape(g, b, 1, -1, map_points.shape[-1])  # [G, B, 1, MP, 15]
     xy, direction = points[..., 0:2], points[..., 2:4]  # [G, B, 1, MP, 2] each
     inside = points[..., POINT_ATTRIBUTE_INDEX["is_intersection"]] > 0.5  # [G, B, 1, MP]
-    turning = torch.cat([points[..., POINT_ATTRIBUTE_INDEX[name]] > 0.5 for name in turn_attributes], dim=2)  # [G, B, R, MP]
-    allowed = (map_valid.reshape(g, b, 1, -1) & (~inside | turning)).to(anchors.dtype)  # [G, B, R, MP]
+    of_kind = torch.cat([_junction_lanes(points, kind) for kind in junction_lanes], dim=2)  # [G, B, R, MP]
+    allowed = (map_valid.reshape(g, b, 1, -1) & (~inside | of_kind)).to(anchors.dtype)  # [G, B, R, MP]
+    in_junction = allowed * inside.to(anchors.dtype)  # [G, B, R, MP]
     step_length, step_heading = _steps(anchors)  # [G, B, R, f] each
     # The kinematic turn of each step (the first step's heading is its own), applied where no lane is near.
     turn = torch.cat([step_heading[..., :1], step_heading[..., 1:] - step_heading[..., :-1]], dim=-1)  # [G, B, R, f]
     position = torch.zeros_like(anchors[..., 0, :])  # [G, B, R, 2]
     heading = torch.zeros_like(step_length[..., 0])  # [G, B, R]
+    junction_share = torch.zeros_like(heading)  # [G, B, R]: the most any step was steered by junction lanes
     path = []
     for t in range(f):
         kinematic = heading + turn[..., t]
@@ -265,14 +275,16 @@ def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, turn_at
         pursuit = torch.atan2(cross_track, torch.full_like(total, SNAP_LOOKAHEAD_M))  # [G, B, R]: toward the lanes
         lane_heading = torch.atan2(along[..., 1], along[..., 0]) + pursuit
         share = total / (total + SNAP_HALF_WEIGHT)  # [G, B, R]: 0 far from every lane, -> 1 on one
+        junction_share = torch.maximum(junction_share, torch.sum(weight * in_junction, dim=-1) / (total + SNAP_HALF_WEIGHT))
         on_lane = torch.stack([torch.cos(lane_heading), torch.sin(lane_heading)], dim=-1)  # [G, B, R, 2]
         steered = share[..., None] * on_lane + (1 - share[..., None]) * ahead
         heading = torch.atan2(steered[..., 1], steered[..., 0])
         position = position + step_length[..., t, None] * torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
         path.append(position)
-    return torch.stack(path, dim=-2)
+    return torch.stack(path, dim=-2), junction_share
 
 
+KEEP_MODE = next(i for i, mode in enumerate(KINEMATIC_MODES) if mode == (0.0, 0.0, True))  # keep speed and turn rate
 BRAKING_MODE = next(i for i, (acceleration, _, _) in enumerate(KINEMATIC_MODES) if acceleration < 0)
 LEFT_MODE = next(i for i, (_, yaw_offset, _) in enumerate(KINEMATIC_MODES) if yaw_offset > 0)
 RIGHT_MODE = next(i for i, (_, yaw_offset, _) in enumerate(KINEMATIC_MODES) if yaw_offset < 0)
@@ -317,15 +329,32 @@ def lane_changed(paths: Tensor, map_points: Tensor, map_valid: Tensor, neighbour
     return paths + shift[..., None] * left
 
 
-def with_lane_turns(anchors: Tensor, map_points: Tensor, map_valid: Tensor, lane_changes: bool = False) -> Tensor:
+JUNCTION_TAKEN_SHARE = 0.5  # junction_turns: a rollout steered at least this much by a junction's lanes at a step took it
+
+
+def with_lane_turns(anchors: Tensor, map_points: Tensor, map_valid: Tensor, lane_changes: bool = False,
+                    junction_turns: bool = False) -> Tensor:
     """The kinematic anchors [G, B, K, f, 2] with the turn-left and turn-right modes snapped onto the lanes
-    (and, with `lane_changes`, changing into the neighbouring lane where there is one)."""
+    (and, with `lane_changes`, changing into the neighbouring lane where there is one).
+
+    With `junction_turns` a turn mode follows the lanes only as far as it takes a junction's turn lane: where its
+    lane-following path never reaches one it is the kinematic turn (blended by lane_snapped's junction share), and
+    lane keeping is the keep-speed-and-turn-rate mode's instead (straight on through a junction), so on a road
+    without a junction ahead the turn modes are not two more copies of lane keeping.
+    """
     turns = (LEFT_MODE, RIGHT_MODE)
-    snapped = lane_snapped(anchors[:, :, list(turns)], map_points, map_valid, ("turns_left", "turns_right"))  # [G, B, 2, f, 2]
+    kinematic_turns = anchors[:, :, list(turns)]  # [G, B, 2, f, 2]
+    snapped, took_junction = lane_snapped(kinematic_turns, map_points, map_valid, ("turns_left", "turns_right"))
     if lane_changes:
         snapped = lane_changed(snapped, map_points, map_valid, ("has_left_neighbor", "has_right_neighbor"), TIMESTEP_S)
-    modes = [snapped[:, :, turns.index(k)] if k in turns else anchors[:, :, k] for k in range(anchors.shape[2])]
-    return torch.stack(modes, dim=2)
+    replaced = {k: snapped[:, :, turns.index(k)] for k in turns}
+    if junction_turns:
+        share = torch.clamp(took_junction / JUNCTION_TAKEN_SHARE, max=1.0)[..., None, None]  # [G, B, 2, 1, 1]
+        turned = share * snapped + (1 - share) * kinematic_turns
+        replaced = {k: turned[:, :, turns.index(k)] for k in turns}
+        kept, _ = lane_snapped(anchors[:, :, [KEEP_MODE]], map_points, map_valid, ("straight",))  # [G, B, 1, f, 2]
+        replaced[KEEP_MODE] = kept[:, :, 0]
+    return torch.stack([replaced.get(k, anchors[:, :, k]) for k in range(anchors.shape[2])], dim=2)
 
 
 def stay_gate(speed: Tensor, num_modes: int) -> Tensor:

@@ -104,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lane-changes", action="store_true",
                    help="with --lane-turns: where the target's lane has a neighbour on that side (outside a junction), the "
                         "turn mode changes into it instead of keeping the lane")
+    p.add_argument("--junction-turns", action="store_true",
+                   help="with --lane-turns: a turn mode follows the lanes only into a junction's turn lane (elsewhere it "
+                        "turns kinematically), and the keep-speed-and-turn-rate mode keeps the lane")
     p.add_argument("--trainable", choices=("all", "ranking_head"), default="all",
                    help="ranking_head: train only the mode probabilities from --init; the trajectories stay exactly the same")
     p.add_argument("--no-couple-loss", action="store_true", help="MTOS ablation: without L_couple")
@@ -159,7 +162,8 @@ def model_config(args) -> MacFormerConfig:
                       capture_loss=not args.no_capture_loss, ranking_temperature=args.ranking_temperature,
                       regression_loss=args.regression_loss, top1_weight=args.top1_weight, lead_vehicle=args.lead_vehicle,
                       offset_deadzone=args.offset_deadzone, stay_mode=args.stay_mode,
-                      lane_turns=args.lane_turns, lane_changes=args.lane_changes, **overrides)
+                      lane_turns=args.lane_turns, lane_changes=args.lane_changes, junction_turns=args.junction_turns,
+                      **overrides)
     except ValueError as error:  # e.g. --ranking-temperature with the paper's losses
         raise SystemExit(f"error: {error}") from None
 

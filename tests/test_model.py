@@ -534,19 +534,21 @@ def test_lane_snapped_rollout_follows_a_lane_and_takes_the_junctions_turn_lane()
         (np.array([(15, 10), (15, 40)]), False),  # the exit lane after the left turn
     )
     straight_on = _rollout(1.0, 0.0)  # 30 m, no turn of its own
-    left = lane_snapped(straight_on, points, valid, ("turns_left",))[0, 0, 0].numpy()
+    left, took_junction = lane_snapped(straight_on, points, valid, ("turns_left",))
+    left = left[0, 0, 0].numpy()
     end_heading = np.degrees(np.arctan2(*(left[-1] - left[-2])[::-1]))
     assert abs(left[-1, 0] - 15) < 0.5 and left[-1, 1] > 15 and abs(end_heading - 90) < 5  # on the exit lane, going up it
     np.testing.assert_allclose(np.linalg.norm(np.diff(left, axis=0), axis=1), 1.0, atol=1e-4)  # the rollout's speed is kept
     # No right-turn lane: inside the junction nothing counts, so the rollout goes on as it was (straight on).
-    right = lane_snapped(straight_on, points, valid, ("turns_right",))
+    right, right_took_junction = lane_snapped(straight_on, points, valid, ("turns_right",))
     torch.testing.assert_close(right, straight_on, atol=1e-4, rtol=0)
+    assert took_junction.item() > 0.9 and right_took_junction.item() < 0.01  # the junction share says which took the turn
 
     # A rollout that drifts left on a straight road is held on its lane, and pulled back onto it from 1 m beside it.
     drifting = _rollout(1.0, 0.02) + torch.tensor([0.0, 1.0])
     points, valid = _lane_map((np.array([(-10, 0), (60, 0)]), False))
-    held = lane_snapped(drifting, points, valid, ("turns_left",))[0, 0, 0].numpy()
-    assert drifting[0, 0, 0, -1, 1] > 8 and abs(held[-1, 1]) < 0.2
+    held, held_took_junction = lane_snapped(drifting, points, valid, ("turns_left",))
+    assert drifting[0, 0, 0, -1, 1] > 8 and abs(held[0, 0, 0, -1, 1]) < 0.2 and held_took_junction.item() == 0
 
 
 def test_lane_snapped_rollout_without_lanes_is_the_kinematic_rollout():
@@ -555,9 +557,46 @@ def test_lane_snapped_rollout_without_lanes_is_the_kinematic_rollout():
     turning = _rollout(0.8, 0.01)
     points, valid = _lane_map((np.array([(-10, 0), (40, 0)]), False))
     empty = torch.zeros_like(valid)
-    torch.testing.assert_close(lane_snapped(turning, points, empty, ("turns_left",)), turning, atol=1e-4, rtol=0)
+    torch.testing.assert_close(lane_snapped(turning, points, empty, ("turns_left",))[0], turning, atol=1e-4, rtol=0)
     standing = torch.zeros(1, 1, 1, 30, 2)
-    torch.testing.assert_close(lane_snapped(standing, points, valid, ("turns_left",)), standing)
+    torch.testing.assert_close(lane_snapped(standing, points, valid, ("turns_left",))[0], standing)
+
+
+def test_junction_turns_keep_the_lane_in_one_mode_and_turn_only_into_a_junctions_turn_lane():
+    """With junction_turns: on a bending road without a junction the turn modes are the kinematic turns exactly and the
+    keep mode follows the bend; before a junction with a left-turn lane the left mode takes it, the right mode (no
+    right-turn lane) turns kinematically and the keep mode goes straight on through the junction."""
+    from macformer.model.geometry import KEEP_MODE, LEFT_MODE, RIGHT_MODE, with_lane_turns
+
+    anchors = torch.cat([_rollout(1.0, 0.0), _rollout(1.0, 0.0), _rollout(1.0, 0.015), _rollout(1.0, -0.015),
+                         _rollout(0.5, 0.0), _rollout(1.2, 0.0)], dim=2)  # [1, 1, 6, 30, 2], the kinematic modes' order
+    bend = np.linspace(0, 0.6, 40)
+    points, valid = _lane_map((np.stack([100 * np.sin(bend), 100 * (1 - np.cos(bend))], axis=-1), False))  # 60 m, left
+    modes = with_lane_turns(anchors, points, valid, junction_turns=True)[0, 0]  # [6, f, 2]
+    torch.testing.assert_close(modes[[LEFT_MODE, RIGHT_MODE]], anchors[0, 0, [LEFT_MODE, RIGHT_MODE]], atol=1e-4, rtol=0)
+    assert abs(modes[KEEP_MODE, -1, 1].item() - 100 * (1 - np.cos(0.3))) < 0.5  # on the bend 30 m along (4.5 m left)
+    assert anchors[0, 0, KEEP_MODE, -1, 1] == 0
+    # Without junction_turns both turn modes follow the same bend: two more copies of lane keeping.
+    lane_turns = with_lane_turns(anchors, points, valid)[0, 0]
+    assert (lane_turns[LEFT_MODE, -1] - lane_turns[RIGHT_MODE, -1]).norm() < 0.5
+    assert (modes[LEFT_MODE, -1] - modes[RIGHT_MODE, -1]).norm() > 10
+
+    quarter = np.linspace(0, np.pi / 2, 17)
+    points, valid = _lane_map(
+        (np.array([(-10, 0), (5, 0)]), False),  # the target's approach lane along +x
+        (np.array([(5, 0), (25, 0)]), True),  # straight on through the junction
+        (np.stack([5 + 10 * np.sin(quarter), 10 - 10 * np.cos(quarter)], axis=-1), True),  # its left turn
+        (np.array([(15, 10), (15, 40)]), False),  # the exit lane after the left turn
+    )
+    modes = with_lane_turns(anchors, points, valid, junction_turns=True)[0, 0]
+    torch.testing.assert_close(modes[LEFT_MODE], with_lane_turns(anchors, points, valid)[0, 0, LEFT_MODE])
+    assert abs(modes[LEFT_MODE, -1, 0].item() - 15) < 0.5 and modes[LEFT_MODE, -1, 1] > 15  # up the exit lane
+    torch.testing.assert_close(modes[RIGHT_MODE], anchors[0, 0, RIGHT_MODE], atol=1e-3, rtol=0)
+    assert abs(modes[KEEP_MODE, -1, 1].item()) < 0.2 and modes[KEEP_MODE, -1, 0] > 29  # straight on, not left
+    with pytest.raises(ValueError, match="junction_turns keeps the lane-following turn modes"):
+        DEPLOY.with_(junction_turns=True)
+    with pytest.raises(ValueError, match="junction_turns and lane_changes"):
+        DEPLOY.with_(lane_turns=True, lane_changes=True, junction_turns=True)
 
 
 def test_lane_turns_changes_only_the_turn_modes(av1_window):
@@ -581,7 +620,7 @@ def test_lane_change_moves_the_turn_mode_into_the_neighbouring_lane_only():
 
     road = [(np.array([(-20, 0), (60, 0)]), False, 1, None), (np.array([(-20, 3.5), (60, 3.5)]), False, None, 0)]
     points, valid = _lane_map(*road)
-    paths = lane_snapped(_rollout(1.0, 0.0).expand(1, 1, 2, 30, 2), points, valid, ("turns_left", "turns_right"))
+    paths, _ = lane_snapped(_rollout(1.0, 0.0).expand(1, 1, 2, 30, 2), points, valid, ("turns_left", "turns_right"))
     sides = ("has_left_neighbor", "has_right_neighbor")
     changed = lane_changed(paths, points, valid, sides, 0.1)[0, 0].numpy()  # [2, f, 2]
     across = (1 - np.cos(np.pi * 3.0 / LANE_CHANGE_S)) / 2 * DEFAULT_LANE_WIDTH_M
