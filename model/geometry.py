@@ -216,6 +216,15 @@ SNAP_SIGMA_M, SNAP_MAX_ANGLE_RAD, SNAP_LOOKAHEAD_M = 2.0, np.pi / 4, 5.0
 SNAP_HALF_WEIGHT = 0.1  # the summed point weight at which the lanes and the kinematic turn count equally
 
 
+GAUSSIAN_CUTOFF = 80.0  # exp(-80) ~ 2e-35: beyond it a lane point's weight is exactly 0
+
+
+def _gaussian(scaled_squared: Tensor) -> Tensor:
+    """exp(-x), exactly 0 beyond GAUSSIAN_CUTOFF: points that far count for nothing either way, and the float32
+    denormals of exp's tail make every product with them many times slower on a CPU."""
+    return torch.where(scaled_squared < GAUSSIAN_CUTOFF, torch.exp(-scaled_squared), torch.zeros_like(scaled_squared))
+
+
 def _steps(paths: Tensor) -> tuple[Tensor, Tensor]:
     """Each step's length and heading [..., f] along paths [..., f, 2] that start at the origin."""
     previous = torch.cat([torch.zeros_like(paths[..., :1, :]), paths[..., :-1, :]], dim=-2)
@@ -266,7 +275,7 @@ def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, junctio
         ahead = torch.stack([torch.cos(kinematic), torch.sin(kinematic)], dim=-1)  # [G, B, R, 2]
         alignment = torch.sum(direction * ahead[..., None, :], dim=-1)  # [G, B, R, MP]: cos of the angle between them
         offset = xy - position[..., None, :]  # [G, B, R, MP, 2]: rollout -> lane point
-        closeness = torch.exp(-torch.sum(offset * offset, dim=-1) / SNAP_SIGMA_M**2)  # [G, B, R, MP]
+        closeness = _gaussian(torch.sum(offset * offset, dim=-1) / SNAP_SIGMA_M**2)  # [G, B, R, MP]
         weight = allowed * closeness * _alignment_weight(alignment)
         total = torch.sum(weight, dim=-1)  # [G, B, R]
         along = torch.sum(weight[..., None] * direction, dim=-2)  # [G, B, R, 2]: the lanes' mean direction
@@ -310,7 +319,7 @@ def lane_changed(paths: Tensor, map_points: Tensor, map_valid: Tensor, neighbour
     """
     g, b, r, f = paths.shape[:4]
     points = map_points.reshape(g, b, -1, map_points.shape[-1])  # [G, B, MP, 15]
-    closeness = torch.exp(-torch.sum(points[..., :2] ** 2, dim=-1) / LANE_CHANGE_SIGMA_M**2)  # [G, B, MP]
+    closeness = _gaussian(torch.sum(points[..., :2] ** 2, dim=-1) / LANE_CHANGE_SIGMA_M**2)  # [G, B, MP]
     alignment = _alignment_weight(points[..., POINT_ATTRIBUTE_INDEX["dir_cos"]])  # the target's heading is +x
     outside = 1.0 - points[..., POINT_ATTRIBUTE_INDEX["is_intersection"]]
     weight = map_valid.reshape(g, b, -1).to(paths.dtype) * closeness * alignment * outside  # [G, B, MP]: the own lane
