@@ -248,3 +248,18 @@ def test_session_30_r35_with_its_ranking_retrained_alone_fails():
     assert "minFDE1 below cv on all four real rows" in _failed(goal[0])
     lost = trajectory[0][-1].detail
     assert all(f"{row} top1-hit >= 0.35" in lost for row in ("lankershim-focal", "us101-focal", "sumo"))
+
+
+def test_session_31_release_with_junction_turns_fails_on_its_ranking_only():
+    """The release's weights with --lane-turns --junction-turns: SUMO val's best of six meets issue 14's goal (the first
+    model to), every best of six is better, and the untrained ranking loses the hit goals and Lankershim's top mode."""
+    pick, verdicts = _decide(("release_junction",), RELEASE_WISE)
+    assert pick is None
+    goal, trajectory = (verdicts[rule]["release_junction"] for rule in ("goal rule (session 14)", "trajectory rule (session 10)"))
+    assert abs(goal[1] - 1.0265) < 5e-5 and abs(trajectory[1] - 0.9177) < 5e-5
+    assert _failed(goal[0]) == ["mean scored minFDE1 ratio below 1", "minFDE1 on lankershim-scored and us101-scored at most 3% worse",
+                                "keeps every goal the release meets"]
+    assert "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35" == goal[0][-1].detail
+    goals = release_rule.issue_goals(release_rule.model_rows(_report("accuracy_candidate_release_junction.json")))
+    assert goals["sumo minFDE6 <= 0.8 x lane"] and not release_rule.issue_goals(release_rule.model_rows(_report(RELEASE_WISE)))[
+        "sumo minFDE6 <= 0.8 x lane"]
