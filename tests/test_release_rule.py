@@ -263,3 +263,25 @@ def test_session_31_release_with_junction_turns_fails_on_its_ranking_only():
     goals = release_rule.issue_goals(release_rule.model_rows(_report("accuracy_candidate_release_junction.json")))
     assert goals["sumo minFDE6 <= 0.8 x lane"] and not release_rule.issue_goals(release_rule.model_rows(_report(RELEASE_WISE)))[
         "sumo minFDE6 <= 0.8 x lane"]
+
+
+def test_session_32_release_with_junction_turns_and_its_ranking_retrained_alone_fails():
+    """Its head re-trained alone, seeds 1 and 2 and their average: the best of six stays exactly release + junction
+    turns', the top mode moves by little, and the Lankershim focal and SUMO hit goals stay lost."""
+    start = release_rule.model_rows(_report("accuracy_candidate_release_junction.json"))
+    names = ("rj_ranking_s1", "rj_ranking_s2", "rj_ranking_avg")
+    for name in names:
+        retrained = release_rule.model_rows(_report(f"accuracy_candidate_{name}.json"))
+        for row in retrained:
+            assert abs(retrained[row]["model"]["minFDE6"] - start[row]["model"]["minFDE6"]) < 1e-6, (name, row)
+    pick, verdicts = _decide(names, RELEASE_WISE)
+    assert pick is None
+    goal, trajectory = verdicts["goal rule (session 14)"], verdicts["trajectory rule (session 10)"]
+    assert {name: round(goal[name][1], 4) for name in names} == {"rj_ranking_s1": 1.0201, "rj_ranking_s2": 1.0293,
+                                                                   "rj_ranking_avg": 1.0169}
+    lost = {name: goal[name][0][-1].detail for name in names}
+    assert lost["rj_ranking_avg"] == "lost: sumo top1-hit >= 0.35"  # the average keeps Lankershim focal's (13 of 36)
+    assert lost["rj_ranking_s1"] == lost["rj_ranking_s2"] == "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35"
+    for name in names:
+        assert "mean scored minFDE1 ratio below 1" in _failed(goal[name][0])
+        assert abs(trajectory[name][1] - 0.9177) < 5e-5  # the trajectories' mean minFDE6 ratio, release + junction turns'
