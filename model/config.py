@@ -60,6 +60,11 @@ class MacFormerConfig:
     # mode_state ranking only: the head also sees the nearest agent ahead in the target's lane (gap, its speed), the
     # queue state that decides whether a standing car starts or a moving one brakes.
     lead_vehicle: bool = False
+    # mode_state ranking only: each mode's features also attend to the other modes' before it is scored (one transformer
+    # layer over the K modes), so that a mode's score can depend on which other modes end near it; the head scoring each
+    # mode alone gives near modes near scores and splits their votes. Its output starts at zero, so a head fine-tuned
+    # from a checkpoint without it starts as that head.
+    mode_comparison: bool = False
     losses: str = "paper"  # "paper": GMM + max margin, L_couple in m^2 | "balanced": per-step metres, cross-entropy on the best mode
     # Balanced losses only: 0 = the ranking target is the mode with the smallest endpoint error; T > 0 (metres) = the
     # soft target softmax(-endpoint error / T) over the modes, which credits every mode that ends near the truth.
@@ -99,6 +104,9 @@ class MacFormerConfig:
             raise ValueError(f"ranking_head must be 'paper' or 'mode_state', not {self.ranking_head!r}")
         if self.lead_vehicle and self.ranking_head != "mode_state":
             raise ValueError("lead_vehicle is an input of the mode_state ranking head; ranking_head is " + repr(self.ranking_head))
+        if self.mode_comparison and self.ranking_head != "mode_state":
+            raise ValueError("mode_comparison compares the mode_state ranking head's mode features; ranking_head is "
+                             + repr(self.ranking_head))
         if self.losses not in ("paper", "balanced"):
             raise ValueError(f"losses must be 'paper' or 'balanced', not {self.losses!r}")
         if self.ranking_temperature < 0:

@@ -108,12 +108,18 @@ class MacFormer(nn.Module):
                 self.lead_embed = MLP(3, d, d)
                 nn.init.zeros_(self.lead_embed[-1].weight)
                 nn.init.zeros_(self.lead_embed[-1].bias)
+            if config.mode_comparison:  # a correction from the other modes, zero at first: a fine-tuned head starts as its source
+                self.mode_compare_in = Linear(4 * d, d)
+                self.mode_compare = TransformerLayer(d, *attention, config.dropout)
+                self.mode_compare_out = Linear(d, 1)
+                nn.init.zeros_(self.mode_compare_out.weight)
+                nn.init.zeros_(self.mode_compare_out.bias)
         else:
             self.probability_head = MLP(d, d, 1)
 
     def ranking_head_parameters(self) -> list[nn.Parameter]:
         """The parameters that only the mode probabilities depend on (`macformer train --trainable ranking_head`)."""
-        heads = ("probability_head.", "mode_path_embed.", "lead_embed.")
+        heads = ("probability_head.", "mode_path_embed.", "lead_embed.", "mode_compare")
         return [p for name, p in self.named_parameters() if name.startswith(heads)]
 
     # --- geometry ------------------------------------------------------------------
@@ -241,8 +247,12 @@ class MacFormer(nn.Module):
         path = self.mode_path_embed(path.detach().reshape(n, k, 6) / POSITION_SCALE_M)  # [N, K, D]
         if self.config.lead_vehicle:
             target_now = target_now + self.lead_embed(geo["lead"].reshape(n, 3) / geo["lead"].new_tensor(LEAD_SCALE))
-        features = torch.cat([refs.mean(dim=1), final_state.detach(), target_now[:, None].expand(-1, k, -1), path], dim=-1)
-        return self.probability_head(features)[..., 0]
+        features = torch.cat([refs.mean(dim=1), final_state.detach(), target_now[:, None].expand(-1, k, -1), path], dim=-1)  # [N, K, 4D]
+        scores = self.probability_head(features)[..., 0]  # [N, K]
+        if self.config.mode_comparison:
+            compared = self.mode_compare(self.mode_compare_in(features))  # [N, K, D]: each mode against the others
+            scores = scores + self.mode_compare_out(compared)[..., 0]
+        return scores
 
     def forward(
         self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor, target_slots: Tensor | None = None

@@ -88,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="balanced losses: rank towards softmax(-endpoint error / T) over the modes (0: the closest mode only)")
     p.add_argument("--lead-vehicle", action="store_true",
                    help="deploy recipe: the ranking head also sees the nearest agent ahead in the target's lane (gap, speed)")
+    p.add_argument("--mode-comparison", action="store_true",
+                   help="deploy recipe: each mode's ranking features also attend to the other modes' before it is scored")
     p.add_argument("--regression-loss", choices=REGRESSION_LOSSES, default="smooth_l1",
                    help="balanced losses: the best mode's position error as smooth-L1 (beta 1 m) or as Euclidean metres per step")
     p.add_argument("--top1-weight", type=float, default=0.0, metavar="W",
@@ -161,6 +163,7 @@ def model_config(args) -> MacFormerConfig:
         return preset(args.preset, args.recipe, protocol=args.protocol, couple_loss=not args.no_couple_loss,
                       capture_loss=not args.no_capture_loss, ranking_temperature=args.ranking_temperature,
                       regression_loss=args.regression_loss, top1_weight=args.top1_weight, lead_vehicle=args.lead_vehicle,
+                      mode_comparison=args.mode_comparison,
                       offset_deadzone=args.offset_deadzone, stay_mode=args.stay_mode,
                       lane_turns=args.lane_turns, lane_changes=args.lane_changes, junction_turns=args.junction_turns,
                       **overrides)

@@ -31,7 +31,8 @@ def ngsim_val_dirs():
 def tiny_deploy_model(**changes):
     """A small random-weight model of the shipped recipe (in-graph kinematic anchors, mode-state ranking head) with
     the ranking's lead-vehicle input: offsets large enough that the anchors alone would not pass, and a lead-vehicle
-    input that changes the ranking; `changes` sets other config fields. The paper's graph is conftest's tiny_onnx."""
+    input (and, with mode_comparison, a mode comparison) that changes the ranking; `changes` sets other config
+    fields. The paper's graph is conftest's tiny_onnx."""
     import torch
 
     from macformer.model.config import RECIPES, MacFormerConfig
@@ -42,6 +43,8 @@ def tiny_deploy_model(**changes):
                                       **{**RECIPES["deploy"], **changes}))
     torch.nn.init.normal_(model.decoder_out.weight, std=0.3)
     torch.nn.init.normal_(model.lead_embed[-1].weight)
+    if model.config.mode_comparison:  # zero at first, like the lead input: made to change the ranking
+        torch.nn.init.normal_(model.mode_compare_out.weight)
     return model
 
 

@@ -708,3 +708,36 @@ def test_lead_vehicle_input_starts_as_the_ranking_head_without_it(av1_window):
         changed = with_lead(*inputs)
     assert not torch.allclose(changed["probabilities"], before["probabilities"])
     torch.testing.assert_close(changed["trajectories"], before["trajectories"])  # the lead only ranks
+
+
+def test_mode_comparison_starts_as_the_ranking_head_without_it_and_scores_a_mode_against_the_others(av1_window):
+    from macformer.model.checkpoint import load_compatible
+
+    with pytest.raises(ValueError, match="mode_comparison"):
+        MacFormerConfig(mode_comparison=True)  # the paper's head scores the mean reference feature, no mode features
+    without, compared = MacFormer(DEPLOY).eval(), MacFormer(DEPLOY.with_(mode_comparison=True)).eval()
+    fresh = load_compatible(compared, without)
+    assert fresh and all(name.startswith("mode_compare") for name in fresh)
+    head = set(map(id, compared.ranking_head_parameters()))
+    assert {id(p) for name, p in compared.named_parameters() if name.startswith("mode_compare")} <= head
+    _, inputs = _inputs(av1_window)
+    with torch.no_grad():
+        before, same = without(*inputs), compared(*inputs)
+        torch.testing.assert_close(same["probabilities"], before["probabilities"])  # zero-initialised: the same head
+        torch.nn.init.normal_(compared.mode_compare_out.weight)
+        changed = compared(*inputs)
+    assert not torch.allclose(changed["probabilities"], before["probabilities"])
+    torch.testing.assert_close(changed["trajectories"], before["trajectories"])  # it only ranks
+
+    # A mode's score depends on the other modes' features: moving mode 5's decoder state moves mode 0's score, which
+    # the head without the comparison scores from mode 0's features alone.
+    refs, state = torch.randn(2, 3, 6, DEPLOY.dim), torch.randn(2, 6, DEPLOY.dim)  # F_psi [N, T, K, D], [N, K, D]
+    target_now, positions = torch.randn(2, DEPLOY.dim), torch.randn(1, 2, 6, DEPLOY.future, 2)  # [N, D], [G, Bt, K, f, 2]
+    geo = {"anchors": torch.zeros(1, 2, 6, DEPLOY.future, 2)}
+    moved_state = state.clone()
+    moved_state[:, 5] += 1.0
+    with torch.no_grad():
+        scores = {name: [head.mode_scores(refs, s, target_now, positions, geo) for s in (state, moved_state)]
+                  for name, head in (("without", without), ("compared", compared))}
+    torch.testing.assert_close(scores["without"][0][:, 0], scores["without"][1][:, 0])
+    assert not torch.allclose(scores["compared"][0][:, 0], scores["compared"][1][:, 0])
