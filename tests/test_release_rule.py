@@ -285,3 +285,18 @@ def test_session_32_release_with_junction_turns_and_its_ranking_retrained_alone_
     for name in names:
         assert "mean scored minFDE1 ratio below 1" in _failed(goal[name][0])
         assert abs(trajectory[name][1] - 0.9177) < 5e-5  # the trajectories' mean minFDE6 ratio, release + junction turns'
+
+
+def test_session_32_r39_fails_on_lankershim_top_mode_and_the_hit_goals():
+    """r39 (r35's command with --junction-turns): the best freeway top mode on the card, every best of six below the
+    release's, and Lankershim's top mode 6.1 % worse with two hit goals lost."""
+    pick, verdicts = _decide(("r39",), RELEASE_WISE)
+    assert pick is None
+    goal, trajectory = (verdicts[rule]["r39"] for rule in ("goal rule (session 14)", "trajectory rule (session 10)"))
+    assert abs(goal[1] - 1.0181) < 5e-5 and abs(trajectory[1] - 0.9168) < 5e-5
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
+                                      "keeps every goal the release meets"]
+    assert goal[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35"
+    r39, release = release_rule.model_rows(_report("accuracy_candidate_r39.json")), release_rule.model_rows(_report(RELEASE_WISE))
+    assert all(r39[row]["model"]["minFDE6"] < release[row]["model"]["minFDE6"] for row in r39)
+    assert r39["us101-scored"]["model"]["minFDE1"] < release["us101-scored"]["model"]["minFDE1"]
