@@ -300,3 +300,19 @@ def test_session_32_r39_fails_on_lankershim_top_mode_and_the_hit_goals():
     r39, release = release_rule.model_rows(_report("accuracy_candidate_r39.json")), release_rule.model_rows(_report(RELEASE_WISE))
     assert all(r39[row]["model"]["minFDE6"] < release[row]["model"]["minFDE6"] for row in r39)
     assert r39["us101-scored"]["model"]["minFDE1"] < release["us101-scored"]["model"]["minFDE1"]
+
+
+def test_session_32_the_mode_comparison_ranking_fails_like_the_head_without_it():
+    """release + junction turns with --mode-comparison, the ranking trained alone (seed 1): the same best of six, SUMO's
+    top mode better than without the comparison, and the same clauses failed."""
+    without = release_rule.model_rows(_report("accuracy_candidate_rj_ranking_s1.json"))
+    compared = release_rule.model_rows(_report("accuracy_candidate_rjc_ranking_s1.json"))
+    assert all(abs(compared[row]["model"]["minFDE6"] - without[row]["model"]["minFDE6"]) < 1e-6 for row in compared)
+    assert compared["sumo"]["model"]["minFDE1"] < without["sumo"]["model"]["minFDE1"]
+    pick, verdicts = _decide(("rjc_ranking_s1",), RELEASE_WISE)
+    assert pick is None
+    goal = verdicts["goal rule (session 14)"]["rjc_ranking_s1"]
+    assert abs(goal[1] - 1.0228) < 5e-5
+    assert _failed(goal[0]) == ["mean scored minFDE1 ratio below 1", "minFDE1 on lankershim-scored and us101-scored at most 3% worse",
+                                "keeps every goal the release meets"]
+    assert goal[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35"
