@@ -56,6 +56,9 @@ class MacFormerConfig:
     # horizon (elsewhere it turns kinematically), and the keep-speed-and-turn-rate mode keeps the lane instead
     # (geometry.with_lane_turns), so lane keeping is one mode, not three, where no junction is ahead.
     junction_turns: bool = False
+    # junction_turns only: inside a junction the keep-speed-and-turn-rate mode keeps to the lanes of the way it already
+    # turns (left, right, or straight on below ~0.1 rad/s; geometry.TURNING_YAW_RATE_RAMP), not always straight on.
+    keep_turn_lanes: bool = False
     ranking_head: str = "paper"  # "paper": MLP(mean F_psi) | "mode_state": also the target, each mode's decoder state and endpoint
     # mode_state ranking only: the head also sees the nearest agent ahead in the target's lane (gap, its speed), the
     # queue state that decides whether a standing car starts or a moving one brakes.
@@ -98,6 +101,8 @@ class MacFormerConfig:
             raise ValueError("lane_changes moves the lane-following turn modes into the neighbouring lanes; lane_turns is off")
         if self.junction_turns and not self.lane_turns:
             raise ValueError("junction_turns keeps the lane-following turn modes for a junction's turns; lane_turns is off")
+        if self.keep_turn_lanes and not self.junction_turns:
+            raise ValueError("keep_turn_lanes chooses the junction lanes of junction_turns' keep mode; junction_turns is off")
         if self.junction_turns and self.lane_changes:
             raise ValueError("junction_turns and lane_changes are two uses of the turn modes away from a junction; choose one")
         if self.ranking_head not in ("paper", "mode_state"):

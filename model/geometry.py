@@ -238,11 +238,32 @@ def _alignment_weight(cos_angle: Tensor) -> Tensor:
     return torch.clamp((cos_angle - min_alignment) / (1 - min_alignment), min=0.0)
 
 
-def _junction_lanes(points: Tensor, kind: str) -> Tensor:
-    """Which lane points [..., MP] of points [..., MP, 15] are of a junction lane of this kind:
-    "turns_left", "turns_right" or "straight" (turning neither way)."""
-    left, right = (points[..., POINT_ATTRIBUTE_INDEX[name]] > 0.5 for name in ("turns_left", "turns_right"))
-    return {"turns_left": left, "turns_right": right, "straight": ~(left | right)}[kind]
+# Junction kind "turning" (junction_turns' keep mode with keep_turn_lanes): a rollout whose heading turns left (right) at
+# this rate or more takes a junction's left (right) turn lanes, one turning less its straight-on lanes, with a linear
+# blend between (continuous in the inputs, as every snapping weight). Lane keeping on an arterial's bends turns at up to
+# ~0.05 rad/s; a junction turn at 0.3-0.5 rad/s.
+TURNING_YAW_RATE_RAMP = (0.05, 0.15)  # rad/s: the blend starts at the first and is complete at the second
+
+
+def _junction_kind_weights(points: Tensor, kinds: tuple[str, ...], yaw_rate: Tensor) -> Tensor:
+    """How much each lane point [G, B, R, MP] of points [G, B, 1, MP, 15] counts inside a junction for rollout r of
+    kind `kinds[r]`: "turns_left", "turns_right", "straight" (turning neither way), or "turning" (the kind toward
+    which the rollout's own heading turns; yaw_rate [G, B, R] in rad/s, left > 0)."""
+    left, right = (points[..., POINT_ATTRIBUTE_INDEX[name]] > 0.5 for name in ("turns_left", "turns_right"))  # [G, B, 1, MP]
+    fixed = {"turns_left": left, "turns_right": right, "straight": ~(left | right)}
+    fixed = {kind: lanes.to(yaw_rate.dtype) for kind, lanes in fixed.items()}
+    low, high = TURNING_YAW_RATE_RAMP
+    columns = []
+    for r, kind in enumerate(kinds):
+        if kind != "turning":
+            columns.append(fixed[kind])
+            continue
+        rate = yaw_rate[:, :, r : r + 1, None]  # [G, B, 1, 1]
+        toward_left = torch.clamp((rate - low) / (high - low), 0.0, 1.0)
+        toward_right = torch.clamp((-rate - low) / (high - low), 0.0, 1.0)
+        columns.append(toward_left * fixed["turns_left"] + toward_right * fixed["turns_right"]
+                       + (1 - toward_left - toward_right) * fixed["straight"])
+    return torch.cat(columns, dim=2)
 
 
 def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, junction_lanes: tuple[str, ...]) -> tuple[Tensor, Tensor]:
@@ -253,17 +274,20 @@ def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, junctio
     step the heading is that of the lane points (map_points [G, B, M, P, 15] in the target's frame,
     map_valid [G, B, M, P]) near the rollout and running within SNAP_MAX_ANGLE_RAD of its heading,
     steered toward them; inside a junction only lanes of rollout r's `junction_lanes[r]` kind
-    ("turns_left", "turns_right" or "straight") count, so the rollout takes that turn where the map has one.
+    ("turns_left", "turns_right", "straight", or "turning": the way the rollout itself turns, _junction_kind_weights)
+    count, so the rollout takes that turn where the map has one.
     Far from any such point (off the map, an empty map) the step turns as the kinematic rollout does.
     """
     g, b, r, f = anchors.shape[:4]
     points = map_points.reshape(g, b, 1, -1, map_points.shape[-1])  # [G, B, 1, MP, 15]
     xy, direction = points[..., 0:2], points[..., 2:4]  # [G, B, 1, MP, 2] each
-    inside = points[..., POINT_ATTRIBUTE_INDEX["is_intersection"]] > 0.5  # [G, B, 1, MP]
-    of_kind = torch.cat([_junction_lanes(points, kind) for kind in junction_lanes], dim=2)  # [G, B, R, MP]
-    allowed = (map_valid.reshape(g, b, 1, -1) & (~inside | of_kind)).to(anchors.dtype)  # [G, B, R, MP]
-    in_junction = allowed * inside.to(anchors.dtype)  # [G, B, R, MP]
     step_length, step_heading = _steps(anchors)  # [G, B, R, f] each
+    turned = step_heading[..., -1] - step_heading[..., 0]  # [G, B, R]
+    yaw_rate = torch.atan2(torch.sin(turned), torch.cos(turned)) / (max(f - 1, 1) * TIMESTEP_S)
+    inside = (points[..., POINT_ATTRIBUTE_INDEX["is_intersection"]] > 0.5).to(anchors.dtype)  # [G, B, 1, MP]
+    of_kind = _junction_kind_weights(points, junction_lanes, yaw_rate)  # [G, B, R, MP]
+    allowed = map_valid.reshape(g, b, 1, -1).to(anchors.dtype) * (1 - inside + inside * of_kind)  # [G, B, R, MP]
+    in_junction = allowed * inside  # [G, B, R, MP]
     # The kinematic turn of each step (the first step's heading is its own), applied where no lane is near.
     turn = torch.cat([step_heading[..., :1], step_heading[..., 1:] - step_heading[..., :-1]], dim=-1)  # [G, B, R, f]
     position = torch.zeros_like(anchors[..., 0, :])  # [G, B, R, 2]
@@ -342,26 +366,29 @@ JUNCTION_TAKEN_SHARE = 0.5  # junction_turns: a rollout steered at least this mu
 
 
 def with_lane_turns(anchors: Tensor, map_points: Tensor, map_valid: Tensor, lane_changes: bool = False,
-                    junction_turns: bool = False) -> Tensor:
+                    junction_turns: bool = False, keep_turn_lanes: bool = False) -> Tensor:
     """The kinematic anchors [G, B, K, f, 2] with the turn-left and turn-right modes snapped onto the lanes
     (and, with `lane_changes`, changing into the neighbouring lane where there is one).
 
     With `junction_turns` a turn mode follows the lanes only as far as it takes a junction's turn lane: where its
     lane-following path never reaches one it is the kinematic turn (blended by lane_snapped's junction share), and
     lane keeping is the keep-speed-and-turn-rate mode's instead (straight on through a junction), so on a road
-    without a junction ahead the turn modes are not two more copies of lane keeping.
+    without a junction ahead the turn modes are not two more copies of lane keeping. With `keep_turn_lanes` that
+    mode keeps to the junction's lanes of the way it already turns (kind "turning") rather than straight on, so a
+    target in the middle of a turn keeps turning.
     """
     turns = (LEFT_MODE, RIGHT_MODE)
     kinematic_turns = anchors[:, :, list(turns)]  # [G, B, 2, f, 2]
     snapped, took_junction = lane_snapped(kinematic_turns, map_points, map_valid, ("turns_left", "turns_right"))
     if lane_changes:
         snapped = lane_changed(snapped, map_points, map_valid, ("has_left_neighbor", "has_right_neighbor"), TIMESTEP_S)
-    replaced = {k: snapped[:, :, turns.index(k)] for k in turns}
     if junction_turns:
         share = torch.clamp(took_junction / JUNCTION_TAKEN_SHARE, max=1.0)[..., None, None]  # [G, B, 2, 1, 1]
-        turned = share * snapped + (1 - share) * kinematic_turns
-        replaced = {k: turned[:, :, turns.index(k)] for k in turns}
-        kept, _ = lane_snapped(anchors[:, :, [KEEP_MODE]], map_points, map_valid, ("straight",))  # [G, B, 1, f, 2]
+        snapped = share * snapped + (1 - share) * kinematic_turns
+    replaced = {k: snapped[:, :, turns.index(k)] for k in turns}
+    if junction_turns:
+        kept, _ = lane_snapped(anchors[:, :, [KEEP_MODE]], map_points, map_valid,
+                               ("turning",) if keep_turn_lanes else ("straight",))  # [G, B, 1, f, 2]
         replaced[KEEP_MODE] = kept[:, :, 0]
     return torch.stack([replaced.get(k, anchors[:, :, k]) for k in range(anchors.shape[2])], dim=2)
 

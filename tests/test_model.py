@@ -599,6 +599,33 @@ def test_junction_turns_keep_the_lane_in_one_mode_and_turn_only_into_a_junctions
         DEPLOY.with_(lane_turns=True, lane_changes=True, junction_turns=True)
 
 
+def test_keep_turn_lanes_keeps_a_turning_target_on_its_turn_lane_and_a_straight_one_straight_on():
+    """With keep_turn_lanes the keep mode inside a junction follows the lanes of the way its own rollout turns: the
+    left-turn lane for a target already turning left (0.3 rad/s), straight on for one that is not (as without it)."""
+    from macformer.model.geometry import KEEP_MODE, with_lane_turns
+
+    quarter = np.linspace(0, np.pi / 2, 17)
+    points, valid = _lane_map(
+        (np.array([(-10, 0), (5, 0)]), False),
+        (np.array([(5, 0), (25, 0)]), True),  # straight on through the junction
+        (np.stack([5 + 10 * np.sin(quarter), 10 - 10 * np.cos(quarter)], axis=-1), True),  # its left turn
+        (np.array([(15, 10), (15, 40)]), False),
+    )
+    for keep_yaw_per_step, turns_left in ((0.03, True), (0.0, False)):
+        anchors = torch.cat([_rollout(1.0, keep_yaw_per_step), _rollout(1.0, 0.0), _rollout(1.0, 0.015),
+                             _rollout(1.0, -0.015), _rollout(0.5, 0.0), _rollout(1.2, 0.0)], dim=2)  # [1, 1, 6, 30, 2]
+        kept = with_lane_turns(anchors, points, valid, junction_turns=True, keep_turn_lanes=True)[0, 0, KEEP_MODE]
+        straight_on = with_lane_turns(anchors, points, valid, junction_turns=True)[0, 0, KEEP_MODE]
+        if turns_left:  # up the exit lane after the left turn; without the switch, pulled straight on through the junction
+            assert abs(kept[-1, 0].item() - 15) < 0.5 and kept[-1, 1] > 12
+            assert abs(straight_on[-1, 1].item()) < 3
+        else:
+            torch.testing.assert_close(kept, straight_on)
+            assert abs(kept[-1, 1].item()) < 0.2
+    with pytest.raises(ValueError, match="keep_turn_lanes chooses the junction lanes"):
+        DEPLOY.with_(lane_turns=True, keep_turn_lanes=True)
+
+
 def test_lane_turns_changes_only_the_turn_modes(av1_window):
     from macformer.model.geometry import LEFT_MODE, RIGHT_MODE
 
