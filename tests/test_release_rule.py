@@ -316,3 +316,22 @@ def test_session_32_the_mode_comparison_ranking_fails_like_the_head_without_it()
     assert _failed(goal[0]) == ["mean scored minFDE1 ratio below 1", "minFDE1 on lankershim-scored and us101-scored at most 3% worse",
                                 "keeps every goal the release meets"]
     assert goal[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35"
+
+
+def test_session_34_the_keep_mode_on_its_turn_lanes_fails_on_the_hit_goals():
+    """release + junction turns + keep turn lanes (not retrained): the turning agents' top mode takes back most of what
+    junction turns lost, the freeway rows are exactly junction turns', SUMO's best-of-six goal is met, and the
+    Lankershim focal and SUMO hit goals stay lost."""
+    junction = release_rule.model_rows(_report("accuracy_candidate_release_junction.json"))
+    keep = release_rule.model_rows(_report("accuracy_candidate_release_junction_keep.json"))
+    for row in ("us101-focal", "us101-scored"):  # no junction lanes on US-101's map
+        assert keep[row]["model"] == {**junction[row]["model"], "seconds_per_scenario": keep[row]["model"]["seconds_per_scenario"]}
+    assert keep["lankershim-scored"]["model"]["minFDE1"] < junction["lankershim-scored"]["model"]["minFDE1"]
+    pick, verdicts = _decide(("release_junction_keep",), RELEASE_WISE)
+    assert pick is None
+    goal, trajectory = (verdicts[rule]["release_junction_keep"] for rule in ("goal rule (session 14)", "trajectory rule (session 10)"))
+    assert abs(goal[1] - 1.0082) < 5e-5 and abs(trajectory[1] - 0.9147) < 5e-5
+    assert _failed(goal[0]) == ["mean scored minFDE1 ratio below 1", "keeps every goal the release meets"]
+    assert goal[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35"
+    assert release_rule.issue_goals(keep)["sumo minFDE6 <= 0.8 x lane"]
+    assert not release_rule.issue_goals(release_rule.model_rows(_report(RELEASE_WISE)))["sumo minFDE6 <= 0.8 x lane"]
