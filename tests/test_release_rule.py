@@ -335,3 +335,19 @@ def test_session_34_the_keep_mode_on_its_turn_lanes_fails_on_the_hit_goals():
     assert goal[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35"
     assert release_rule.issue_goals(keep)["sumo minFDE6 <= 0.8 x lane"]
     assert not release_rule.issue_goals(release_rule.model_rows(_report(RELEASE_WISE)))["sumo minFDE6 <= 0.8 x lane"]
+
+
+def test_session_34_the_keep_modes_ranking_retrained_fails_only_on_the_hit_goals():
+    """Its ranking re-trained with the comparison (seed 1, rjc-ranking seed 1's batches): the same best of six, every
+    minFDE1 and minFDE6 clause of the trajectory rule passed, the Lankershim focal and SUMO hit goals still lost."""
+    start = release_rule.model_rows(_report("accuracy_candidate_release_junction_keep.json"))
+    retrained = release_rule.model_rows(_report("accuracy_candidate_rjkc_ranking_s1.json"))
+    assert all(abs(retrained[row]["model"]["minFDE6"] - start[row]["model"]["minFDE6"]) < 1e-6 for row in retrained)
+    straight_on = release_rule.model_rows(_report("accuracy_candidate_rjc_ranking_s1.json"))
+    assert retrained["lankershim-scored"]["model"]["minFDE1"] < straight_on["lankershim-scored"]["model"]["minFDE1"]
+    pick, verdicts = _decide(("rjkc_ranking_s1",), RELEASE_WISE)
+    assert pick is None
+    goal, trajectory = (verdicts[rule]["rjkc_ranking_s1"] for rule in ("goal rule (session 14)", "trajectory rule (session 10)"))
+    assert abs(goal[1] - 1.0074) < 5e-5 and abs(trajectory[1] - 0.9147) < 5e-5
+    assert _failed(trajectory[0]) == ["keeps every goal the release meets"]
+    assert trajectory[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35"
