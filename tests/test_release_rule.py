@@ -351,3 +351,20 @@ def test_session_34_the_keep_modes_ranking_retrained_fails_only_on_the_hit_goals
     assert abs(goal[1] - 1.0074) < 5e-5 and abs(trajectory[1] - 0.9147) < 5e-5
     assert _failed(trajectory[0]) == ["keeps every goal the release meets"]
     assert trajectory[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35"
+
+
+def test_session_34_r41_fails_on_lankershim_top_mode_and_the_sumo_hit_goal():
+    """r41 (r39's command with --keep-turn-lanes): the turning agents' top mode better than r39's, Lankershim focal's
+    hit goal kept, Lankershim scored's top mode 4.7 % worse than the release's and SUMO's hit goal lost."""
+    pick, verdicts = _decide(("r41",), RELEASE_WISE)
+    assert pick is None
+    goal, trajectory = (verdicts[rule]["r41"] for rule in ("goal rule (session 14)", "trajectory rule (session 10)"))
+    assert abs(goal[1] - 1.0265) < 5e-5 and abs(trajectory[1] - 0.9220) < 5e-5
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
+                                      "keeps every goal the release meets"]
+    assert goal[0][-1].detail == "lost: sumo top1-hit >= 0.35"
+    r41, r39 = (_report(f"accuracy_candidate_{name}.json") for name in ("r41", "r39"))
+    turning = "moving, turns (> 30 deg by the horizon)"
+    lankershim = release_rule.REAL_ROWS["lankershim-scored"]
+    assert (r41["sets"][lankershim]["by_motion"][turning]["macformer:r41.pt"]["minFDE1"]
+            < r39["sets"][lankershim]["by_motion"][turning]["macformer:r39.pt"]["minFDE1"])
