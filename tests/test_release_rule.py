@@ -28,6 +28,22 @@ def _failed(clauses) -> list[str]:
     return [clause.name for clause in clauses if not clause.passed]
 
 
+def _rejected(name: str) -> tuple[tuple[list, float], tuple[list, float]]:
+    """(clauses, mean ratio) of the goal rule and of the trajectory rule for one committed candidate that does not
+    replace the release of RELEASE_WISE."""
+    pick, verdicts = _decide((name,), RELEASE_WISE)
+    assert pick is None
+    return verdicts["goal rule (session 14)"][name], verdicts["trajectory rule (session 10)"][name]
+
+
+def _assert_same_best_of_six(start_file: str, retrained_file: str) -> None:
+    """Every row's minFDE6 equal in the two files: a ranking re-trained alone leaves the trajectories frozen (equal up
+    to float rounding, another session's threads)."""
+    start, retrained = release_rule.model_rows(_report(start_file)), release_rule.model_rows(_report(retrained_file))
+    for row in retrained:
+        assert abs(retrained[row]["model"]["minFDE6"] - start[row]["model"]["minFDE6"]) < 1e-6, (retrained_file, row)
+
+
 def _scaled(report: dict, factor: float) -> dict:
     """The report with the model's minFDE1 and minFDE6 times factor on every row (baselines unchanged)."""
     scaled = copy.deepcopy(report)
@@ -38,10 +54,12 @@ def _scaled(report: dict, factor: float) -> dict:
     return scaled
 
 
-def _assert_same_results(shipped_file: str, candidate_file: str) -> None:
-    """Every row's metrics, model and baselines, equal in the two files (the timings aside)."""
+def _assert_same_results(shipped_file: str, candidate_file: str, rows: tuple[str, ...] | None = None) -> None:
+    """Every row's (or only `rows`') metrics, model and baselines, equal in the two files (the timings aside)."""
     shipped, candidate = release_rule.model_rows(_report(shipped_file)), release_rule.model_rows(_report(candidate_file))
     for row, results in shipped.items():
+        if rows is not None and row not in rows:
+            continue
         for name, metrics in results.items():
             assert {k: v for k, v in metrics.items() if k != "seconds_per_scenario"} == \
                 {k: v for k, v in candidate[row][name].items() if k != "seconds_per_scenario"}, (row, name)
@@ -190,9 +208,7 @@ def test_session_29_the_interpolation_with_the_turn_repeat_ships():
 
 def test_session_29_lane_changes_r37_fails_on_its_top_mode():
     """r37 (r35's command with --lane-changes, from this release): every best of six better, every scored top mode worse."""
-    pick, verdicts = _decide(("r37",), RELEASE_WISE)
-    assert pick is None
-    goal, trajectory = verdicts["goal rule (session 14)"]["r37"], verdicts["trajectory rule (session 10)"]["r37"]
+    goal, trajectory = _rejected("r37")
     assert abs(goal[1] - 1.0354) < 5e-5 and abs(trajectory[1] - 0.9466) < 5e-5
     assert "minFDE1 below cv on all four real rows" in _failed(goal[0])
     assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
@@ -236,14 +252,8 @@ def test_the_command_prints_each_clause_and_the_decision(capsys):
 
 def test_session_30_r35_with_its_ranking_retrained_alone_fails():
     """r35's head re-trained alone (seed 1): r35's best of six exactly, its top mode still above cv on the freeway."""
-    r35, retrained = release_rule.model_rows(_report("accuracy_candidate_r35.json")), \
-        release_rule.model_rows(_report("accuracy_candidate_r35_ranking_s1.json"))
-    for row in retrained:
-        # The trajectories were frozen: equal up to float rounding (another session's threads).
-        assert abs(retrained[row]["model"]["minFDE6"] - r35[row]["model"]["minFDE6"]) < 1e-6, row
-    pick, verdicts = _decide(("r35_ranking_s1",), RELEASE_WISE)
-    assert pick is None
-    goal, trajectory = verdicts["goal rule (session 14)"]["r35_ranking_s1"], verdicts["trajectory rule (session 10)"]["r35_ranking_s1"]
+    _assert_same_best_of_six("accuracy_candidate_r35.json", "accuracy_candidate_r35_ranking_s1.json")
+    goal, trajectory = _rejected("r35_ranking_s1")
     assert abs(goal[1] - 1.0652) < 5e-5 and abs(trajectory[1] - 0.8432) < 5e-5
     assert "minFDE1 below cv on all four real rows" in _failed(goal[0])
     lost = trajectory[0][-1].detail
@@ -253,9 +263,7 @@ def test_session_30_r35_with_its_ranking_retrained_alone_fails():
 def test_session_31_release_with_junction_turns_fails_on_its_ranking_only():
     """The release's weights with --lane-turns --junction-turns: SUMO val's best of six meets issue 14's goal (the first
     model to), every best of six is better, and the untrained ranking loses the hit goals and Lankershim's top mode."""
-    pick, verdicts = _decide(("release_junction",), RELEASE_WISE)
-    assert pick is None
-    goal, trajectory = (verdicts[rule]["release_junction"] for rule in ("goal rule (session 14)", "trajectory rule (session 10)"))
+    goal, trajectory = _rejected("release_junction")
     assert abs(goal[1] - 1.0265) < 5e-5 and abs(trajectory[1] - 0.9177) < 5e-5
     assert _failed(goal[0]) == ["mean scored minFDE1 ratio below 1", "minFDE1 on lankershim-scored and us101-scored at most 3% worse",
                                 "keeps every goal the release meets"]
@@ -268,12 +276,9 @@ def test_session_31_release_with_junction_turns_fails_on_its_ranking_only():
 def test_session_32_release_with_junction_turns_and_its_ranking_retrained_alone_fails():
     """Its head re-trained alone, seeds 1 and 2 and their average: the best of six stays exactly release + junction
     turns', the top mode moves by little, and the Lankershim focal and SUMO hit goals stay lost."""
-    start = release_rule.model_rows(_report("accuracy_candidate_release_junction.json"))
     names = ("rj_ranking_s1", "rj_ranking_s2", "rj_ranking_avg")
     for name in names:
-        retrained = release_rule.model_rows(_report(f"accuracy_candidate_{name}.json"))
-        for row in retrained:
-            assert abs(retrained[row]["model"]["minFDE6"] - start[row]["model"]["minFDE6"]) < 1e-6, (name, row)
+        _assert_same_best_of_six("accuracy_candidate_release_junction.json", f"accuracy_candidate_{name}.json")
     pick, verdicts = _decide(names, RELEASE_WISE)
     assert pick is None
     goal, trajectory = verdicts["goal rule (session 14)"], verdicts["trajectory rule (session 10)"]
@@ -290,9 +295,7 @@ def test_session_32_release_with_junction_turns_and_its_ranking_retrained_alone_
 def test_session_32_r39_fails_on_lankershim_top_mode_and_the_hit_goals():
     """r39 (r35's command with --junction-turns): the best freeway top mode on the card, every best of six below the
     release's, and Lankershim's top mode 6.1 % worse with two hit goals lost."""
-    pick, verdicts = _decide(("r39",), RELEASE_WISE)
-    assert pick is None
-    goal, trajectory = (verdicts[rule]["r39"] for rule in ("goal rule (session 14)", "trajectory rule (session 10)"))
+    goal, trajectory = _rejected("r39")
     assert abs(goal[1] - 1.0181) < 5e-5 and abs(trajectory[1] - 0.9168) < 5e-5
     assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
                                       "keeps every goal the release meets"]
@@ -305,13 +308,11 @@ def test_session_32_r39_fails_on_lankershim_top_mode_and_the_hit_goals():
 def test_session_32_the_mode_comparison_ranking_fails_like_the_head_without_it():
     """release + junction turns with --mode-comparison, the ranking trained alone (seed 1): the same best of six, SUMO's
     top mode better than without the comparison, and the same clauses failed."""
+    _assert_same_best_of_six("accuracy_candidate_rj_ranking_s1.json", "accuracy_candidate_rjc_ranking_s1.json")
     without = release_rule.model_rows(_report("accuracy_candidate_rj_ranking_s1.json"))
     compared = release_rule.model_rows(_report("accuracy_candidate_rjc_ranking_s1.json"))
-    assert all(abs(compared[row]["model"]["minFDE6"] - without[row]["model"]["minFDE6"]) < 1e-6 for row in compared)
     assert compared["sumo"]["model"]["minFDE1"] < without["sumo"]["model"]["minFDE1"]
-    pick, verdicts = _decide(("rjc_ranking_s1",), RELEASE_WISE)
-    assert pick is None
-    goal = verdicts["goal rule (session 14)"]["rjc_ranking_s1"]
+    goal, _ = _rejected("rjc_ranking_s1")
     assert abs(goal[1] - 1.0228) < 5e-5
     assert _failed(goal[0]) == ["mean scored minFDE1 ratio below 1", "minFDE1 on lankershim-scored and us101-scored at most 3% worse",
                                 "keeps every goal the release meets"]
@@ -322,14 +323,13 @@ def test_session_34_the_keep_mode_on_its_turn_lanes_fails_on_the_hit_goals():
     """release + junction turns + keep turn lanes (not retrained): the turning agents' top mode takes back most of what
     junction turns lost, the freeway rows are exactly junction turns', SUMO's best-of-six goal is met, and the
     Lankershim focal and SUMO hit goals stay lost."""
+    # No junction lanes on US-101's map: its rows are release + junction turns' exactly.
+    _assert_same_results("accuracy_candidate_release_junction.json", "accuracy_candidate_release_junction_keep.json",
+                         rows=("us101-focal", "us101-scored"))
     junction = release_rule.model_rows(_report("accuracy_candidate_release_junction.json"))
     keep = release_rule.model_rows(_report("accuracy_candidate_release_junction_keep.json"))
-    for row in ("us101-focal", "us101-scored"):  # no junction lanes on US-101's map
-        assert keep[row]["model"] == {**junction[row]["model"], "seconds_per_scenario": keep[row]["model"]["seconds_per_scenario"]}
     assert keep["lankershim-scored"]["model"]["minFDE1"] < junction["lankershim-scored"]["model"]["minFDE1"]
-    pick, verdicts = _decide(("release_junction_keep",), RELEASE_WISE)
-    assert pick is None
-    goal, trajectory = (verdicts[rule]["release_junction_keep"] for rule in ("goal rule (session 14)", "trajectory rule (session 10)"))
+    goal, trajectory = _rejected("release_junction_keep")
     assert abs(goal[1] - 1.0082) < 5e-5 and abs(trajectory[1] - 0.9147) < 5e-5
     assert _failed(goal[0]) == ["mean scored minFDE1 ratio below 1", "keeps every goal the release meets"]
     assert goal[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35"
@@ -340,14 +340,11 @@ def test_session_34_the_keep_mode_on_its_turn_lanes_fails_on_the_hit_goals():
 def test_session_34_the_keep_modes_ranking_retrained_fails_only_on_the_hit_goals():
     """Its ranking re-trained with the comparison (seed 1, rjc-ranking seed 1's batches): the same best of six, every
     minFDE1 and minFDE6 clause of the trajectory rule passed, the Lankershim focal and SUMO hit goals still lost."""
-    start = release_rule.model_rows(_report("accuracy_candidate_release_junction_keep.json"))
+    _assert_same_best_of_six("accuracy_candidate_release_junction_keep.json", "accuracy_candidate_rjkc_ranking_s1.json")
     retrained = release_rule.model_rows(_report("accuracy_candidate_rjkc_ranking_s1.json"))
-    assert all(abs(retrained[row]["model"]["minFDE6"] - start[row]["model"]["minFDE6"]) < 1e-6 for row in retrained)
     straight_on = release_rule.model_rows(_report("accuracy_candidate_rjc_ranking_s1.json"))
     assert retrained["lankershim-scored"]["model"]["minFDE1"] < straight_on["lankershim-scored"]["model"]["minFDE1"]
-    pick, verdicts = _decide(("rjkc_ranking_s1",), RELEASE_WISE)
-    assert pick is None
-    goal, trajectory = (verdicts[rule]["rjkc_ranking_s1"] for rule in ("goal rule (session 14)", "trajectory rule (session 10)"))
+    goal, trajectory = _rejected("rjkc_ranking_s1")
     assert abs(goal[1] - 1.0074) < 5e-5 and abs(trajectory[1] - 0.9147) < 5e-5
     assert _failed(trajectory[0]) == ["keeps every goal the release meets"]
     assert trajectory[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35"
@@ -356,9 +353,7 @@ def test_session_34_the_keep_modes_ranking_retrained_fails_only_on_the_hit_goals
 def test_session_34_r41_fails_on_lankershim_top_mode_and_the_sumo_hit_goal():
     """r41 (r39's command with --keep-turn-lanes): the turning agents' top mode better than r39's, Lankershim focal's
     hit goal kept, Lankershim scored's top mode 4.7 % worse than the release's and SUMO's hit goal lost."""
-    pick, verdicts = _decide(("r41",), RELEASE_WISE)
-    assert pick is None
-    goal, trajectory = (verdicts[rule]["r41"] for rule in ("goal rule (session 14)", "trajectory rule (session 10)"))
+    goal, trajectory = _rejected("r41")
     assert abs(goal[1] - 1.0265) < 5e-5 and abs(trajectory[1] - 0.9220) < 5e-5
     assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
                                       "keeps every goal the release meets"]
