@@ -59,6 +59,9 @@ class MacFormerConfig:
     # junction_turns only: inside a junction the keep-speed-and-turn-rate mode keeps to the lanes of the way it already
     # turns (left, right, or straight on below ~0.1 rad/s; geometry.TURNING_YAW_RATE_RAMP), not always straight on.
     keep_turn_lanes: bool = False
+    # keep_turn_lanes only: the turn mode on the side the keep mode already turns (same ramp) stays the kinematic turn
+    # instead of following the same turn lanes, so a turning target's keep and turn modes are not two copies of one path.
+    distinct_turn_modes: bool = False
     ranking_head: str = "paper"  # "paper": MLP(mean F_psi) | "mode_state": also the target, each mode's decoder state and endpoint
     # mode_state ranking only: the head also sees the nearest agent ahead in the target's lane (gap, its speed), the
     # queue state that decides whether a standing car starts or a moving one brakes.
@@ -103,6 +106,8 @@ class MacFormerConfig:
             raise ValueError("junction_turns keeps the lane-following turn modes for a junction's turns; lane_turns is off")
         if self.keep_turn_lanes and not self.junction_turns:
             raise ValueError("keep_turn_lanes chooses the junction lanes of junction_turns' keep mode; junction_turns is off")
+        if self.distinct_turn_modes and not self.keep_turn_lanes:
+            raise ValueError("distinct_turn_modes keeps a turn mode apart from keep_turn_lanes' keep mode; keep_turn_lanes is off")
         if self.junction_turns and self.lane_changes:
             raise ValueError("junction_turns and lane_changes are two uses of the turn modes away from a junction; choose one")
         if self.ranking_head not in ("paper", "mode_state"):

@@ -245,6 +245,21 @@ def _alignment_weight(cos_angle: Tensor) -> Tensor:
 TURNING_YAW_RATE_RAMP = (0.05, 0.15)  # rad/s: the blend starts at the first and is complete at the second
 
 
+def rollout_yaw_rate(paths: Tensor) -> Tensor:
+    """The mean yaw rate [...] in rad/s (left > 0) of rollouts [..., f, 2] that start at the origin."""
+    _, step_heading = _steps(paths)  # [..., f]
+    turned = step_heading[..., -1] - step_heading[..., 0]
+    return torch.atan2(torch.sin(turned), torch.cos(turned)) / (max(paths.shape[-2] - 1, 1) * TIMESTEP_S)
+
+
+def turning_sides(yaw_rate: Tensor) -> tuple[Tensor, Tensor]:
+    """How far a rollout turning at yaw_rate (rad/s, left > 0) counts as turning left and as turning right, each in
+    [0, 1] along TURNING_YAW_RATE_RAMP (both 0 for one going straight on); the same shape as yaw_rate each."""
+    low, high = TURNING_YAW_RATE_RAMP
+    return (torch.clamp((yaw_rate - low) / (high - low), 0.0, 1.0),
+            torch.clamp((-yaw_rate - low) / (high - low), 0.0, 1.0))
+
+
 def _junction_kind_weights(points: Tensor, kinds: tuple[str, ...], yaw_rate: Tensor) -> Tensor:
     """How much each lane point [G, B, R, MP] of points [G, B, 1, MP, 15] counts inside a junction for rollout r of
     kind `kinds[r]`: "turns_left", "turns_right", "straight" (turning neither way), or "turning" (the kind toward
@@ -252,15 +267,12 @@ def _junction_kind_weights(points: Tensor, kinds: tuple[str, ...], yaw_rate: Ten
     left, right = (points[..., POINT_ATTRIBUTE_INDEX[name]] > 0.5 for name in ("turns_left", "turns_right"))  # [G, B, 1, MP]
     fixed = {"turns_left": left, "turns_right": right, "straight": ~(left | right)}
     fixed = {kind: lanes.to(yaw_rate.dtype) for kind, lanes in fixed.items()}
-    low, high = TURNING_YAW_RATE_RAMP
     columns = []
     for r, kind in enumerate(kinds):
         if kind != "turning":
             columns.append(fixed[kind])
             continue
-        rate = yaw_rate[:, :, r : r + 1, None]  # [G, B, 1, 1]
-        toward_left = torch.clamp((rate - low) / (high - low), 0.0, 1.0)
-        toward_right = torch.clamp((-rate - low) / (high - low), 0.0, 1.0)
+        toward_left, toward_right = turning_sides(yaw_rate[:, :, r : r + 1, None])  # [G, B, 1, 1] each
         columns.append(toward_left * fixed["turns_left"] + toward_right * fixed["turns_right"]
                        + (1 - toward_left - toward_right) * fixed["straight"])
     return torch.cat(columns, dim=2)
@@ -282,8 +294,7 @@ def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, junctio
     points = map_points.reshape(g, b, 1, -1, map_points.shape[-1])  # [G, B, 1, MP, 15]
     xy, direction = points[..., 0:2], points[..., 2:4]  # [G, B, 1, MP, 2] each
     step_length, step_heading = _steps(anchors)  # [G, B, R, f] each
-    turned = step_heading[..., -1] - step_heading[..., 0]  # [G, B, R]
-    yaw_rate = torch.atan2(torch.sin(turned), torch.cos(turned)) / (max(f - 1, 1) * TIMESTEP_S)
+    yaw_rate = rollout_yaw_rate(anchors)  # [G, B, R]
     inside = (points[..., POINT_ATTRIBUTE_INDEX["is_intersection"]] > 0.5).to(anchors.dtype)  # [G, B, 1, MP]
     of_kind = _junction_kind_weights(points, junction_lanes, yaw_rate)  # [G, B, R, MP]
     allowed = map_valid.reshape(g, b, 1, -1).to(anchors.dtype) * (1 - inside + inside * of_kind)  # [G, B, R, MP]
@@ -366,7 +377,8 @@ JUNCTION_TAKEN_SHARE = 0.5  # junction_turns: a rollout steered at least this mu
 
 
 def with_lane_turns(anchors: Tensor, map_points: Tensor, map_valid: Tensor, lane_changes: bool = False,
-                    junction_turns: bool = False, keep_turn_lanes: bool = False) -> Tensor:
+                    junction_turns: bool = False, keep_turn_lanes: bool = False,
+                    distinct_turn_modes: bool = False) -> Tensor:
     """The kinematic anchors [G, B, K, f, 2] with the turn-left and turn-right modes snapped onto the lanes
     (and, with `lane_changes`, changing into the neighbouring lane where there is one).
 
@@ -375,21 +387,26 @@ def with_lane_turns(anchors: Tensor, map_points: Tensor, map_valid: Tensor, lane
     lane keeping is the keep-speed-and-turn-rate mode's instead (straight on through a junction), so on a road
     without a junction ahead the turn modes are not two more copies of lane keeping. With `keep_turn_lanes` that
     mode keeps to the junction's lanes of the way it already turns (kind "turning") rather than straight on, so a
-    target in the middle of a turn keeps turning.
+    target in the middle of a turn keeps turning; with `distinct_turn_modes` as well, the turn mode on the side the
+    keep mode turns stays the kinematic turn (blended along TURNING_YAW_RATE_RAMP), not a second copy of the keep
+    mode on the same turn lanes.
     """
     turns = (LEFT_MODE, RIGHT_MODE)
     kinematic_turns = anchors[:, :, list(turns)]  # [G, B, 2, f, 2]
     snapped, took_junction = lane_snapped(kinematic_turns, map_points, map_valid, ("turns_left", "turns_right"))
     if lane_changes:
         snapped = lane_changed(snapped, map_points, map_valid, ("has_left_neighbor", "has_right_neighbor"), TIMESTEP_S)
+    replaced = {}
     if junction_turns:
-        share = torch.clamp(took_junction / JUNCTION_TAKEN_SHARE, max=1.0)[..., None, None]  # [G, B, 2, 1, 1]
-        snapped = share * snapped + (1 - share) * kinematic_turns
-    replaced = {k: snapped[:, :, turns.index(k)] for k in turns}
-    if junction_turns:
-        kept, _ = lane_snapped(anchors[:, :, [KEEP_MODE]], map_points, map_valid,
-                               ("turning",) if keep_turn_lanes else ("straight",))  # [G, B, 1, f, 2]
+        keep = anchors[:, :, [KEEP_MODE]]  # [G, B, 1, f, 2]
+        kept, _ = lane_snapped(keep, map_points, map_valid, ("turning",) if keep_turn_lanes else ("straight",))
         replaced[KEEP_MODE] = kept[:, :, 0]
+        share = torch.clamp(took_junction / JUNCTION_TAKEN_SHARE, max=1.0)  # [G, B, 2]: left, right
+        if distinct_turn_modes:  # the keep mode already takes the turn lanes of the side it turns
+            share = share * (1 - torch.stack(turning_sides(rollout_yaw_rate(keep[:, :, 0])), dim=-1))
+        share = share[..., None, None]  # [G, B, 2, 1, 1]
+        snapped = share * snapped + (1 - share) * kinematic_turns
+    replaced.update({k: snapped[:, :, turns.index(k)] for k in turns})
     return torch.stack([replaced.get(k, anchors[:, :, k]) for k in range(anchors.shape[2])], dim=2)
 
 

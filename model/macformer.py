@@ -151,7 +151,8 @@ class MacFormer(nn.Module):
                 target_state, target_valid, heading, self.config.anchor_modes or ((0.0, 0.0, False),), self.config.future, TIMESTEP_S)
             if self.config.lane_turns:
                 extra["anchors"] = geometry.with_lane_turns(extra["anchors"], map_points, map_valid, self.config.lane_changes,
-                                                           self.config.junction_turns, self.config.keep_turn_lanes)
+                                                           self.config.junction_turns, self.config.keep_turn_lanes,
+                                                           self.config.distinct_turn_modes)
         if self.config.lead_vehicle:
             extra["lead"] = geometry.lead_vehicle(motion[..., h - 1, :], agent_valid[..., h - 1])  # [G, Bt, 3]
         return {

@@ -626,6 +626,38 @@ def test_keep_turn_lanes_keeps_a_turning_target_on_its_turn_lane_and_a_straight_
         DEPLOY.with_(lane_turns=True, keep_turn_lanes=True)
 
 
+def test_distinct_turn_modes_keep_a_turning_targets_turn_mode_off_its_keep_modes_turn_lane():
+    """keep_turn_lanes puts a target turning left (0.3 rad/s) on the junction's left-turn lane in its keep mode, and the
+    turn-left mode takes the same lane: one path twice. With distinct_turn_modes the turn-left mode stays its kinematic
+    turn; the keep mode, the turn-right mode and a target going straight on are as without the switch."""
+    from macformer.model.geometry import KEEP_MODE, LEFT_MODE, RIGHT_MODE, with_lane_turns
+
+    quarter = np.linspace(0, np.pi / 2, 17)
+    points, valid = _lane_map(
+        (np.array([(-10, 0), (5, 0)]), False),
+        (np.array([(5, 0), (25, 0)]), True),  # straight on through the junction
+        (np.stack([5 + 10 * np.sin(quarter), 10 - 10 * np.cos(quarter)], axis=-1), True),  # its left turn
+        (np.array([(15, 10), (15, 40)]), False),
+    )
+    for keep_yaw_per_step in (0.03, 0.0):  # turning left, straight on
+        anchors = torch.cat([_rollout(1.0, keep_yaw_per_step), _rollout(1.0, 0.0), _rollout(1.0, keep_yaw_per_step + 0.015),
+                             _rollout(1.0, keep_yaw_per_step - 0.015), _rollout(0.5, 0.0), _rollout(1.2, 0.0)], dim=2)
+        same_lane = with_lane_turns(anchors, points, valid, junction_turns=True, keep_turn_lanes=True)[0, 0]  # [6, f, 2]
+        distinct = with_lane_turns(anchors, points, valid, junction_turns=True, keep_turn_lanes=True,
+                                   distinct_turn_modes=True)[0, 0]
+        if keep_yaw_per_step:
+            assert (same_lane[KEEP_MODE, -1] - same_lane[LEFT_MODE, -1]).norm() < 1  # both up the exit lane
+            torch.testing.assert_close(distinct[LEFT_MODE], anchors[0, 0, LEFT_MODE], atol=1e-3, rtol=0)
+            assert (distinct[KEEP_MODE, -1] - distinct[LEFT_MODE, -1]).norm() > 3
+            others = [k for k in range(6) if k != LEFT_MODE]
+            torch.testing.assert_close(distinct[others], same_lane[others])
+            assert RIGHT_MODE in others
+        else:
+            torch.testing.assert_close(distinct, same_lane)
+    with pytest.raises(ValueError, match="distinct_turn_modes keeps a turn mode apart"):
+        DEPLOY.with_(lane_turns=True, junction_turns=True, distinct_turn_modes=True)
+
+
 def test_lane_turns_changes_only_the_turn_modes(av1_window):
     from macformer.model.geometry import LEFT_MODE, RIGHT_MODE
 
