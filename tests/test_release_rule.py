@@ -363,3 +363,19 @@ def test_session_34_r41_fails_on_lankershim_top_mode_and_the_sumo_hit_goal():
     lankershim = release_rule.REAL_ROWS["lankershim-scored"]
     assert (r41["sets"][lankershim]["by_motion"][turning]["macformer:r41.pt"]["minFDE1"]
             < r39["sets"][lankershim]["by_motion"][turning]["macformer:r39.pt"]["minFDE1"])
+
+
+def test_session_35_distinct_turn_modes_on_the_release_fail_on_the_hit_goals():
+    """Release + distinct turn modes (not retrained): the turning agents' best of six better than with the keep mode's
+    turn lanes alone, nothing changed where no target turns (US-101), the hit goals still lost."""
+    keep, distinct = (release_rule.model_rows(_report(f"accuracy_candidate_{name}.json"))
+                      for name in ("release_junction_keep", "release_junction_distinct"))
+    for row in ("lankershim-scored", "sumo"):
+        assert distinct[row]["model"]["minFDE6"] < keep[row]["model"]["minFDE6"]
+    _assert_same_results("accuracy_candidate_release_junction_keep.json", "accuracy_candidate_release_junction_distinct.json",
+                         rows=("us101-scored", "us101-focal"))
+    goal, trajectory = _rejected("release_junction_distinct")
+    assert abs(goal[1] - 1.0075) < 5e-5 and abs(trajectory[1] - 0.9120) < 5e-5
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
+                                      "keeps every goal the release meets"]
+    assert goal[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35"
