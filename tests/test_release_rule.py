@@ -379,3 +379,18 @@ def test_session_35_distinct_turn_modes_on_the_release_fail_on_the_hit_goals():
     assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
                                       "keeps every goal the release meets"]
     assert goal[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35"
+
+
+def test_session_35_the_keep_modes_ranking_seed_2_and_the_average_fail():
+    """rjkc-ranking seed 2 (seed 1's command and start) and the average of the two: the best of six frozen, seed 2's
+    top mode worse than constant velocity on US-101 scored, both fail both rules on Lankershim scored's minFDE1 and the
+    hit goals."""
+    for name in ("rjkc_ranking_s2", "rjkc_ranking_avg"):
+        _assert_same_best_of_six("accuracy_candidate_rjkc_ranking_s1.json", f"accuracy_candidate_{name}.json")
+    seed_2_goal, _ = _rejected("rjkc_ranking_s2")
+    assert abs(seed_2_goal[1] - 1.0386) < 5e-5 and "minFDE1 below cv on all four real rows" in _failed(seed_2_goal[0])
+    goal, trajectory = _rejected("rjkc_ranking_avg")
+    assert abs(goal[1] - 1.0137) < 5e-5 and abs(trajectory[1] - 0.9147) < 5e-5
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
+                                      "keeps every goal the release meets"]
+    assert trajectory[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35"
