@@ -394,3 +394,21 @@ def test_session_35_the_keep_modes_ranking_seed_2_and_the_average_fail():
     assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
                                       "keeps every goal the release meets"]
     assert trajectory[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35"
+
+
+def test_session_35_distinct_turn_modes_with_the_ranking_retrained_fail_on_the_top_mode_and_the_hit_goals():
+    """rjdc-ranking seeds 1 and 2 and their average: the best of six of release + distinct turn modes, SUMO's top mode
+    better than the release's for both seeds, and every one fails both rules on Lankershim scored's top mode and the
+    hit goals."""
+    release = release_rule.model_rows(_report(RELEASE_WISE))
+    for name in ("rjdc_ranking_s1", "rjdc_ranking_s2", "rjdc_ranking_avg"):
+        _assert_same_best_of_six("accuracy_candidate_release_junction_distinct.json", f"accuracy_candidate_{name}.json")
+        goal, trajectory = _rejected(name)
+        assert abs(trajectory[1] - 0.9120) < 5e-5 and goal[1] > 1.01
+        assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
+                                          "keeps every goal the release meets"]
+        assert "lankershim-focal top1-hit >= 0.35; " in trajectory[0][-1].detail
+        assert trajectory[0][-1].detail.endswith("sumo top1-hit >= 0.35")
+    for name in ("rjdc_ranking_s1", "rjdc_ranking_s2"):
+        retrained = release_rule.model_rows(_report(f"accuracy_candidate_{name}.json"))
+        assert retrained["sumo"]["model"]["minFDE1"] < release["sumo"]["model"]["minFDE1"]
