@@ -412,3 +412,19 @@ def test_session_35_distinct_turn_modes_with_the_ranking_retrained_fail_on_the_t
     for name in ("rjdc_ranking_s1", "rjdc_ranking_s2"):
         retrained = release_rule.model_rows(_report(f"accuracy_candidate_{name}.json"))
         assert retrained["sumo"]["model"]["minFDE1"] < release["sumo"]["model"]["minFDE1"]
+
+
+def test_session_35_the_ranking_continued_for_as_many_steps_again_fails_on_two_hit_goals_only():
+    """rjdc-ranking seed 1 continued (660 steps): the same best of six, every top mode better than after 330 steps,
+    every minFDE clause of the trajectory rule passed; the Lankershim focal and SUMO hit goals lost (11 of 36, 69 of
+    200)."""
+    _assert_same_best_of_six("accuracy_candidate_rjdc_ranking_s1.json", "accuracy_candidate_rjdc_ranking_s1_long.json")
+    short, long = (release_rule.model_rows(_report(f"accuracy_candidate_{name}.json"))
+                   for name in ("rjdc_ranking_s1", "rjdc_ranking_s1_long"))
+    for row in short:
+        assert long[row]["model"]["minFDE1"] < short[row]["model"]["minFDE1"], row
+    goal, trajectory = _rejected("rjdc_ranking_s1_long")
+    assert abs(goal[1] - 1.0015) < 5e-5 and abs(trajectory[1] - 0.9120) < 5e-5
+    assert _failed(trajectory[0]) == ["keeps every goal the release meets"]
+    assert trajectory[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35"
+    assert round(long["sumo"]["model"]["top1-hit"] * 200) == 69
