@@ -428,3 +428,16 @@ def test_session_35_the_ranking_continued_for_as_many_steps_again_fails_on_two_h
     assert _failed(trajectory[0]) == ["keeps every goal the release meets"]
     assert trajectory[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35; sumo top1-hit >= 0.35"
     assert round(long["sumo"]["model"]["top1-hit"] * 200) == 69
+
+
+def test_session_35_the_ranking_continued_twice_fails_only_on_lankershim_focal_hit_goal_in_the_goal_rule():
+    """rjdc-ranking seed 1 continued twice (990 steps): SUMO's hit goal met again (72 of 200), the mean scored minFDE1
+    ratio below 1; the goal rule fails on Lankershim focal's hit goal alone, the trajectory rule also on Lankershim
+    scored's top mode."""
+    _assert_same_best_of_six("accuracy_candidate_rjdc_ranking_s1.json", "accuracy_candidate_rjdc_ranking_s1_long2.json")
+    goal, trajectory = _rejected("rjdc_ranking_s1_long2")
+    assert abs(goal[1] - 0.9954) < 5e-5 and abs(trajectory[1] - 0.9120) < 5e-5
+    assert _failed(goal[0]) == ["keeps every goal the release meets"]
+    assert goal[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35"
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
+                                      "keeps every goal the release meets"]
