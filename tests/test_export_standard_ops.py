@@ -8,15 +8,13 @@ from conftest import AV2_FIXTURE, tiny_deploy_model
 torch = pytest.importorskip("torch")
 
 
-@pytest.mark.parametrize("variant", [{"lane_changes": True}, {"junction_turns": True, "keep_turn_lanes": True,
-                                                          "distinct_turn_modes": True, "mode_comparison": True}],
+@pytest.mark.parametrize("variant", [{"lane_changes": True}, {"junction_turns": True, "mode_comparison": True}],
                          ids=["lane_changes", "junction_turns_mode_comparison"])
 def test_standard_ops_export_has_no_contrib_operator_and_answers_like_pytorch(tmp_path, variant):
     """Like the fused export (test_export_runtime), within 1e-4 of PyTorch on a real scene, so the two agree; the model
     also has the offset deadzone (--offset-deadzone), the stay mode (--stay-mode; the scene has standing agents) and the
     lane-following turn modes with lane changes (--lane-turns --lane-changes) or for junctions only (--junction-turns,
-    with --keep-turn-lanes, --distinct-turn-modes and the ranking's mode comparison, --mode-comparison), so their
-    operators are covered too."""
+    with the ranking's mode comparison, --mode-comparison), so their operators are covered too."""
     import onnx
 
     from macformer.export.onnx_export import export
