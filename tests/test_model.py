@@ -599,18 +599,23 @@ def test_junction_turns_keep_the_lane_in_one_mode_and_turn_only_into_a_junctions
         DEPLOY.with_(lane_turns=True, lane_changes=True, junction_turns=True)
 
 
-def test_keep_turn_lanes_keeps_a_turning_target_on_its_turn_lane_and_a_straight_one_straight_on():
-    """With keep_turn_lanes the keep mode inside a junction follows the lanes of the way its own rollout turns: the
-    left-turn lane for a target already turning left (0.3 rad/s), straight on for one that is not (as without it)."""
-    from macformer.model.geometry import KEEP_MODE, with_lane_turns
-
+def _left_turn_junction() -> tuple[torch.Tensor, torch.Tensor]:
+    """_lane_map of an approach lane along +x into a junction with a straight-on lane and a left turn onto an exit lane."""
     quarter = np.linspace(0, np.pi / 2, 17)
-    points, valid = _lane_map(
+    return _lane_map(
         (np.array([(-10, 0), (5, 0)]), False),
         (np.array([(5, 0), (25, 0)]), True),  # straight on through the junction
         (np.stack([5 + 10 * np.sin(quarter), 10 - 10 * np.cos(quarter)], axis=-1), True),  # its left turn
         (np.array([(15, 10), (15, 40)]), False),
     )
+
+
+def test_keep_turn_lanes_keeps_a_turning_target_on_its_turn_lane_and_a_straight_one_straight_on():
+    """With keep_turn_lanes the keep mode inside a junction follows the lanes of the way its own rollout turns: the
+    left-turn lane for a target already turning left (0.3 rad/s), straight on for one that is not (as without it)."""
+    from macformer.model.geometry import KEEP_MODE, with_lane_turns
+
+    points, valid = _left_turn_junction()
     for keep_yaw_per_step, turns_left in ((0.03, True), (0.0, False)):
         anchors = torch.cat([_rollout(1.0, keep_yaw_per_step), _rollout(1.0, 0.0), _rollout(1.0, 0.015),
                              _rollout(1.0, -0.015), _rollout(0.5, 0.0), _rollout(1.2, 0.0)], dim=2)  # [1, 1, 6, 30, 2]
@@ -632,13 +637,7 @@ def test_distinct_turn_modes_keep_a_turning_targets_turn_mode_off_its_keep_modes
     turn; the keep mode, the turn-right mode and a target going straight on are as without the switch."""
     from macformer.model.geometry import KEEP_MODE, LEFT_MODE, RIGHT_MODE, with_lane_turns
 
-    quarter = np.linspace(0, np.pi / 2, 17)
-    points, valid = _lane_map(
-        (np.array([(-10, 0), (5, 0)]), False),
-        (np.array([(5, 0), (25, 0)]), True),  # straight on through the junction
-        (np.stack([5 + 10 * np.sin(quarter), 10 - 10 * np.cos(quarter)], axis=-1), True),  # its left turn
-        (np.array([(15, 10), (15, 40)]), False),
-    )
+    points, valid = _left_turn_junction()
     for keep_yaw_per_step in (0.03, 0.0):  # turning left, straight on
         anchors = torch.cat([_rollout(1.0, keep_yaw_per_step), _rollout(1.0, 0.0), _rollout(1.0, keep_yaw_per_step + 0.015),
                              _rollout(1.0, keep_yaw_per_step - 0.015), _rollout(0.5, 0.0), _rollout(1.2, 0.0)], dim=2)
