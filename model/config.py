@@ -62,6 +62,10 @@ class MacFormerConfig:
     # keep_turn_lanes only: the turn mode on the side the keep mode already turns (same ramp) stays the kinematic turn
     # instead of following the same turn lanes, so a turning target's keep and turn modes are not two copies of one path.
     distinct_turn_modes: bool = False
+    # junction_turns only: the keep mode, too, follows the lanes only as far as that takes it into a junction's lanes
+    # (as the turn modes do) and is the kinematic rollout elsewhere, so where no junction is near every anchor is the
+    # kinematic one (on a freeway, the anchors of a model without lane turns).
+    junction_keep: bool = False
     ranking_head: str = "paper"  # "paper": MLP(mean F_psi) | "mode_state": also the target, each mode's decoder state and endpoint
     # mode_state ranking only: the head also sees the nearest agent ahead in the target's lane (gap, its speed), the
     # queue state that decides whether a standing car starts or a moving one brakes.
@@ -108,6 +112,8 @@ class MacFormerConfig:
             raise ValueError("keep_turn_lanes chooses the junction lanes of junction_turns' keep mode; junction_turns is off")
         if self.distinct_turn_modes and not self.keep_turn_lanes:
             raise ValueError("distinct_turn_modes keeps a turn mode apart from keep_turn_lanes' keep mode; keep_turn_lanes is off")
+        if self.junction_keep and not self.junction_turns:
+            raise ValueError("junction_keep limits junction_turns' keep mode to the junctions; junction_turns is off")
         if self.junction_turns and self.lane_changes:
             raise ValueError("junction_turns and lane_changes are two uses of the turn modes away from a junction; choose one")
         if self.ranking_head not in ("paper", "mode_state"):

@@ -378,7 +378,7 @@ JUNCTION_TAKEN_SHARE = 0.5  # junction_turns: a rollout steered at least this mu
 
 def with_lane_turns(anchors: Tensor, map_points: Tensor, map_valid: Tensor, lane_changes: bool = False,
                     junction_turns: bool = False, keep_turn_lanes: bool = False,
-                    distinct_turn_modes: bool = False) -> Tensor:
+                    distinct_turn_modes: bool = False, junction_keep: bool = False) -> Tensor:
     """The kinematic anchors [G, B, K, f, 2] with the turn-left and turn-right modes snapped onto the lanes
     (and, with `lane_changes`, changing into the neighbouring lane where there is one).
 
@@ -389,21 +389,31 @@ def with_lane_turns(anchors: Tensor, map_points: Tensor, map_valid: Tensor, lane
     mode keeps to the junction's lanes of the way it already turns (kind "turning") rather than straight on, so a
     target in the middle of a turn keeps turning; with `distinct_turn_modes` as well, the turn mode on the side the
     keep mode turns stays the kinematic turn (blended along TURNING_YAW_RATE_RAMP), not a second copy of the keep
-    mode on the same turn lanes.
+    mode on the same turn lanes (as far as the keep mode takes them). With `junction_keep` the keep mode, too, follows
+    the lanes only as far as it takes a junction's lanes, so away from junctions every anchor is the kinematic one.
     """
     turns = (LEFT_MODE, RIGHT_MODE)
     kinematic_turns = anchors[:, :, list(turns)]  # [G, B, 2, f, 2]
-    snapped, took_junction = lane_snapped(kinematic_turns, map_points, map_valid, ("turns_left", "turns_right"))
+    # Every mode that follows the lanes is snapped in one pass over the f steps (the loop is most of the graph).
+    snapped_modes, kinds = list(turns), ("turns_left", "turns_right")
+    if junction_turns:
+        snapped_modes, kinds = snapped_modes + [KEEP_MODE], kinds + ("turning" if keep_turn_lanes else "straight",)
+    paths, took_junction = lane_snapped(anchors[:, :, snapped_modes], map_points, map_valid, kinds)  # [G, B, 2 or 3, ...]
+    taken = torch.clamp(took_junction / JUNCTION_TAKEN_SHARE, max=1.0)  # [G, B, 2 or 3]: how far each took a junction
+    snapped = paths[:, :, :2]  # [G, B, 2, f, 2]: the turn modes, left and right
     if lane_changes:
         snapped = lane_changed(snapped, map_points, map_valid, ("has_left_neighbor", "has_right_neighbor"), TIMESTEP_S)
     replaced = {}
     if junction_turns:
-        keep = anchors[:, :, [KEEP_MODE]]  # [G, B, 1, f, 2]
-        kept, _ = lane_snapped(keep, map_points, map_valid, ("turning",) if keep_turn_lanes else ("straight",))
-        replaced[KEEP_MODE] = kept[:, :, 0]
-        share = torch.clamp(took_junction / JUNCTION_TAKEN_SHARE, max=1.0)  # [G, B, 2]: left, right
+        kept = paths[:, :, 2]  # [G, B, f, 2]
+        keep_taken = torch.ones_like(taken[:, :, 2:])  # [G, B, 1]: how far the keep mode follows the lanes
+        if junction_keep:
+            keep_taken = taken[:, :, 2:]
+            kept = keep_taken[..., None] * kept + (1 - keep_taken[..., None]) * anchors[:, :, KEEP_MODE]
+        replaced[KEEP_MODE] = kept
+        share = taken[:, :, :2]  # [G, B, 2]: left, right
         if distinct_turn_modes:  # the keep mode already takes the turn lanes of the side it turns
-            share = share * (1 - torch.stack(turning_sides(rollout_yaw_rate(keep[:, :, 0])), dim=-1))
+            share = share * (1 - keep_taken * torch.stack(turning_sides(rollout_yaw_rate(anchors[:, :, KEEP_MODE])), dim=-1))
         share = share[..., None, None]  # [G, B, 2, 1, 1]
         snapped = share * snapped + (1 - share) * kinematic_turns
     replaced.update({k: snapped[:, :, turns.index(k)] for k in turns})

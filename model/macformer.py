@@ -152,7 +152,7 @@ class MacFormer(nn.Module):
             if self.config.lane_turns:
                 extra["anchors"] = geometry.with_lane_turns(extra["anchors"], map_points, map_valid, self.config.lane_changes,
                                                            self.config.junction_turns, self.config.keep_turn_lanes,
-                                                           self.config.distinct_turn_modes)
+                                                           self.config.distinct_turn_modes, self.config.junction_keep)
         if self.config.lead_vehicle:
             extra["lead"] = geometry.lead_vehicle(motion[..., h - 1, :], agent_valid[..., h - 1])  # [G, Bt, 3]
         return {

@@ -115,6 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--distinct-turn-modes", action="store_true",
                    help="with --keep-turn-lanes: the turn mode on the side the keep mode already turns stays the "
                         "kinematic turn, not a second copy of the keep mode on the same turn lanes")
+    p.add_argument("--junction-keep", action="store_true",
+                   help="with --junction-turns: the keep mode, too, follows the lanes only as far as it takes a junction's "
+                        "lanes, and is the kinematic rollout elsewhere")
     p.add_argument("--trainable", choices=("all", "ranking_head"), default="all",
                    help="ranking_head: train only the mode probabilities from --init; the trajectories stay exactly the same")
     p.add_argument("--no-couple-loss", action="store_true", help="MTOS ablation: without L_couple")
@@ -172,7 +175,8 @@ def model_config(args) -> MacFormerConfig:
                       mode_comparison=args.mode_comparison,
                       offset_deadzone=args.offset_deadzone, stay_mode=args.stay_mode,
                       lane_turns=args.lane_turns, lane_changes=args.lane_changes, junction_turns=args.junction_turns,
-                      keep_turn_lanes=args.keep_turn_lanes, distinct_turn_modes=args.distinct_turn_modes, **overrides)
+                      keep_turn_lanes=args.keep_turn_lanes, distinct_turn_modes=args.distinct_turn_modes,
+                      junction_keep=args.junction_keep, **overrides)
     except ValueError as error:  # e.g. --ranking-temperature with the paper's losses
         raise SystemExit(f"error: {error}") from None
 

@@ -657,6 +657,30 @@ def test_distinct_turn_modes_keep_a_turning_targets_turn_mode_off_its_keep_modes
         DEPLOY.with_(lane_turns=True, junction_turns=True, distinct_turn_modes=True)
 
 
+def test_junction_keep_leaves_every_anchor_kinematic_away_from_a_junction_and_the_keep_mode_on_its_lanes_in_one():
+    """With junction_keep, on a bending road without a junction all six modes are the kinematic anchors (where
+    junction_turns alone puts the keep mode on the bend); a target turning left into a junction keeps to the left-turn
+    lane in its keep mode as without the switch (keep_turn_lanes, distinct_turn_modes)."""
+    from macformer.model.geometry import KEEP_MODE, with_lane_turns
+
+    anchors = torch.cat([_rollout(1.0, 0.0), _rollout(1.0, 0.0), _rollout(1.0, 0.015), _rollout(1.0, -0.015),
+                         _rollout(0.5, 0.0), _rollout(1.2, 0.0)], dim=2)  # [1, 1, 6, 30, 2]
+    bend = np.linspace(0, 0.6, 40)
+    points, valid = _lane_map((np.stack([100 * np.sin(bend), 100 * (1 - np.cos(bend))], axis=-1), False))
+    torch.testing.assert_close(with_lane_turns(anchors, points, valid, junction_turns=True, junction_keep=True), anchors,
+                               atol=1e-4, rtol=0)
+    assert with_lane_turns(anchors, points, valid, junction_turns=True)[0, 0, KEEP_MODE, -1, 1] > 4  # on the bend
+    points, valid = _left_turn_junction()
+    turning = torch.cat([_rollout(1.0, 0.03), _rollout(1.0, 0.0), _rollout(1.0, 0.045), _rollout(1.0, 0.015),
+                         _rollout(0.5, 0.0), _rollout(1.2, 0.0)], dim=2)
+    switches = {"junction_turns": True, "keep_turn_lanes": True, "distinct_turn_modes": True}
+    kept = with_lane_turns(turning, points, valid, junction_keep=True, **switches)[0, 0]  # [6, f, 2]
+    torch.testing.assert_close(kept, with_lane_turns(turning, points, valid, **switches)[0, 0])
+    assert abs(kept[KEEP_MODE, -1, 0].item() - 15) < 0.5 and kept[KEEP_MODE, -1, 1] > 12  # up the exit lane
+    with pytest.raises(ValueError, match="junction_keep limits junction_turns' keep mode"):
+        DEPLOY.with_(lane_turns=True, junction_keep=True)
+
+
 def test_lane_turns_changes_only_the_turn_modes(av1_window):
     from macformer.model.geometry import LEFT_MODE, RIGHT_MODE
 
