@@ -1,5 +1,6 @@
 """Shared fixtures: the real scenarios in ../shared/data (never copied into the project)."""
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -49,18 +50,26 @@ def tiny_deploy_model(**changes):
 
 
 @pytest.fixture(scope="session")
-def tiny_onnx(tmp_path_factory):
-    """A small random-weight MacFormer exported to ONNX: for runtime and server mechanics, never accuracy."""
-    torch = pytest.importorskip("torch")
+def tiny_export(tmp_path_factory):
+    """tiny_deploy_model(num_segments=16) exported once per test process as a Triton model repository (root / "repo"), validated on
+    two real scenes: (root, with the checkpoint root / "tiny.pt"; the ExportReport). For export checks and for runtime
+    and server mechanics, never accuracy."""
+    pytest.importorskip("torch")
     from macformer.export.onnx_export import export
     from macformer.model.checkpoint import save_checkpoint
-    from macformer.model.config import MacFormerConfig
-    from macformer.model.macformer import MacFormer
 
-    root = tmp_path_factory.mktemp("tiny-model")
-    torch.manual_seed(0)
-    save_checkpoint(root / "tiny.pt", MacFormer(MacFormerConfig(dim=16, attention_dim=16, ffn_multiplier=2, num_segments=16)))
-    return export(root / "tiny.pt", root / "macformer-tiny.onnx").path
+    root = tmp_path_factory.mktemp("export")
+    save_checkpoint(root / "tiny.pt", tiny_deploy_model(num_segments=16))  # 16 of 128 segments: quicker service tests
+    report = export(root / "tiny.pt", root / "repo", validate_on=[AV2_FIXTURE, sorted(NGSIM_VAL.iterdir())[0]], fmt="triton",
+                    name="macformer")
+    return root, report
+
+
+@pytest.fixture(scope="session")
+def tiny_onnx(tiny_export):
+    """tiny_export's graph as a file of its own, root / "macformer-tiny.onnx" (the name a service gives the model)."""
+    root, report = tiny_export
+    return Path(shutil.copyfile(report.path, root / "macformer-tiny.onnx"))
 
 
 @pytest.fixture(scope="session")

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import AV2_FIXTURE, NGSIM_VAL, tiny_deploy_model
+from conftest import AV2_FIXTURE, NGSIM_VAL
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.runtime.array_io import read_arrays, write_arrays
 from macformer.runtime.batching import pack_batches
@@ -18,33 +18,21 @@ from test_packaging import BLOCK_TORCH
 torch = pytest.importorskip("torch")
 
 
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    from macformer.export.onnx_export import export
-    from macformer.model.checkpoint import save_checkpoint
-
-    root = tmp_path_factory.mktemp("export")
-    save_checkpoint(root / "tiny.pt", tiny_deploy_model())
-    report = export(root / "tiny.pt", root / "repo", validate_on=[AV2_FIXTURE, sorted(NGSIM_VAL.iterdir())[0]], fmt="triton",
-                    name="macformer")
-    return root, report
-
-
-def test_export_passes_validation(exported):
-    _, report = exported
+def test_export_passes_validation(tiny_export):
+    _, report = tiny_export
     assert report.passed, report.checks
     assert any("check_model(full_check=True)" in c for c in report.checks)
     assert report.max_difference["trajectories"] <= 1e-4 and report.max_difference["probabilities"] <= 1e-4
     assert len(report.sha256) == 64
 
 
-def test_attention_is_exported_as_fused_kernels(exported):
+def test_attention_is_exported_as_fused_kernels(tiny_export):
     """Every attention over projected keys is one com.microsoft.MultiHeadAttention: no [N, H, Lq, Lk]
     logits in the graph. The reference extractor's cross attention reads the raw segments
     (Attention.few_queries); its logits [N, K H, M] are small, and it has the one other Softmax."""
     import onnx
 
-    _, report = exported
+    _, report = tiny_export
     nodes = onnx.load(str(report.path)).graph.node
     fused = [node for node in nodes if node.op_type == "MultiHeadAttention"]
     assert {node.domain for node in fused} == {"com.microsoft"}
@@ -53,12 +41,12 @@ def test_attention_is_exported_as_fused_kernels(exported):
     assert sum(node.op_type == "Softmax" for node in nodes) == 2  # the reference cross attention and the mode probabilities
 
 
-def test_convolutions_read_and_write_channels_last(exported):
+def test_convolutions_read_and_write_channels_last(tiny_export):
     """Both MSN convolutions take a channels-last view (Transpose [0, 3, 1, 2]) and give one back:
     onnxruntime's NCHWc kernels read and write that layout directly, with no transposes left."""
     import onnx
 
-    _, report = exported
+    _, report = tiny_export
     nodes = onnx.load(str(report.path)).graph.node
     producer = {out: node for node in nodes for out in node.output}
     consumers = {}
@@ -76,20 +64,20 @@ def test_convolutions_read_and_write_channels_last(exported):
         assert sink.op_type == "Transpose" and list(sink.attribute[0].ints) == [0, 2, 3, 1]
 
 
-def test_metadata_is_embedded(exported):
+def test_metadata_is_embedded(tiny_export):
     import onnx
 
-    _, report = exported
+    _, report = tiny_export
     meta = {p.key: p.value for p in onnx.load(str(report.path)).metadata_props}
     assert meta["macformer.protocol"] == "av1" and meta["macformer.history"] == "20" and meta["macformer.future"] == "30"
     assert meta["macformer.num_modes"] == "6" and meta["macformer.dim"] == "16"
     assert '"dir_cos"' in meta["macformer.point_attributes"] and meta["macformer.weights_sha256"] == report.sha256
 
 
-def test_triton_config_matches_the_graph(exported):
+def test_triton_config_matches_the_graph(tiny_export):
     import onnxruntime as ort
 
-    root, report = exported
+    root, report = tiny_export
     config = (root / "repo" / "macformer" / "config.pbtxt").read_text()
     assert "max_batch_size: 0" in config and 'platform: "onnxruntime_onnx"' in config
     declared = {name: [int(d) for d in dims.split(",")] for name, dims in re.findall(r'name: "(\w+)"\s+data_type: \w+\s+dims: \[ ([\d, ]+) \]', config)}
@@ -99,8 +87,8 @@ def test_triton_config_matches_the_graph(exported):
     assert report.path == root / "repo" / "macformer" / "1" / "model.onnx"
 
 
-def test_predictor_predicts_without_torch(exported, tmp_path):
-    _, report = exported
+def test_predictor_predicts_without_torch(tiny_export, tmp_path):
+    _, report = tiny_export
     code = BLOCK_TORCH + (
         "from macformer.runtime.predictor import Predictor\n"
         "from macformer.data import read_scenario\n"
@@ -116,12 +104,12 @@ def test_predictor_predicts_without_torch(exported, tmp_path):
     assert "inference" in result.stdout
 
 
-def test_predictor_matches_pytorch_in_world_frame(exported):
+def test_predictor_matches_pytorch_in_world_frame(tiny_export):
     from macformer.export.onnx_export import GraphModule
     from macformer.model.checkpoint import load_checkpoint
     from macformer.runtime.predictor import Predictor
 
-    root, report = exported
+    root, report = tiny_export
     predictor = Predictor(report.path)
     scenario = read_scenario(AV2_FIXTURE)
     result = predictor.predict(scenario, targets=["138951"])
@@ -133,11 +121,11 @@ def test_predictor_matches_pytorch_in_world_frame(exported):
 
 
 @pytest.mark.parametrize("scene", ["av2-fixture", "ngsim-dense"])
-def test_targets_alone_get_their_answers_of_the_full_call(exported, scene):
+def test_targets_alone_get_their_answers_of_the_full_call(tiny_export, scene):
     """target_mask: each target's outputs are those of the all-targets call; other rows are zeros."""
     import onnxruntime as ort
 
-    _, report = exported
+    _, report = tiny_export
     path = AV2_FIXTURE if scene == "av2-fixture" else NGSIM_VAL / "ngsim-lankershim-1_2_t-1-1432-000"
     window = cut_window(read_scenario(path), AV1)
     occupied = [window.tracks.ids[i] for i in pack_batches(window)[0].track_index if i >= 0]
@@ -157,11 +145,11 @@ def test_targets_alone_get_their_answers_of_the_full_call(exported, scene):
     assert not any(out.any() for out in nothing)
 
 
-def test_predictor_computes_only_the_targets_asked_for(exported):
+def test_predictor_computes_only_the_targets_asked_for(tiny_export):
     """A focal-only request gets the focal row of the call that predicts its whole packed scene."""
     from macformer.runtime.predictor import Predictor
 
-    _, report = exported
+    _, report = tiny_export
     predictor = Predictor(report.path)
     scenario = read_scenario(NGSIM_VAL / "ngsim-lankershim-1_2_t-1-1432-000")
     focal = scenario.focal_track_id
@@ -174,10 +162,10 @@ def test_predictor_computes_only_the_targets_asked_for(exported):
     np.testing.assert_allclose(alone.predictions[focal].probabilities, probabilities[0], atol=1e-5)
 
 
-def test_more_than_32_targets(exported):
+def test_more_than_32_targets(tiny_export):
     from macformer.runtime.predictor import Predictor
 
-    _, report = exported
+    _, report = tiny_export
     scenario = read_scenario(sorted(NGSIM_VAL.iterdir())[0])
     window = cut_window(scenario, AV1)
     observed = [t for i, t in enumerate(window.tracks.ids) if window.tracks.valid[i, :20].any()]
@@ -187,12 +175,12 @@ def test_more_than_32_targets(exported):
     assert set(result.predictions) == set(observed)
 
 
-def test_bad_model_files_are_refused(exported, tmp_path):
+def test_bad_model_files_are_refused(tiny_export, tmp_path):
     import onnx
 
     from macformer.runtime.predictor import ModelError, Predictor
 
-    _, report = exported
+    _, report = tiny_export
     (tmp_path / "junk.onnx").write_bytes(b"\x00not onnx")
     with pytest.raises(ModelError, match="cannot load"):
         Predictor(tmp_path / "junk.onnx")
@@ -215,17 +203,17 @@ def test_bad_model_files_are_refused(exported, tmp_path):
         Predictor(tmp_path / "plain.onnx")
 
 
-def test_unavailable_provider_falls_back_with_a_message(exported):
+def test_unavailable_provider_falls_back_with_a_message(tiny_export):
     from macformer.runtime.predictor import Predictor
 
-    _, report = exported
+    _, report = tiny_export
     with pytest.warns(RuntimeWarning, match="CUDAExecutionProvider is not available"):
         predictor = Predictor(report.path, provider="cuda")
     assert predictor.providers[0] == "CPUExecutionProvider" and "running on CPUExecutionProvider" in predictor.fallback
 
 
-def test_predict_and_bench_commands(exported, tmp_path):
-    _, report = exported
+def test_predict_and_bench_commands(tiny_export, tmp_path):
+    _, report = tiny_export
     out, plot = tmp_path / "p.json", tmp_path / "p.png"
     result = subprocess.run([sys.executable, "-m", "macformer", "predict", str(AV2_FIXTURE), "--model", str(report.path), "--out", str(out),
                              "--plot", str(plot)], capture_output=True, text=True, timeout=300)
@@ -281,13 +269,13 @@ def test_node_example_runs_as_written_and_matches_python():
         np.testing.assert_allclose(from_node[spec.name], python_values, atol=1e-4)
 
 
-def test_int8_and_fp16_variants_keep_the_contract(exported, tmp_path):
+def test_int8_and_fp16_variants_keep_the_contract(tiny_export, tmp_path):
     import onnx
 
     from macformer.export.variants import calibration_inputs, convert_fp16, quantize_int8, quantize_int8_static
     from macformer.runtime.predictor import Predictor
 
-    _, report = exported
+    _, report = tiny_export
     scenario = read_scenario(AV2_FIXTURE)
     reference = Predictor(report.path).predict(scenario).predictions["138951"].trajectories
     static = lambda source, target: quantize_int8_static(source, target, calibration_inputs([AV2_FIXTURE.parent, NGSIM_VAL], 3))  # noqa: E731
