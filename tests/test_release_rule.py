@@ -3,6 +3,8 @@
 import copy
 import json
 
+import pytest
+
 from macformer.benchmarks import release_rule
 from macformer.benchmarks.release_rule import RESULTS, decide, goal_rule, trajectory_rule
 
@@ -441,3 +443,26 @@ def test_session_35_the_ranking_continued_twice_fails_only_on_lankershim_focal_h
     assert goal[0][-1].detail == "lost: lankershim-focal top1-hit >= 0.35"
     assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
                                       "keeps every goal the release meets"]
+
+
+def test_session_36_junction_keep_on_the_release_keeps_the_freeway_and_fails_on_lankershims_top_mode_and_sumos_hit_goal():
+    """Release + junction keep, with and without the distinct turn modes (not retrained): every US-101 figure the
+    release's (no junction on its map), Lankershim focal's hit goal back with the distinct turn modes (15 of 36); both
+    fail both rules on Lankershim scored's minFDE1 and SUMO's hit goal."""
+    release = release_rule.model_rows(_report(RELEASE_WISE))
+    for name in ("release_keep_at_junctions", "release_keep_at_junctions_distinct"):
+        candidate = release_rule.model_rows(_report(f"accuracy_candidate_{name}.json"))
+        for row in ("us101-scored", "us101-focal"):  # equal but for float rounding: the release was measured sessions ago
+            for metric, value in release[row]["model"].items():
+                if metric != "seconds_per_scenario":
+                    assert candidate[row]["model"][metric] == pytest.approx(value, rel=1e-6), (name, row, metric)
+    goal, trajectory = _rejected("release_keep_at_junctions")
+    assert abs(goal[1] - 1.0259) < 5e-5
+    goal, trajectory = _rejected("release_keep_at_junctions_distinct")
+    assert abs(goal[1] - 1.0094) < 5e-5 and abs(trajectory[1] - 0.9830) < 5e-5
+    for clauses in (goal[0], trajectory[0]):
+        assert clauses[-1].detail == "lost: sumo top1-hit >= 0.35"
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
+                                      "keeps every goal the release meets"]
+    rows = release_rule.model_rows(_report("accuracy_candidate_release_keep_at_junctions_distinct.json"))
+    assert round(rows["lankershim-focal"]["model"]["top1-hit"] * 36) == 15
