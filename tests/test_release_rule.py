@@ -56,15 +56,17 @@ def _scaled(report: dict, factor: float) -> dict:
     return scaled
 
 
-def _assert_same_results(shipped_file: str, candidate_file: str, rows: tuple[str, ...] | None = None) -> None:
-    """Every row's (or only `rows`') metrics, model and baselines, equal in the two files (the timings aside)."""
+def _assert_same_results(shipped_file: str, candidate_file: str, rows: tuple[str, ...] | None = None, rel: float = 0.0) -> None:
+    """Every row's (or only `rows`') metrics, model and baselines, equal in the two files (the timings aside), or
+    within `rel` of each other (files measured sessions apart differ by float rounding)."""
     shipped, candidate = release_rule.model_rows(_report(shipped_file)), release_rule.model_rows(_report(candidate_file))
     for row, results in shipped.items():
         if rows is not None and row not in rows:
             continue
         for name, metrics in results.items():
-            assert {k: v for k, v in metrics.items() if k != "seconds_per_scenario"} == \
-                {k: v for k, v in candidate[row][name].items() if k != "seconds_per_scenario"}, (row, name)
+            expected = {k: v for k, v in metrics.items() if k != "seconds_per_scenario"}
+            assert {k: v for k, v in candidate[row][name].items() if k != "seconds_per_scenario"} == \
+                (pytest.approx(expected, rel=rel) if rel else expected), (row, name)
 
 
 def test_session_15_candidates_fail_for_the_reasons_the_model_card_gives():
@@ -449,13 +451,8 @@ def test_session_36_junction_keep_on_the_release_keeps_the_freeway_and_fails_on_
     """Release + junction keep, with and without the distinct turn modes (not retrained): every US-101 figure the
     release's (no junction on its map), Lankershim focal's hit goal back with the distinct turn modes (15 of 36); both
     fail both rules on Lankershim scored's minFDE1 and SUMO's hit goal."""
-    release = release_rule.model_rows(_report(RELEASE_WISE))
     for name in ("release_keep_at_junctions", "release_keep_at_junctions_distinct"):
-        candidate = release_rule.model_rows(_report(f"accuracy_candidate_{name}.json"))
-        for row in ("us101-scored", "us101-focal"):  # equal but for float rounding: the release was measured sessions ago
-            for metric, value in release[row]["model"].items():
-                if metric != "seconds_per_scenario":
-                    assert candidate[row]["model"][metric] == pytest.approx(value, rel=1e-6), (name, row, metric)
+        _assert_same_results(RELEASE_WISE, f"accuracy_candidate_{name}.json", rows=("us101-scored", "us101-focal"), rel=1e-6)
     goal, trajectory = _rejected("release_keep_at_junctions")
     assert abs(goal[1] - 1.0259) < 5e-5
     goal, trajectory = _rejected("release_keep_at_junctions_distinct")
