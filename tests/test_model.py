@@ -522,6 +522,19 @@ def _rollout(step_m: float, yaw_per_step: float, steps: int = 30) -> torch.Tenso
     return torch.tensor(np.cumsum(moves, axis=0), dtype=torch.float32)[None, None, None]
 
 
+def _kinematic_modes(keep_yaw: float = 0.0, left_yaw: float = 0.015, right_yaw: float = -0.015) -> torch.Tensor:
+    """Six rollouts [1, 1, 6, 30, 2] in the kinematic modes' order (keep, straight on, turn left, turn right, brake,
+    speed up): 1 m per step (braking 0.5, speeding up 1.2), the keep and turn modes turning by their yaw per step."""
+    return torch.cat([_rollout(1.0, keep_yaw), _rollout(1.0, 0.0), _rollout(1.0, left_yaw), _rollout(1.0, right_yaw),
+                      _rollout(0.5, 0.0), _rollout(1.2, 0.0)], dim=2)
+
+
+def _left_bend() -> tuple[torch.Tensor, torch.Tensor]:
+    """_lane_map of one lane bending left along a 100 m radius for 60 m, no junction."""
+    bend = np.linspace(0, 0.6, 40)
+    return _lane_map((np.stack([100 * np.sin(bend), 100 * (1 - np.cos(bend))], axis=-1), False))
+
+
 def test_lane_snapped_rollout_follows_a_lane_and_takes_the_junctions_turn_lane():
     from macformer.model.geometry import lane_snapped
 
@@ -568,10 +581,8 @@ def test_junction_turns_keep_the_lane_in_one_mode_and_turn_only_into_a_junctions
     right-turn lane) turns kinematically and the keep mode goes straight on through the junction."""
     from macformer.model.geometry import KEEP_MODE, LEFT_MODE, RIGHT_MODE, with_lane_turns
 
-    anchors = torch.cat([_rollout(1.0, 0.0), _rollout(1.0, 0.0), _rollout(1.0, 0.015), _rollout(1.0, -0.015),
-                         _rollout(0.5, 0.0), _rollout(1.2, 0.0)], dim=2)  # [1, 1, 6, 30, 2], the kinematic modes' order
-    bend = np.linspace(0, 0.6, 40)
-    points, valid = _lane_map((np.stack([100 * np.sin(bend), 100 * (1 - np.cos(bend))], axis=-1), False))  # 60 m, left
+    anchors = _kinematic_modes()  # [1, 1, 6, 30, 2]
+    points, valid = _left_bend()
     modes = with_lane_turns(anchors, points, valid, junction_turns=True)[0, 0]  # [6, f, 2]
     torch.testing.assert_close(modes[[LEFT_MODE, RIGHT_MODE]], anchors[0, 0, [LEFT_MODE, RIGHT_MODE]], atol=1e-4, rtol=0)
     assert abs(modes[KEEP_MODE, -1, 1].item() - 100 * (1 - np.cos(0.3))) < 0.5  # on the bend 30 m along (4.5 m left)
@@ -617,8 +628,7 @@ def test_keep_turn_lanes_keeps_a_turning_target_on_its_turn_lane_and_a_straight_
 
     points, valid = _left_turn_junction()
     for keep_yaw_per_step, turns_left in ((0.03, True), (0.0, False)):
-        anchors = torch.cat([_rollout(1.0, keep_yaw_per_step), _rollout(1.0, 0.0), _rollout(1.0, 0.015),
-                             _rollout(1.0, -0.015), _rollout(0.5, 0.0), _rollout(1.2, 0.0)], dim=2)  # [1, 1, 6, 30, 2]
+        anchors = _kinematic_modes(keep_yaw_per_step)  # [1, 1, 6, 30, 2]
         kept = with_lane_turns(anchors, points, valid, junction_turns=True, keep_turn_lanes=True)[0, 0, KEEP_MODE]
         straight_on = with_lane_turns(anchors, points, valid, junction_turns=True)[0, 0, KEEP_MODE]
         if turns_left:  # up the exit lane after the left turn; without the switch, pulled straight on through the junction
@@ -639,8 +649,7 @@ def test_distinct_turn_modes_keep_a_turning_targets_turn_mode_off_its_keep_modes
 
     points, valid = _left_turn_junction()
     for keep_yaw_per_step in (0.03, 0.0):  # turning left, straight on
-        anchors = torch.cat([_rollout(1.0, keep_yaw_per_step), _rollout(1.0, 0.0), _rollout(1.0, keep_yaw_per_step + 0.015),
-                             _rollout(1.0, keep_yaw_per_step - 0.015), _rollout(0.5, 0.0), _rollout(1.2, 0.0)], dim=2)
+        anchors = _kinematic_modes(keep_yaw_per_step, keep_yaw_per_step + 0.015, keep_yaw_per_step - 0.015)
         same_lane = with_lane_turns(anchors, points, valid, junction_turns=True, keep_turn_lanes=True)[0, 0]  # [6, f, 2]
         distinct = with_lane_turns(anchors, points, valid, junction_turns=True, keep_turn_lanes=True,
                                    distinct_turn_modes=True)[0, 0]
@@ -663,16 +672,13 @@ def test_junction_keep_leaves_every_anchor_kinematic_away_from_a_junction_and_th
     lane in its keep mode as without the switch (keep_turn_lanes, distinct_turn_modes)."""
     from macformer.model.geometry import KEEP_MODE, with_lane_turns
 
-    anchors = torch.cat([_rollout(1.0, 0.0), _rollout(1.0, 0.0), _rollout(1.0, 0.015), _rollout(1.0, -0.015),
-                         _rollout(0.5, 0.0), _rollout(1.2, 0.0)], dim=2)  # [1, 1, 6, 30, 2]
-    bend = np.linspace(0, 0.6, 40)
-    points, valid = _lane_map((np.stack([100 * np.sin(bend), 100 * (1 - np.cos(bend))], axis=-1), False))
+    anchors = _kinematic_modes()  # [1, 1, 6, 30, 2]
+    points, valid = _left_bend()
     torch.testing.assert_close(with_lane_turns(anchors, points, valid, junction_turns=True, junction_keep=True), anchors,
                                atol=1e-4, rtol=0)
     assert with_lane_turns(anchors, points, valid, junction_turns=True)[0, 0, KEEP_MODE, -1, 1] > 4  # on the bend
     points, valid = _left_turn_junction()
-    turning = torch.cat([_rollout(1.0, 0.03), _rollout(1.0, 0.0), _rollout(1.0, 0.045), _rollout(1.0, 0.015),
-                         _rollout(0.5, 0.0), _rollout(1.2, 0.0)], dim=2)
+    turning = _kinematic_modes(0.03, 0.045, 0.015)
     switches = {"junction_turns": True, "keep_turn_lanes": True, "distinct_turn_modes": True}
     kept = with_lane_turns(turning, points, valid, junction_keep=True, **switches)[0, 0]  # [6, f, 2]
     torch.testing.assert_close(kept, with_lane_turns(turning, points, valid, **switches)[0, 0])
