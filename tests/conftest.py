@@ -51,9 +51,9 @@ def tiny_deploy_model(**changes):
 
 @pytest.fixture(scope="session")
 def tiny_export(tmp_path_factory):
-    """tiny_deploy_model(num_segments=16) exported once per test process as a Triton model repository (root / "repo"), validated on
-    two real scenes: (root, with the checkpoint root / "tiny.pt"; the ExportReport). For export checks and for runtime
-    and server mechanics, never accuracy."""
+    """tiny_deploy_model(num_segments=16) exported once per test process as a Triton model repository (root / "repo"),
+    validated on two real scenes: (root, with the checkpoint root / "tiny.pt"; the ExportReport). For export checks and
+    for runtime and server mechanics, never accuracy."""
     pytest.importorskip("torch")
     from macformer.export.onnx_export import export
     from macformer.model.checkpoint import save_checkpoint

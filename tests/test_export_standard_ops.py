@@ -57,9 +57,10 @@ def test_lane_changes_export_with_standard_operators_and_answer_like_pytorch(tmp
     arguments = (geo["anchors"][:, :, list(turns)], geo["map_points"], geo["map_valid"])  # [1, Bt, 2, f, 2], ...
     expected = LaneChanges()(*arguments)
     assert (expected - arguments[0]).abs().max() > 1  # some target has a neighbouring lane to change into
-    torch.onnx.export(LaneChanges(), arguments, str(tmp_path / "lane_changes.onnx"), input_names=["paths", "map_points", "map_valid"],
-                      dynamo=True, external_data=False)
-    assert {node.domain for node in onnx.load(str(tmp_path / "lane_changes.onnx")).graph.node} <= {"", "ai.onnx"}
-    session = ort.InferenceSession(str(tmp_path / "lane_changes.onnx"), providers=["CPUExecutionProvider"])
-    (got,) = session.run(None, dict(zip(["paths", "map_points", "map_valid"], (a.numpy() for a in arguments))))
+    names = ["paths", "map_points", "map_valid"]
+    path = tmp_path / "lane_changes.onnx"
+    torch.onnx.export(LaneChanges(), arguments, str(path), input_names=names, dynamo=True, external_data=False)
+    assert {node.domain for node in onnx.load(str(path)).graph.node} <= {"", "ai.onnx"}
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    (got,) = session.run(None, dict(zip(names, (a.numpy() for a in arguments))))
     np.testing.assert_allclose(got, expected.numpy(), atol=1e-4, rtol=0)

@@ -468,7 +468,8 @@ def test_session_36_junction_keep_on_the_release_keeps_the_freeway_and_fails_on_
 def test_session_36_the_junction_keep_ranking_retrained_fails_and_ranks_the_freeway_worse_than_the_release():
     """rjkd-ranking seed 1: the best of six of release + junction keep + distinct turn modes, US-101's anchors the
     release's, yet the re-trained head's US-101 scored top mode is worse than constant velocity; fails both rules."""
-    _assert_same_best_of_six("accuracy_candidate_release_keep_at_junctions_distinct.json", "accuracy_candidate_rjkd_ranking_s1.json")
+    _assert_same_best_of_six("accuracy_candidate_release_keep_at_junctions_distinct.json",
+                             "accuracy_candidate_rjkd_ranking_s1.json")
     goal, trajectory = _rejected("rjkd_ranking_s1")
     assert abs(goal[1] - 1.0177) < 5e-5 and abs(trajectory[1] - 0.9830) < 5e-5
     assert "minFDE1 below cv on all four real rows" in _failed(goal[0])
