@@ -10,8 +10,10 @@ the spread of its acceleration, the share of moving vehicles that cruise (keep t
 within 1 m/s) and their mean speed gain (do they speed up or slow down) in each speed band, the
 high-frequency jitter of its positions (tracker noise, from the 4th difference of the positions)
 and constant velocity's 3 s error split into along-track and cross-track parts, with the sign of
-the along-track part (does constant velocity end ahead of the vehicle or behind it). Writes
-benchmarks/results/realism.json. Used to make the SUMO generator's traffic look like real
+the along-track part (does constant velocity end ahead of the vehicle or behind it), and, for the
+vehicles that turn by more than 30 degrees by the horizon, how far they drive from the map's junction
+lanes at every step they move through a junction, and to which side (do they cut the corner of the
+lanes' arc). Writes benchmarks/results/realism.json. Used to make the SUMO generator's traffic look like real
 traffic (compare against the real *training* recordings, not the validation sets).
 """
 
@@ -27,6 +29,7 @@ from macformer.benchmarks import environment, write_report
 from macformer.data import get_protocol, load_scenario
 from macformer.data.scenario import LaneMap
 from macformer.data.splits import SPLITS
+from macformer.evaluation.metrics import TURN_DEG
 from macformer.evaluation.runner import scenario_paths
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -37,30 +40,76 @@ MOVING_SPEED_MPS = 2.0  # lateral placement is measured on moving vehicles only 
 CRUISING_MPS = 1.0  # a moving vehicle "cruises" when its speed changes by less than this over the future
 SPEED_BANDS_MPS = ((2.0, 5.0), (5.0, 8.0), (8.0, 11.0), (11.0, 14.0), (14.0, float("inf")))
 FAST_MPS = 17.0  # free flow on a freeway; the dense real US-101 traffic is mostly at 8-17 m/s
+ALIGNED_RAD = np.pi / 4  # a lane runs a vehicle's way when its centerline is within this angle of the vehicle's heading
+ON_LANE_M = 5.0  # farther than this from every lane running its way, a vehicle is off the (cropped) map, not on a lane
+
+
+def centerline_pieces(lane_map: LaneMap) -> tuple[np.ndarray, np.ndarray]:
+    """Every straight piece of every vehicle lane's centerline, [S, 2, 2] (start, end; x y), and whether its lane
+    lies in a junction [S]."""
+    lanes = [lane for lane in lane_map.lanes.values() if lane.lane_type in ("VEHICLE", "BUS") and len(lane.centerline) > 1]
+    if not lanes:
+        return np.zeros((0, 2, 2)), np.zeros(0, bool)
+    pieces = np.concatenate([np.stack([lane.centerline[:-1, :2], lane.centerline[1:, :2]], axis=1) for lane in lanes])
+    in_junction = np.concatenate([np.full(len(lane.centerline) - 1, lane.is_intersection) for lane in lanes])
+    return pieces, in_junction
 
 
 def centerline_segments(lane_map: LaneMap) -> np.ndarray:
     """Every straight piece of every vehicle lane's centerline, [S, 2, 2] (start, end; x y)."""
-    pieces = [np.stack([lane.centerline[:-1, :2], lane.centerline[1:, :2]], axis=1)
-              for lane in lane_map.lanes.values() if lane.lane_type in ("VEHICLE", "BUS") and len(lane.centerline) > 1]
-    return np.concatenate(pieces) if pieces else np.zeros((0, 2, 2))
+    return centerline_pieces(lane_map)[0]
+
+
+def nearest_segment(points: np.ndarray, segments: np.ndarray,
+                    headings: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """For each point [A, 2]: the index [A] of the nearest segment [S, 2, 2] and the signed distance [A] to it (> 0:
+    the point lies left of the segment's direction). With headings [A] (rad) only the segments running within
+    ALIGNED_RAD of each point's heading count. Index -1 and distance inf where no segment counts."""
+    if len(segments) == 0:
+        return np.full(len(points), -1), np.full(len(points), np.inf)
+    start, direction = segments[:, 0], segments[:, 1] - segments[:, 0]  # [S, 2]
+    length2 = np.maximum((direction**2).sum(-1), 1e-12)  # [S]
+    along = ((points[:, None] - start[None]) * direction[None]).sum(-1) / length2  # [A, S]
+    offset = points[:, None] - (start[None] + np.clip(along, 0.0, 1.0)[..., None] * direction[None])  # [A, S, 2]
+    distance = np.linalg.norm(offset, axis=-1)  # [A, S]
+    if headings is not None:
+        running = np.stack([np.cos(headings), np.sin(headings)], axis=-1) @ (direction / np.sqrt(length2)[:, None]).T  # [A, S]
+        distance = np.where(running > np.cos(ALIGNED_RAD), distance, np.inf)
+    index = np.argmin(distance, axis=1)  # [A]
+    rows = np.arange(len(points))
+    left = direction[index, 0] * offset[rows, index, 1] - direction[index, 1] * offset[rows, index, 0] >= 0  # [A]
+    nearest = distance[rows, index]
+    return np.where(np.isfinite(nearest), index, -1), np.where(left, nearest, -nearest)
 
 
 def distance_to_segments(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
     """Distance from each point [A, 2] to the nearest segment [S, 2, 2]; inf without segments."""
-    if len(segments) == 0:
-        return np.full(len(points), np.inf)
-    start, direction = segments[:, 0], segments[:, 1] - segments[:, 0]  # [S, 2]
-    length2 = np.maximum((direction**2).sum(-1), 1e-12)  # [S]
-    along = ((points[:, None] - start[None]) * direction[None]).sum(-1) / length2  # [A, S]
-    nearest = start[None] + np.clip(along, 0.0, 1.0)[..., None] * direction[None]  # [A, S, 2]
-    return np.linalg.norm(points[:, None] - nearest, axis=-1).min(1)
+    return np.abs(nearest_segment(points, segments)[1])
+
+
+def junction_turn_offsets(position: np.ndarray, heading: np.ndarray, speed: np.ndarray, now: int,
+                          pieces: np.ndarray, in_junction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each vehicle [A] (positions [A, T, 2], headings and speeds [A, T]) that turns by more than TURN_DEG from
+    step `now` to the last: the median distance to the nearest junction lane running its way, over the steps it moves
+    (MOVING_SPEED_MPS) with such a lane within ON_LANE_M and nearer than any other lane running its way, and the mean
+    signed distance toward the side it turns (> 0: inside the lanes' arc, it cuts the corner). NaN for the other
+    vehicles and where no step is in a junction."""
+    distance, inward = np.full(len(position), np.nan), np.full(len(position), np.nan)
+    turn = np.angle(np.exp(1j * (heading[:, -1] - heading[:, now])))  # [A] rad, left > 0
+    for a in np.flatnonzero(np.abs(turn) > np.radians(TURN_DEG)):
+        moving = speed[a] >= MOVING_SPEED_MPS  # [T]
+        index, signed = nearest_segment(position[a, moving], pieces, heading[a, moving])  # [T_moving] each
+        inside = (index >= 0) & in_junction[index] & (np.abs(signed) <= ON_LANE_M)
+        if inside.any():
+            distance[a] = np.median(np.abs(signed[inside]))
+            inward[a] = np.mean(signed[inside]) * np.sign(turn[a])
+    return distance, inward
 
 
 def agent_statistics(root: Path, history: int, future: int, limit: int, exclude: str | None = None) -> dict[str, np.ndarray]:
     """Per-agent statistics of every fully present vehicle of the first `limit` scenarios of `root`."""
     rows: dict[str, list] = {k: [] for k in ("lateral_m", "speed_mps", "travel_m", "speed_change_mps", "accel_std_mps2",
-                                             "jitter_m", "cv_along_m", "cv_cross_m")}
+                                             "jitter_m", "cv_along_m", "cv_cross_m", "junction_offset_m", "junction_inward_m")}
     for path in tqdm(scenario_paths([root], limit, exclude_split=exclude), desc=root.name, unit="scenario"):
         scenario = load_scenario(path)
         tracks, now = scenario.tracks, history - 1
@@ -70,7 +119,8 @@ def agent_statistics(root: Path, history: int, future: int, limit: int, exclude:
             continue
         position = tracks.position[full, window]  # [A, T, 2]
         speed = np.linalg.norm(tracks.velocity[full, window], axis=-1)  # [A, T]
-        rows["lateral_m"].append(distance_to_segments(position[:, now], centerline_segments(scenario.lane_map)))
+        pieces, in_junction = centerline_pieces(scenario.lane_map)
+        rows["lateral_m"].append(distance_to_segments(position[:, now], pieces))
         rows["speed_mps"].append(speed[:, now])
         rows["travel_m"].append(np.linalg.norm(position[:, -1] - position[:, now], axis=-1))
         rows["speed_change_mps"].append(speed[:, -1] - speed[:, now])  # signed: > 0 speeds up
@@ -85,6 +135,9 @@ def agent_statistics(root: Path, history: int, future: int, limit: int, exclude:
         forward = np.stack([np.cos(heading), np.sin(heading)], axis=1)  # [A, 2]
         rows["cv_along_m"].append(-(error * forward).sum(1))  # signed: > 0 constant velocity ends ahead of the vehicle
         rows["cv_cross_m"].append(np.abs(error[:, 0] * forward[:, 1] - error[:, 1] * forward[:, 0]))
+        offsets = junction_turn_offsets(position, tracks.heading[full, window], speed, now, pieces, in_junction)
+        rows["junction_offset_m"].append(offsets[0])
+        rows["junction_inward_m"].append(offsets[1])
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in rows.items()}
 
 
@@ -105,6 +158,8 @@ def summarize(stats: dict[str, np.ndarray]) -> dict:
     change = stats["speed_change_mps"]  # [A] signed
     change_size = np.abs(change)  # [A]
     cv_along = stats["cv_along_m"][moving]  # [moving] signed
+    turning = np.isfinite(stats["junction_offset_m"])  # [A]: turning vehicles seen in a junction
+    inward = stats["junction_inward_m"][turning]  # [turning] signed
 
     return {
         "agents": int(len(stats["speed_mps"])),
@@ -125,6 +180,9 @@ def summarize(stats: dict[str, np.ndarray]) -> dict:
         "cv_ahead_along_3s_moving_m": ({"mean": float(cv_along.mean()), "p50": float(np.median(cv_along))}
                                        if moving.any() else None),
         "cv_error_cross_3s_m": quantiles(stats["cv_cross_m"]),
+        "junction_turning_vehicles": int(turning.sum()),
+        "junction_lane_offset_turning_m": quantiles(stats["junction_offset_m"][turning]),
+        "junction_inward_turning_m": {"mean": float(inward.mean()), "p50": float(np.median(inward))} if turning.any() else None,
     }
 
 
@@ -148,6 +206,7 @@ def main(argv: list[str] | None = None) -> None:
     header = ["set", "agents", "standing", "of them start", f"moving: speed p50/p90, >= {FAST_MPS:g} m/s", "lateral p50/p90",
               "speed change p50/p90", "accel std p50",
               "jitter p50", "cv along/cross p50", "cv ahead mean/p50 (moving)",
+              "turning in junctions: vehicles, junction lane offset p50/p90, inward mean/p50",
               *(f"{what} by speed " + " ".join(f"{lo:g}-{hi:g}" for lo, hi in SPEED_BANDS_MPS)
                 for what in ("cruising", "mean gain"))]
     print(" | ".join(header))
@@ -159,11 +218,14 @@ def main(argv: list[str] | None = None) -> None:
         moving = "-" if fast is None else f"{speed['p50']:.1f}/{speed['p90']:.1f}, {fast:.0%}"
         cv_ahead = s["cv_ahead_along_3s_moving_m"]
         ahead = "-" if cv_ahead is None else f"{cv_ahead['mean']:+.2f}/{cv_ahead['p50']:+.2f}"
+        offset, inward = s["junction_lane_offset_turning_m"], s["junction_inward_turning_m"]
+        junction = f"{s['junction_turning_vehicles']}" + ("" if inward is None else (
+            f", {offset['p50']:.2f}/{offset['p90']:.2f}, {inward['mean']:+.2f}/{inward['p50']:+.2f}"))
         by_band = [" ".join("-" if c is None else f"{c:{form}}" for c in s[key].values())
                    for key, form in (("cruising_share_by_speed", ".2f"), ("mean_speed_gain_3s_by_speed_mps", "+.2f"))]
         print(f"{name} | {s['agents']} | {s['standing_share']:.3f} | {starts} | {moving} | {lateral['p50']:.2f}/{lateral['p90']:.2f} | "
               f"{change['p50']:.2f}/{change['p90']:.2f} | {s['accel_std_mps2']['p50']:.2f} | {s['jitter_m']['p50']:.3f} | "
-              f"{along['p50']:.2f}/{cross['p50']:.2f} | {ahead} | " + " | ".join(by_band))
+              f"{along['p50']:.2f}/{cross['p50']:.2f} | {ahead} | {junction} | " + " | ".join(by_band))
 
 
 if __name__ == "__main__":

@@ -142,6 +142,45 @@ def test_distance_to_lane_centerlines_is_exact():
     assert np.isinf(distance_to_segments(points, np.zeros((0, 2, 2)))).all()
 
 
+def _quarter_turn(radius: float, side: float, steps: int = 50, speed: float = 5.0) -> tuple[np.ndarray, np.ndarray]:
+    """A car at `speed` m/s: straight on along +x until x = 0 (step 19), then a quarter circle of `radius` about
+    (0, side * 15), side +1 left, -1 right; positions [steps, 2] and headings [steps]."""
+    travel = speed * 0.1 * (np.arange(steps) - 19)  # [steps] m past x = 0
+    angle = np.clip(travel, 0, None) / radius  # [steps] rad turned
+    x = np.where(travel < 0, travel, radius * np.sin(angle))
+    y = side * np.where(travel < 0, 15 - radius, 15 - radius * np.cos(angle))
+    return np.stack([x, y], -1), side * angle
+
+
+def test_realism_measures_how_far_turning_cars_drive_inside_a_junction_lanes_arc():
+    """A junction lane turns left on a quarter circle of 15 m, its mirror image right; one car on each turns on a
+    circle of 14 m, 1 m inside the lane's arc (it cuts the corner), and a third drives straight on: both turning cars
+    are 1 m from their junction lane and 1 m inward, on either side; the straight one is not a turning car."""
+    from macformer.benchmarks.realism import centerline_pieces, junction_turn_offsets
+    from macformer.data.scenario import LaneMap, LaneSegment
+
+    arc = np.linspace(0, np.pi / 2, 46)
+    none = np.zeros((0, 3))
+    lanes = [LaneSegment(1, np.array([[-40.0, 0, 0], [0, 0, 0]]), none, none)]
+    for lane_id, side in ((2, 1.0), (3, -1.0)):  # left and right turn lanes from the end of lane 1
+        lanes.append(LaneSegment(lane_id, np.stack([15 * np.sin(arc), side * (15 - 15 * np.cos(arc)), 0 * arc], -1),
+                                 none, none, is_intersection=True))
+    pieces, in_junction = centerline_pieces(LaneMap({lane.id: lane for lane in lanes}))
+    assert in_junction.sum() == 90 and len(pieces) == 91
+    (left, left_heading), (right, right_heading) = _quarter_turn(14.0, 1.0), _quarter_turn(14.0, -1.0)
+    straight = np.stack([np.linspace(-30, 0, 50), np.zeros(50)], -1)
+    position = np.stack([left, right, straight])  # [3, 50, 2]
+    heading = np.stack([left_heading, right_heading, np.zeros(50)])
+    distance, inward = junction_turn_offsets(position, heading, np.full((3, 50), 5.0), 19, pieces, in_junction)
+    np.testing.assert_allclose(distance[:2], 1.0, atol=0.01)  # the chords of the 2-degree polyline lie within 1 cm
+    np.testing.assert_allclose(inward[:2], 1.0, atol=0.01)
+    assert np.isnan(distance[2]) and np.isnan(inward[2])
+    # Driving the lane's own arc: no offset either way.
+    on_lane, on_heading = _quarter_turn(15.0, 1.0)
+    distance, inward = junction_turn_offsets(on_lane[None], on_heading[None], np.full((1, 50), 5.0), 19, pieces, in_junction)
+    assert distance[0] == pytest.approx(0.0, abs=0.01) and inward[0] == pytest.approx(0.0, abs=0.01)
+
+
 def test_realism_counts_standing_vehicles_that_start():
     from macformer.benchmarks.realism import summarize
 
@@ -149,6 +188,7 @@ def test_realism_counts_standing_vehicles_that_start():
     speed = np.array([0.0, 0.3, 0.1, 12.0])
     stats = {"speed_mps": speed, "travel_m": np.array([0.05, 0.9, 2.0, 36.0]), "lateral_m": np.full(4, 0.2)}
     stats |= {k: np.zeros(4) for k in ("speed_change_mps", "accel_std_mps2", "jitter_m", "cv_along_m", "cv_cross_m")}
+    stats |= {k: np.full(4, np.nan) for k in ("junction_offset_m", "junction_inward_m")}  # none of them turns
     summary = summarize(stats)
     assert summary["standing_share"] == 0.75
     assert summary["standing_that_start_share"] == pytest.approx(1 / 3)
@@ -190,6 +230,9 @@ def test_realism_compares_sets_side_by_side(tmp_path):
     real = sets["real"]
     assert real["agents"] > 20 and 0 <= real["standing_share"] <= 1
     assert 0 < real["lateral_offset_moving_m"]["p50"] < 2 and real["jitter_m"]["p50"] < 0.05
+    # Lankershim's first two windows hold cars turning through a junction, within a lane's width of its lanes
+    assert real["junction_turning_vehicles"] > 0 and 0 < real["junction_lane_offset_turning_m"]["p50"] < 3.5
+    assert sets["fixture"]["junction_turning_vehicles"] == 0 and sets["fixture"]["junction_inward_turning_m"] is None
     with pytest.raises(SystemExit):
         realism.main(["no-equals-sign", "--json", str(out)])
 
