@@ -476,3 +476,22 @@ def test_session_36_the_junction_keep_ranking_retrained_fails_and_ranks_the_free
     assert goal[0][0].detail.endswith("us101-scored 2.366/2.353")
     assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
                                       "keeps every goal the release meets"]
+
+
+def test_session_37_the_junction_keep_ranking_trained_three_times_as_long_fails_on_sumos_hit_goal():
+    """rjkd-ranking seed 1 continued twice (990 steps): the same best of six, the freeway's top mode back below constant
+    velocity and the release's (2.327), Lankershim focal's hit goal held (13 of 36); fails both rules on SUMO's hit
+    goal (60 of 200) and the goal rule's mean, the trajectory rule also on Lankershim scored's top mode (+2.3 %)."""
+    _assert_same_best_of_six("accuracy_candidate_rjkd_ranking_s1.json", "accuracy_candidate_rjkd_ranking_s1_long2.json")
+    rows = release_rule.model_rows(_report("accuracy_candidate_rjkd_ranking_s1_long2.json"))
+    release = release_rule.model_rows(_report(RELEASE_WISE))
+    assert rows["us101-scored"]["model"]["minFDE1"] < release["us101-scored"]["model"]["minFDE1"]
+    assert round(rows["lankershim-focal"]["model"]["top1-hit"] * 36) == 13
+    assert round(rows["sumo"]["model"]["top1-hit"] * 200) == 60
+    goal, trajectory = _rejected("rjkd_ranking_s1_long2")
+    assert abs(goal[1] - 1.0103) < 5e-5 and abs(trajectory[1] - 0.9830) < 5e-5
+    assert _failed(goal[0]) == ["mean scored minFDE1 ratio below 1", "keeps every goal the release meets"]
+    for clauses in (goal[0], trajectory[0]):
+        assert clauses[-1].detail == "lost: sumo top1-hit >= 0.35"
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
+                                      "keeps every goal the release meets"]
