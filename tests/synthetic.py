@@ -64,3 +64,12 @@ def transformed(scenario, angle, shift):
             lane.left_mark_type, lane.right_mark_type,
         )
     return Scenario(scenario.scenario_id, new_tracks, scenario.num_observed, LaneMap(lanes), scenario.focal_track_id)
+
+
+def realism_statistics(num_agents, **values):
+    """Per-agent statistics as `benchmarks.realism.agent_statistics` returns them for `num_agents` vehicles: zero, and
+    none turning through a junction (NaN junction offsets), with the arrays in `values` in place of those."""
+    zeros = ("lateral_m", "speed_mps", "travel_m", "speed_change_mps", "accel_std_mps2", "jitter_m", "cv_along_m", "cv_cross_m")
+    stats = {key: np.zeros(num_agents) for key in zeros} | {key: np.full(num_agents, np.nan)
+                                                           for key in ("junction_offset_m", "junction_inward_m")}
+    return stats | {key: np.asarray(value, float) for key, value in values.items()}

@@ -182,13 +182,12 @@ def test_realism_measures_how_far_turning_cars_drive_inside_a_junction_lanes_arc
 
 
 def test_realism_counts_standing_vehicles_that_start():
+    from synthetic import realism_statistics
+
     from macformer.benchmarks.realism import summarize
 
     # four vehicles: two stand and stay, one stands and starts (2 m), one drives
-    speed = np.array([0.0, 0.3, 0.1, 12.0])
-    stats = {"speed_mps": speed, "travel_m": np.array([0.05, 0.9, 2.0, 36.0]), "lateral_m": np.full(4, 0.2)}
-    stats |= {k: np.zeros(4) for k in ("speed_change_mps", "accel_std_mps2", "jitter_m", "cv_along_m", "cv_cross_m")}
-    stats |= {k: np.full(4, np.nan) for k in ("junction_offset_m", "junction_inward_m")}  # none of them turns
+    stats = realism_statistics(4, speed_mps=[0.0, 0.3, 0.1, 12.0], travel_m=[0.05, 0.9, 2.0, 36.0], lateral_m=np.full(4, 0.2))
     summary = summarize(stats)
     assert summary["standing_share"] == 0.75
     assert summary["standing_that_start_share"] == pytest.approx(1 / 3)

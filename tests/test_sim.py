@@ -20,6 +20,7 @@ from macformer.sim.generate import generate  # noqa: E402
 from macformer.sim.network import (GREEN_STRETCH, SPEED_LIMIT_MPS, NetworkSpec, _randomise_tls_plans, build_network,  # noqa: E402
                                    random_spec)
 from macformer.sim.windows import FOCAL_TYPES, FREEWAY_WARMUP_S  # noqa: E402
+from synthetic import realism_statistics  # noqa: E402
 from macformer.sim.traffic import random_traffic, simulate  # noqa: E402
 
 
@@ -140,17 +141,14 @@ def test_freeway_simulations_give_dense_traffic_windows_after_their_longer_warm_
 
 
 def test_cruising_share_by_speed_band():
-    stats = {key: np.zeros(4) for key in ("lateral_m", "travel_m", "accel_std_mps2", "jitter_m", "cv_along_m", "cv_cross_m")}
-    stats["speed_mps"] = np.array([0.0, 9.0, 10.0, 12.0])  # one standing, two at 8-11 m/s, one at 11-14
-    stats["speed_change_mps"] = np.array([0.0, 0.5, 3.0, 0.2])  # of the two at 8-11, one keeps its speed
+    stats = realism_statistics(4, speed_mps=[0.0, 9.0, 10.0, 12.0],  # one standing, two at 8-11 m/s, one at 11-14
+                               speed_change_mps=[0.0, 0.5, 3.0, 0.2])  # of the two at 8-11, one keeps its speed
     cruising = summarize(stats)["cruising_share_by_speed"]
     assert cruising == {"2-5": None, "5-8": None, "8-11": 0.5, "11-14": 1.0, "14-inf": None}
 
 
 def test_fast_share_counts_moving_vehicles_only():
-    stats = {key: np.zeros(5) for key in ("lateral_m", "travel_m", "speed_change_mps", "accel_std_mps2", "jitter_m", "cv_along_m",
-                                          "cv_cross_m")}
-    stats["speed_mps"] = np.array([0.0, 1.0, 9.0, 17.0, 25.0])  # two not moving (< 2 m/s), two of three moving at >= 17 m/s
+    stats = realism_statistics(5, speed_mps=[0.0, 1.0, 9.0, 17.0, 25.0])  # two not moving (< 2 m/s), two of three at >= 17 m/s
     summary = summarize(stats)
     assert summary["fast_share_of_moving"] == pytest.approx(2 / 3) and summary["speed_moving_mps"]["p50"] == 17.0
     assert summarize(stats | {"speed_mps": np.zeros(5)})["fast_share_of_moving"] is None
