@@ -42,6 +42,10 @@ SPEED_BANDS_MPS = ((2.0, 5.0), (5.0, 8.0), (8.0, 11.0), (11.0, 14.0), (14.0, flo
 FAST_MPS = 17.0  # free flow on a freeway; the dense real US-101 traffic is mostly at 8-17 m/s
 ALIGNED_RAD = np.pi / 4  # a lane runs a vehicle's way when its centerline is within this angle of the vehicle's heading
 ON_LANE_M = 5.0  # farther than this from every lane running its way, a vehicle is off the (cropped) map, not on a lane
+# The per-vehicle arrays agent_statistics returns (summarize reads them): NaN junction offsets for a vehicle that does not
+# turn through a junction.
+AGENT_STATISTICS = ("lateral_m", "speed_mps", "travel_m", "speed_change_mps", "accel_std_mps2", "jitter_m", "cv_along_m",
+                    "cv_cross_m", "junction_offset_m", "junction_inward_m")
 
 
 def centerline_pieces(lane_map: LaneMap) -> tuple[np.ndarray, np.ndarray]:
@@ -108,8 +112,7 @@ def junction_turn_offsets(position: np.ndarray, heading: np.ndarray, speed: np.n
 
 def agent_statistics(root: Path, history: int, future: int, limit: int, exclude: str | None = None) -> dict[str, np.ndarray]:
     """Per-agent statistics of every fully present vehicle of the first `limit` scenarios of `root`."""
-    rows: dict[str, list] = {k: [] for k in ("lateral_m", "speed_mps", "travel_m", "speed_change_mps", "accel_std_mps2",
-                                             "jitter_m", "cv_along_m", "cv_cross_m", "junction_offset_m", "junction_inward_m")}
+    rows: dict[str, list] = {k: [] for k in AGENT_STATISTICS}
     for path in tqdm(scenario_paths([root], limit, exclude_split=exclude), desc=root.name, unit="scenario"):
         scenario = load_scenario(path)
         tracks, now = scenario.tracks, history - 1

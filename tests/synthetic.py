@@ -69,7 +69,7 @@ def transformed(scenario, angle, shift):
 def realism_statistics(num_agents, **values):
     """Per-agent statistics as `benchmarks.realism.agent_statistics` returns them for `num_agents` vehicles: zero, and
     none turning through a junction (NaN junction offsets), with the arrays in `values` in place of those."""
-    zeros = ("lateral_m", "speed_mps", "travel_m", "speed_change_mps", "accel_std_mps2", "jitter_m", "cv_along_m", "cv_cross_m")
-    stats = {key: np.zeros(num_agents) for key in zeros} | {key: np.full(num_agents, np.nan)
-                                                           for key in ("junction_offset_m", "junction_inward_m")}
+    from macformer.benchmarks.realism import AGENT_STATISTICS
+
+    stats = {key: np.full(num_agents, np.nan if key.startswith("junction_") else 0.0) for key in AGENT_STATISTICS}
     return stats | {key: np.asarray(value, float) for key, value in values.items()}

@@ -20,8 +20,8 @@ from macformer.sim.generate import generate  # noqa: E402
 from macformer.sim.network import (GREEN_STRETCH, SPEED_LIMIT_MPS, NetworkSpec, _randomise_tls_plans, build_network,  # noqa: E402
                                    random_spec)
 from macformer.sim.windows import FOCAL_TYPES, FREEWAY_WARMUP_S  # noqa: E402
-from synthetic import realism_statistics  # noqa: E402
 from macformer.sim.traffic import random_traffic, simulate  # noqa: E402
+from synthetic import realism_statistics  # noqa: E402
 
 
 @pytest.fixture(scope="module")
