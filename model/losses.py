@@ -86,6 +86,16 @@ def _at_mode(per_mode: Tensor, mode: Tensor) -> Tensor:
     return torch.gather(per_mode, -2, mode[..., None, None].expand(mode.shape + (1, per_mode.shape[-1])))[..., 0, :]
 
 
+def ranking_cross_entropy(probabilities: Tensor, final_error: Tensor, temperature: float = 0.0) -> Tensor:
+    """Per-target L_ranking [...]: cross-entropy of probabilities [..., K] on the mode with the smallest endpoint error
+    final_error [..., K] (metres), or (temperature T > 0, metres) on the soft target softmax(-final_error / T)."""
+    if temperature > 0:  # the errors are a target here, not something to shrink: ranking must not bend the trajectories
+        ranking_target = torch.softmax(-final_error.detach() / temperature, dim=-1)  # [..., K]
+    else:
+        ranking_target = F.one_hot(final_error.argmin(dim=-1), probabilities.shape[-1]).to(probabilities.dtype)  # [..., K]
+    return -(ranking_target * torch.log(probabilities.clamp(min=1e-12))).sum(-1)
+
+
 def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor, valid: Tensor,
                      temperature: float = 0.0, regression: str = "smooth_l1") -> dict:
     """Per-target balanced primary terms [...] and the mode each is trained towards.
@@ -105,19 +115,15 @@ def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor
     closest = final_error.argmin(dim=-1)
     smooth = F.smooth_l1_loss(local_states, target[..., None, :, :].expand_as(local_states), reduction="none", beta=1.0)  # [..., K, f, 5]
     position_error = displacement if regression == "distance" else smooth[..., :2].sum(-1)  # [..., K, f]
-    if temperature > 0:  # the errors are a target here, not something to shrink: ranking must not bend the trajectories
-        ranking_target = torch.softmax(-final_error.detach() / temperature, dim=-1)  # [..., K]
-    else:
-        ranking_target = F.one_hot(closest, probabilities.shape[-1]).to(probabilities.dtype)  # [..., K]
-    log_p = torch.log(probabilities.clamp(min=1e-12))
     top = probabilities.detach().argmax(dim=-1)  # [...]
     return {
         "regression": _masked_mean(_at_mode(position_error, best), valid, dims=(-1,)),
         "top1": _masked_mean(_at_mode(position_error, top), valid, dims=(-1,)),
         "attributes": _masked_mean(_at_mode(smooth[..., 2:].sum(-1), best), valid, dims=(-1,)),
-        "ranking": -(ranking_target * log_p).sum(-1),
+        "ranking": ranking_cross_entropy(probabilities, final_error, temperature),
         "best": best,
         "closest": closest,
+        "final_error": final_error.detach(),  # [..., K] metres: what the ranking is trained on
     }
 
 

@@ -231,24 +231,39 @@ class MacFormer(nn.Module):
         queries = self.reference_cross(tokens.reshape(n * t, k, d), segments.reshape(n * t, m, d), mask)
         return self.reference_self(queries).reshape(n, t, k, d)
 
-    def mode_scores(self, refs: Tensor, final_state: Tensor, target_now: Tensor, positions: Tensor, geo: dict) -> Tensor:
-        """Unnormalised log-probabilities [N, K] of the modes.
+    def ranking_inputs(self, refs: Tensor, final_state: Tensor, target_now: Tensor, positions: Tensor, geo: dict) -> dict:
+        """What the ranking head scores the K modes from, every tensor [N, ...] with the target first.
 
-        refs F_psi [N, T, K, D], final_state [N, K, D] (the decoder LSTM's last step),
-        target_now [N, D] (the target's encoded feature at the current step), positions
-        [G, Bt, K, f, 2] in each target's frame.
+        refs F_psi [N, T, K, D], final_state [N, K, D] (the decoder LSTM's last step), target_now
+        [N, D] (the target's encoded feature at the current step), positions [G, Bt, K, f, 2] in
+        each target's frame. Nothing here depends on the ranking head's own parameters, so a
+        ranking re-trained alone (`macformer train --ranking-passes`) can compute it once per sample.
         """
         if self.config.ranking_head == "paper":
-            return self.probability_head(refs.mean(dim=1))[..., 0]  # P = softmax(MLP(F_psi))
+            return {"refs": refs.mean(dim=1)}  # P = softmax(MLP(F_psi)): the mean reference feature only
         n, k = final_state.shape[:2]
         f = positions.shape[-2]
         end = positions[..., -1, :]  # [G, Bt, K, 2]
         path = torch.cat([positions[..., f // 2 - 1, :], end, end - geo["anchors"][..., -1, :]], dim=-1)  # [G, Bt, K, 6]
         # The path and the decoder state are inputs, not targets: ranking must not bend the trajectories.
-        path = self.mode_path_embed(path.detach().reshape(n, k, 6) / POSITION_SCALE_M)  # [N, K, D]
+        inputs = {"refs": refs.mean(dim=1), "final_state": final_state.detach(), "target_now": target_now,
+                  "path": path.detach().reshape(n, k, 6)}
         if self.config.lead_vehicle:
-            target_now = target_now + self.lead_embed(geo["lead"].reshape(n, 3) / geo["lead"].new_tensor(LEAD_SCALE))
-        features = torch.cat([refs.mean(dim=1), final_state.detach(), target_now[:, None].expand(-1, k, -1), path], dim=-1)  # [N, K, 4D]
+            inputs["lead"] = geo["lead"].reshape(n, 3)
+        return inputs
+
+    def score_modes(self, refs: Tensor, final_state: Tensor | None = None, target_now: Tensor | None = None,
+                    path: Tensor | None = None, lead: Tensor | None = None) -> Tensor:
+        """Unnormalised log-probabilities [N, K] of the modes from ranking_inputs' tensors: refs [N, K, D] (the
+        mean F_psi), final_state [N, K, D], target_now [N, D], path [N, K, 6] (mid point, end point and end
+        against its anchor, metres) and lead [N, 3]; the paper's head reads refs only."""
+        if self.config.ranking_head == "paper":
+            return self.probability_head(refs)[..., 0]
+        k = refs.shape[1]
+        path = self.mode_path_embed(path / POSITION_SCALE_M)  # [N, K, D]
+        if lead is not None:
+            target_now = target_now + self.lead_embed(lead / lead.new_tensor(LEAD_SCALE))
+        features = torch.cat([refs, final_state, target_now[:, None].expand(-1, k, -1), path], dim=-1)  # [N, K, 4D]
         scores = self.probability_head(features)[..., 0]  # [N, K]
         if self.config.mode_comparison:
             compared = self.mode_compare(self.mode_compare_in(features))  # [N, K, D]: each mode against the others
@@ -315,7 +330,8 @@ class MacFormer(nn.Module):
             held = torch.stack([torch.ones_like(speed), torch.zeros_like(speed), speed], dim=-1)  # heading and speed held
             attributes = attributes + held[:, :, None, None]
         local_states = torch.cat([positions, attributes], dim=-1)  # Y in each target's frame
-        logits = self.mode_scores(refs, hidden[:, -1].reshape(n, k, -1), target[:, h - 1], positions, geo)  # [N, K]
+        ranking_inputs = self.ranking_inputs(refs, hidden[:, -1].reshape(n, k, -1), target[:, h - 1], positions, geo)
+        logits = self.score_modes(**ranking_inputs)  # [N, K]
         probabilities = torch.softmax(logits.float(), dim=-1).reshape(g, bt, k)  # fp32: bf16 would round p to 3 digits
         trajectories = geometry.from_frame(local_states[..., :2], geo["origin"], geo["heading"])  # [G, Bt, K, f, 2]
         return {
@@ -326,6 +342,7 @@ class MacFormer(nn.Module):
             "motion_capture": motion_capture.reshape(g, bt, f, 2),  # J
             "target_slots": target_slots,
             "geometry": geo,
+            "ranking_inputs": ranking_inputs,  # what the ranking head reads (MacFormer.ranking_inputs)
         }
 
 

@@ -30,6 +30,7 @@ from macformer.model.dataset import (Augmentation, SampleSet, build_cache, colla
                                      turning_targets)
 from macformer.model.losses import mtos_loss
 from macformer.model.macformer import MacFormer, count_parameters
+from macformer.model.ranking_cache import RankingCache
 
 
 BUCKET_POOL = 50  # batches sorted by size together: large enough to group sizes, small enough to stay random
@@ -120,6 +121,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "lanes, and is the kinematic rollout elsewhere")
     p.add_argument("--trainable", choices=("all", "ranking_head"), default="all",
                    help="ranking_head: train only the mode probabilities from --init; the trajectories stay exactly the same")
+    p.add_argument("--ranking-passes", type=int, default=1, metavar="N",
+                   help="with --trainable ranking_head: compute the frozen network's outputs once for the run's batches "
+                        "(--epochs of them) and train the head on them N times over, each pass in a new order; every step "
+                        "after that first pass takes milliseconds")
     p.add_argument("--no-couple-loss", action="store_true", help="MTOS ablation: without L_couple")
     p.add_argument("--no-capture-loss", action="store_true", help="MTOS ablation: without L_capture")
     return p
@@ -205,7 +210,8 @@ class Trainer:
         self.steps_per_epoch = len(self.epoch_indices) // args.batch_size
         if self.steps_per_epoch == 0:
             raise SystemExit(f"--batch-size {args.batch_size} is larger than the {len(self.epoch_indices)} training samples")
-        self._set_schedule(max(1, int(self.steps_per_epoch * args.epochs)))  # the LR schedule spans all epochs
+        self.steps_per_pass = max(1, int(self.steps_per_epoch * args.epochs))  # the batches drawn from the data
+        self._set_schedule(self.steps_per_pass * args.ranking_passes)  # the LR schedule spans all epochs (and passes)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
         self.step, self.best = 0, math.inf
         self.fitted_schedule_steps = None  # set by --time-budget, kept in checkpoints so a resume keeps the cut
@@ -265,13 +271,19 @@ class Trainer:
                                                               "samples_per_epoch": len(self.epoch_indices),
                                                               "val_samples": len(self.val_set)}, indent=2) + "\n")
         network = self.ddp or self.model
+        ranking_cache = self._ranking_cache() if self.args.ranking_passes > 1 else None
         bar = tqdm(total=self.total_steps, initial=self.step, desc="train", unit="step", disable=self.rank != 0)
         started, last = time.perf_counter(), {}
         first_step, first_step_done = self.step, None
         while self.step < self.total_steps:
-            batch = _to_tensors(self._batch(self.step), self.device)
-            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.args.precision == "bf16"):
-                terms = _forward_loss(network, batch, self.config)
+            if ranking_cache is None:
+                batch = _to_tensors(self._batch(self.step), self.device)
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.args.precision == "bf16"):
+                    terms = _forward_loss(network, batch, self.config)
+            else:
+                ranking = ranking_cache.loss(self.model, ranking_cache.targets(self.step, self.args.seed),
+                                             self.config.ranking_temperature)
+                terms = {"ranking": ranking, "total": ranking}
             self.optimizer.zero_grad(set_to_none=True)
             terms["total"].backward()
             torch.nn.utils.clip_grad_norm_(self.trained_parameters, 5.0)
@@ -315,6 +327,18 @@ class Trainer:
         if log:
             log.close()
         return last
+
+    @torch.no_grad()
+    def _ranking_cache(self) -> RankingCache:
+        """The ranking inputs of the first pass's batches (--ranking-passes), from the frozen network.
+        Every batch is drawn from (seed, step), so a resumed run keeps the same ones."""
+        cache = RankingCache()
+        for step in tqdm(range(self.steps_per_pass), desc="ranking inputs", unit="batch", disable=self.rank != 0):
+            batch = _to_tensors(self._batch(step), self.device)
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.args.precision == "bf16"):
+                outputs = _predict_targets(self.model, batch)
+            cache.add(outputs, batch["agent_future"], batch["future_valid"])
+        return cache.finish()
 
     def _fit_schedule(self, seconds_per_step: float, seconds_left: float) -> dict:
         """Cut the LR schedule (and the run) to the steps that fit in `seconds_left` at `seconds_per_step`.
@@ -366,11 +390,22 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit("--trainable ranking_head re-trains the ranking of a trained model: give it --init CHECKPOINT")
     if args.turn_repeat < 1:
         raise SystemExit(f"error: --turn-repeat must be at least 1, got {args.turn_repeat}")
+    if args.ranking_passes < 1:
+        raise SystemExit(f"error: --ranking-passes must be at least 1, got {args.ranking_passes}")
+    if args.ranking_passes > 1:
+        if args.trainable != "ranking_head":
+            raise SystemExit("error: --ranking-passes keeps the frozen network's outputs: it needs --trainable ranking_head")
+        if config.losses != "balanced":
+            raise SystemExit("error: --ranking-passes trains the balanced losses' ranking term (--recipe deploy)")
+        if args.time_budget:  # the first pass's cost is not a step's: the budget's calibration would misjudge both
+            raise SystemExit("error: --ranking-passes and --time-budget do not go together; size the run with --epochs")
     if args.threads:
         torch.set_num_threads(args.threads)
     rank, world = _distributed(args.device)
     if args.time_budget and world > 1:  # each rank would time its own steps and cut the schedule differently
         raise SystemExit("error: --time-budget is for one process, not torchrun")
+    if args.ranking_passes > 1 and world > 1:  # the head alone is stepped, outside DistributedDataParallel
+        raise SystemExit("error: --ranking-passes is for one process, not torchrun")
     if args.device == "cuda" and world > 1:
         args.device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
     cache = Path(args.cache or Path(args.out) / "cache")

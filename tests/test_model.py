@@ -825,7 +825,7 @@ def test_mode_comparison_starts_as_the_ranking_head_without_it_and_scores_a_mode
     moved_state = state.clone()
     moved_state[:, 5] += 1.0
     with torch.no_grad():
-        scores = {name: [head.mode_scores(refs, s, target_now, positions, geo) for s in (state, moved_state)]
+        scores = {name: [head.score_modes(**head.ranking_inputs(refs, s, target_now, positions, geo)) for s in (state, moved_state)]
                   for name, head in (("without", without), ("compared", compared))}
     torch.testing.assert_close(scores["without"][0][:, 0], scores["without"][1][:, 0])
     assert not torch.allclose(scores["compared"][0][:, 0], scores["compared"][1][:, 0])

@@ -18,6 +18,7 @@ from macformer.evaluation.runner import evaluation_targets
 from macformer.model.dataset import (Augmentation, SampleSet, build_cache, collate, repeat_turns, repeated_indices,
                                      samples_of_scenario, turning_targets)
 from macformer.runtime.geometry import latest_observed_step
+from macformer.model.checkpoint import load_checkpoint
 from macformer.model.train import CALIBRATION_STEPS, Trainer, build_parser, model_config
 from macformer.model import train as train_module
 from macformer.model.train import main as train_main
@@ -314,3 +315,53 @@ def test_trainable_ranking_head_changes_only_the_ranking(tmp_path):
     head = ("probability_head.", "mode_path_embed.")
     moved = [key for key in before if not torch.equal(before[key], after[key])]
     assert moved and all(key.startswith(head) for key in moved), moved
+
+
+def test_ranking_passes_train_the_head_on_inputs_computed_once(tmp_path):
+    """`--ranking-passes 3`: the first pass trains exactly as a ranking re-trained without it (the same batches and
+    weights), the later passes train the head alone on the kept inputs, and only the ranking head moves."""
+    paper, deploy = tmp_path / "paper", tmp_path / "deploy"
+    args = [a if a != "scored" else "focal" for a in COMMON]
+    args[args.index("--limit") + 1] = "4"
+    args += ["--cache", str(tmp_path / "cache"), "--lr", "3e-3"]
+    train_main(args + ["--out", str(paper), "--epochs", "1"])
+    train_main(args + ["--out", str(deploy), "--recipe", "deploy", "--init", str(paper / "last.pt"), "--epochs", "2"])
+    ranking = args + ["--recipe", "deploy", "--init", str(deploy / "last.pt"), "--trainable", "ranking_head"]
+    unbuilt = ["--cache", str(tmp_path / "unbuilt"), "--out", str(tmp_path / "refused")]
+    with pytest.raises(SystemExit, match="at least 1"):
+        train_main(ranking + ["--ranking-passes", "0", *unbuilt])
+    with pytest.raises(SystemExit, match="needs --trainable ranking_head"):
+        train_main(args + ["--recipe", "deploy", "--ranking-passes", "2", *unbuilt])
+    with pytest.raises(SystemExit, match="balanced losses"):
+        train_main(args + ["--init", str(paper / "last.pt"), "--trainable", "ranking_head", "--ranking-passes", "2", *unbuilt])
+    with pytest.raises(SystemExit, match="do not go together"):
+        train_main(ranking + ["--ranking-passes", "2", "--time-budget", "1", *unbuilt])
+    assert not (tmp_path / "unbuilt").exists()
+
+    first_pass = 2 * (len(SampleSet.load(tmp_path / "cache" / "train")) // 4)  # steps of --epochs 2 at batch size 4
+    # The same LR schedule (6 epochs' steps) cut after the first pass: the uncached run and the cached one.
+    train_main(ranking + ["--epochs", "6", "--max-steps", str(first_pass), "--out", str(tmp_path / "uncached")])
+    train_main(ranking + ["--epochs", "2", "--ranking-passes", "3", "--max-steps", str(first_pass),
+                          "--out", str(tmp_path / "cached")])
+    # Compared by what they rank, not weight by weight: Adam turns the float noise of gradients that are zero in
+    # exact arithmetic (a bias shared by every mode's score, which the softmax ignores) into steps of the learning rate.
+    samples = SampleSet.load(tmp_path / "cache" / "val")
+    batch = {name: torch.from_numpy(value) for name, value in collate([samples.sample(i) for i in range(8)]).items()}
+    slots = torch.zeros(8, 1, dtype=torch.long)
+    probabilities = {}
+    for run in ("deploy", "uncached", "cached"):
+        model = load_checkpoint(tmp_path / run / "last.pt")[0].eval()
+        with torch.no_grad():
+            probabilities[run] = model(batch["agent_history"], batch["agent_valid"], batch["lane_points"],
+                                       batch["lane_valid"], target_slots=slots)["probabilities"]
+    assert (probabilities["uncached"] - probabilities["deploy"]).abs().max() > 1e-3  # the first pass did train
+    torch.testing.assert_close(probabilities["cached"], probabilities["uncached"], atol=1e-4, rtol=0)
+
+    train_main(ranking + ["--epochs", "2", "--ranking-passes", "3", "--out", str(tmp_path / "passes")])
+    rows = [row for row in _log(tmp_path / "passes") if "total" in row]
+    assert rows[-1]["step"] == 3 * first_pass and set(rows[0]) >= {"ranking", "total"}
+    assert rows[-1]["ranking"] < rows[0]["ranking"], [r["ranking"] for r in rows]
+    before = torch.load(deploy / "last.pt", weights_only=True)["state_dict"]
+    after = torch.load(tmp_path / "passes" / "last.pt", weights_only=True)["state_dict"]
+    moved = [key for key in before if not torch.equal(before[key], after[key])]
+    assert moved and all(key.startswith(("probability_head.", "mode_path_embed.")) for key in moved), moved
