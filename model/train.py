@@ -333,7 +333,8 @@ class Trainer:
         """The ranking inputs of the first pass's batches (--ranking-passes), from the frozen network.
         Every batch is drawn from (seed, step), so a resumed run keeps the same ones."""
         cache = RankingCache()
-        for step in tqdm(range(self.steps_per_pass), desc="ranking inputs", unit="batch", disable=self.rank != 0):
+        steps = min(self.steps_per_pass, self.total_steps)  # --max-steps within the first pass needs no more
+        for step in tqdm(range(steps), desc="ranking inputs", unit="batch", disable=self.rank != 0):
             batch = _to_tensors(self._batch(step), self.device)
             with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.args.precision == "bf16"):
                 outputs = _predict_targets(self.model, batch)
