@@ -495,3 +495,38 @@ def test_session_37_the_junction_keep_ranking_trained_three_times_as_long_fails_
         assert clauses[-1].detail == "lost: sumo top1-hit >= 0.35"
     assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
                                       "keeps every goal the release meets"]
+
+
+def test_session_38_ten_passes_over_the_junction_keep_rankings_inputs_fail_on_the_top_modes_and_sumos_hit_goal():
+    """rjkd-ranking seed 1 with ten passes over its 330 batches: the same best of six, Lankershim focal's hit goal back
+    to this release's 16 of 36, but the top modes of the scored rows worse than after one pass (US-101 scored above
+    constant velocity) and SUMO's hit goal lost (64 of 200)."""
+    _assert_same_best_of_six("accuracy_candidate_rjkd_ranking_s1.json", "accuracy_candidate_rjkd_ranking_s1_p10.json")
+    rows = release_rule.model_rows(_report("accuracy_candidate_rjkd_ranking_s1_p10.json"))
+    assert round(rows["lankershim-focal"]["model"]["top1-hit"] * 36) == 16
+    assert round(rows["sumo"]["model"]["top1-hit"] * 200) == 64
+    goal, trajectory = _rejected("rjkd_ranking_s1_p10")
+    assert abs(goal[1] - 1.0442) < 5e-5 and abs(trajectory[1] - 0.9830) < 5e-5
+    assert _failed(goal[0]) == ["minFDE1 below cv on all four real rows", "mean scored minFDE1 ratio below 1",
+                                "minFDE1 on lankershim-scored and us101-scored at most 3% worse",
+                                "keeps every goal the release meets"]
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
+                                      "keeps every goal the release meets"]
+
+
+def test_session_38_rjdc_after_ten_passes_fails_the_goal_rule_only_on_its_mean_and_its_average_with_its_start_passes():
+    """rjdc-ranking seed 1 after 990 steps and ten passes over 330 more batches keeps every goal (Lankershim focal 13 of
+    36, SUMO 71 of 200) and fails the goal rule only on the mean scored minFDE1 ratio (1.0025); the average of its head
+    with the one before the passes passes the goal rule (0.9991). Both fail the trajectory rule on Lankershim scored's
+    top mode. The average ships only once seed 2's path passes too (MODEL_CARD.md)."""
+    for name in ("rjdc_ranking_s1_long2_p10", "rjdc_ranking_s1_long2_p10_average"):
+        _assert_same_best_of_six("accuracy_candidate_rjdc_ranking_s1_long2.json", f"accuracy_candidate_{name}.json")
+    goal, trajectory = _rejected("rjdc_ranking_s1_long2_p10")
+    assert abs(goal[1] - 1.0025) < 5e-5 and _failed(goal[0]) == ["mean scored minFDE1 ratio below 1"]
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse"]
+    pick, verdicts = _decide(("rjdc_ranking_s1_long2_p10_average",), RELEASE_WISE)
+    assert pick == "rjdc_ranking_s1_long2_p10_average"
+    goal, trajectory = (verdicts[rule]["rjdc_ranking_s1_long2_p10_average"]
+                        for rule in ("goal rule (session 14)", "trajectory rule (session 10)"))
+    assert abs(goal[1] - 0.9991) < 5e-5 and not _failed(goal[0])
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse"]
