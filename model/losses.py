@@ -86,6 +86,25 @@ def _at_mode(per_mode: Tensor, mode: Tensor) -> Tensor:
     return torch.gather(per_mode, -2, mode[..., None, None].expand(mode.shape + (1, per_mode.shape[-1])))[..., 0, :]
 
 
+def _displacement(local_states: Tensor, target: Tensor) -> Tensor:
+    """Each mode's position error [..., K, f] (metres) of local_states [..., K, f, 5] against target [..., f, 5]."""
+    return torch.linalg.vector_norm(local_states[..., :2] - target[..., None, :, :2], dim=-1)
+
+
+def _final_error(displacement: Tensor, valid: Tensor) -> Tensor:
+    """Each mode's error [..., K] at the last observed future step (valid [..., f]) of displacement [..., K, f]:
+    what minFDE scores, so the ranking's target."""
+    steps = torch.arange(valid.shape[-1], device=valid.device)
+    last = torch.where(valid, steps, 0).amax(dim=-1)  # [...]
+    return torch.gather(displacement, -1, last[..., None, None].expand(displacement.shape[:-1] + (1,)))[..., 0]
+
+
+def endpoint_errors(local_states: Tensor, target: Tensor, valid: Tensor) -> Tensor:
+    """Each mode's endpoint error [..., K] (metres, no gradient): what the balanced losses rank towards.
+    local_states [..., K, f, 5], target [..., f, 5], valid [..., f]."""
+    return _final_error(_displacement(local_states, target), valid).detach()
+
+
 def ranking_cross_entropy(probabilities: Tensor, final_error: Tensor, temperature: float = 0.0) -> Tensor:
     """Per-target L_ranking [...]: cross-entropy of probabilities [..., K] on the mode with the smallest endpoint error
     final_error [..., K] (metres), or (temperature T > 0, metres) on the soft target softmax(-final_error / T)."""
@@ -106,12 +125,9 @@ def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor
     "top1" is the regression term of the most probable mode instead of the best one (the mode minADE1 scores).
     """
     step_mask = valid[..., None, :].expand(local_states.shape[:-1])  # [..., K, f]
-    displacement = torch.linalg.vector_norm(local_states[..., :2] - target[..., None, :, :2], dim=-1)  # [..., K, f]
+    displacement = _displacement(local_states, target)  # [..., K, f]
     best = _masked_mean(displacement, step_mask, dims=(-1,)).argmin(dim=-1)  # [...] by ADE: the whole path counts
-    # The ranking target is the mode that minFDE scores: the smallest error at the last observed step.
-    steps = torch.arange(valid.shape[-1], device=valid.device)
-    last = torch.where(valid, steps, 0).amax(dim=-1)  # [...]
-    final_error = torch.gather(displacement, -1, last[..., None, None].expand(displacement.shape[:-1] + (1,)))[..., 0]  # [..., K]
+    final_error = _final_error(displacement, valid)  # [..., K]
     closest = final_error.argmin(dim=-1)
     smooth = F.smooth_l1_loss(local_states, target[..., None, :, :].expand_as(local_states), reduction="none", beta=1.0)  # [..., K, f, 5]
     position_error = displacement if regression == "distance" else smooth[..., :2].sum(-1)  # [..., K, f]
@@ -123,7 +139,6 @@ def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor
         "ranking": ranking_cross_entropy(probabilities, final_error, temperature),
         "best": best,
         "closest": closest,
-        "final_error": final_error.detach(),  # [..., K] metres: what the ranking is trained on
     }
 
 

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from macformer.model.losses import local_future, ranking_cross_entropy, winner_takes_all
+from macformer.model.losses import endpoint_errors, local_future, ranking_cross_entropy
 
 
 class RankingCache:
@@ -33,7 +33,7 @@ class RankingCache:
         """Keep one batch's targets: model outputs (MacFormer.forward, no gradient) and that batch's
         agent_future [G, A, f, 5], future_valid [G, A, f]."""
         truth, valid, _ = local_future(agent_future, future_valid, outputs)  # [G, Bt, f, 5], [G, Bt, f]
-        errors = winner_takes_all(outputs["local_states"], outputs["probabilities"], truth, valid)["final_error"]
+        errors = endpoint_errors(outputs["local_states"], truth, valid)  # [G, Bt, K]
         counts = valid.any(dim=-1).reshape(-1)  # [N]: a target without a future step trains nothing
         self._inputs.append({name: value[counts] for name, value in outputs["ranking_inputs"].items()})
         self._errors.append(errors.reshape(counts.shape[0], -1)[counts])  # [n, K]
