@@ -250,14 +250,25 @@ def test_ddp_with_two_processes_matches_one_process(cache, tmp_path):
         torch.testing.assert_close(b[key], a[key], rtol=1e-3, atol=1e-5, msg=key)
 
 
-def test_deploy_recipe_fine_tunes_a_paper_checkpoint_and_learns_to_rank(tmp_path):
-    """The shipped model's recipe (with the Euclidean regression loss and the top-1 term): from a paper-recipe checkpoint, the loss,
-    the regression and the ranking cross-entropy fall on a repeated batch (four focal samples, batch 4)."""
-    paper, deploy = tmp_path / "paper", tmp_path / "deploy"
+@pytest.fixture(scope="module")
+def ranking_start(tmp_path_factory):
+    """(the command line's common arguments, their folder): a paper run and a deploy run from it (root/paper, root/deploy)
+    on 4 focal scenarios, where the deploy recipe and a ranking re-trained alone start; the cache in root/cache."""
+    root = tmp_path_factory.mktemp("ranking_start")
     args = [a if a != "scored" else "focal" for a in COMMON]
     args[args.index("--limit") + 1] = "4"
-    args += ["--cache", str(tmp_path / "cache"), "--lr", "3e-3"]
-    train_main(args + ["--out", str(paper), "--epochs", "1"])
+    args += ["--cache", str(root / "cache"), "--lr", "3e-3"]
+    train_main(args + ["--out", str(root / "paper"), "--epochs", "1"])
+    train_main(args + ["--out", str(root / "deploy"), "--recipe", "deploy", "--init", str(root / "paper" / "last.pt"),
+                       "--epochs", "2"])
+    return args, root
+
+
+def test_deploy_recipe_fine_tunes_a_paper_checkpoint_and_learns_to_rank(tmp_path, ranking_start):
+    """The shipped model's recipe (with the Euclidean regression loss and the top-1 term): from a paper-recipe checkpoint, the loss,
+    the regression and the ranking cross-entropy fall on a repeated batch (four focal samples, batch 4)."""
+    args, root = ranking_start
+    paper, deploy = root / "paper", tmp_path / "deploy"
     train_main(args + ["--out", str(deploy), "--recipe", "deploy", "--init", str(paper / "last.pt"), "--epochs", "30",
                        "--regression-loss", "distance", "--top1-weight", "0.5"])
     config = json.loads((deploy / "config.json").read_text())["model"]
@@ -269,15 +280,11 @@ def test_deploy_recipe_fine_tunes_a_paper_checkpoint_and_learns_to_rank(tmp_path
         assert rows[-1][term] < rows[0][term], (term, [r[term] for r in rows])
 
 
-def test_trainable_ranking_head_changes_only_the_ranking(tmp_path):
+def test_trainable_ranking_head_changes_only_the_ranking(tmp_path, ranking_start):
     """`--trainable ranking_head` (here with soft ranking targets) from a deploy checkpoint: the ranking
     loss falls, the ranking head's weights move and every other weight stays bit for bit what it was."""
-    paper, deploy, ranking = tmp_path / "paper", tmp_path / "deploy", tmp_path / "ranking"
-    args = [a if a != "scored" else "focal" for a in COMMON]
-    args[args.index("--limit") + 1] = "4"
-    args += ["--cache", str(tmp_path / "cache"), "--lr", "3e-3"]
-    train_main(args + ["--out", str(paper), "--epochs", "1"])
-    train_main(args + ["--out", str(deploy), "--recipe", "deploy", "--init", str(paper / "last.pt"), "--epochs", "2"])
+    args, root = ranking_start
+    deploy, ranking = root / "deploy", tmp_path / "ranking"
     unbuilt = ["--cache", str(tmp_path / "unbuilt")]  # argument errors come before any cache is built
     with pytest.raises(SystemExit, match="--init"):
         train_main(args + ["--out", str(ranking), "--recipe", "deploy", "--trainable", "ranking_head", *unbuilt])
@@ -317,15 +324,11 @@ def test_trainable_ranking_head_changes_only_the_ranking(tmp_path):
     assert moved and all(key.startswith(head) for key in moved), moved
 
 
-def test_ranking_passes_train_the_head_on_inputs_computed_once(tmp_path):
+def test_ranking_passes_train_the_head_on_inputs_computed_once(tmp_path, ranking_start):
     """`--ranking-passes 3`: the first pass trains exactly as a ranking re-trained without it (the same batches and
     weights), the later passes train the head alone on the kept inputs, and only the ranking head moves."""
-    paper, deploy = tmp_path / "paper", tmp_path / "deploy"
-    args = [a if a != "scored" else "focal" for a in COMMON]
-    args[args.index("--limit") + 1] = "4"
-    args += ["--cache", str(tmp_path / "cache"), "--lr", "3e-3"]
-    train_main(args + ["--out", str(paper), "--epochs", "1"])
-    train_main(args + ["--out", str(deploy), "--recipe", "deploy", "--init", str(paper / "last.pt"), "--epochs", "2"])
+    args, root = ranking_start
+    paper, deploy = root / "paper", root / "deploy"
     ranking = args + ["--recipe", "deploy", "--init", str(deploy / "last.pt"), "--trainable", "ranking_head"]
     unbuilt = ["--cache", str(tmp_path / "unbuilt"), "--out", str(tmp_path / "refused")]
     with pytest.raises(SystemExit, match="at least 1"):
@@ -338,22 +341,20 @@ def test_ranking_passes_train_the_head_on_inputs_computed_once(tmp_path):
         train_main(ranking + ["--ranking-passes", "2", "--time-budget", "1", *unbuilt])
     assert not (tmp_path / "unbuilt").exists()
 
-    first_pass = 2 * (len(SampleSet.load(tmp_path / "cache" / "train")) // 4)  # steps of --epochs 2 at batch size 4
+    first_pass = 2 * (len(SampleSet.load(root / "cache" / "train")) // 4)  # steps of --epochs 2 at batch size 4
     # The same LR schedule (6 epochs' steps) cut after the first pass: the uncached run and the cached one.
     train_main(ranking + ["--epochs", "6", "--max-steps", str(first_pass), "--out", str(tmp_path / "uncached")])
     train_main(ranking + ["--epochs", "2", "--ranking-passes", "3", "--max-steps", str(first_pass),
                           "--out", str(tmp_path / "cached")])
     # Compared by what they rank, not weight by weight: Adam turns the float noise of gradients that are zero in
     # exact arithmetic (a bias shared by every mode's score, which the softmax ignores) into steps of the learning rate.
-    samples = SampleSet.load(tmp_path / "cache" / "val")
-    batch = {name: torch.from_numpy(value) for name, value in collate([samples.sample(i) for i in range(8)]).items()}
-    slots = torch.zeros(8, 1, dtype=torch.long)
+    samples = SampleSet.load(root / "cache" / "val")
+    batch = train_module._to_tensors(collate([samples.sample(i) for i in range(8)]), "cpu")
     probabilities = {}
-    for run in ("deploy", "uncached", "cached"):
-        model = load_checkpoint(tmp_path / run / "last.pt")[0].eval()
+    for run, folder in (("deploy", deploy), ("uncached", tmp_path / "uncached"), ("cached", tmp_path / "cached")):
+        model = load_checkpoint(folder / "last.pt")[0].eval()
         with torch.no_grad():
-            probabilities[run] = model(batch["agent_history"], batch["agent_valid"], batch["lane_points"],
-                                       batch["lane_valid"], target_slots=slots)["probabilities"]
+            probabilities[run] = train_module._predict_targets(model, batch)["probabilities"]
     assert (probabilities["uncached"] - probabilities["deploy"]).abs().max() > 1e-3  # the first pass did train
     torch.testing.assert_close(probabilities["cached"], probabilities["uncached"], atol=1e-4, rtol=0)
 
