@@ -530,3 +530,35 @@ def test_session_38_rjdc_after_ten_passes_fails_the_goal_rule_only_on_its_mean_a
                         for rule in ("goal rule (session 14)", "trajectory rule (session 10)"))
     assert abs(goal[1] - 0.9991) < 5e-5 and not _failed(goal[0])
     assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse"]
+
+
+def test_session_39_seed_2s_path_fails_so_seed_1s_average_does_not_ship():
+    """The same path on seed 2 (continued with seeds 5 and 6, ten passes with seed 7, the average of the heads before
+    and after the passes): the same best of six as seed 1's, but Lankershim scored's top mode +4.8 % and Lankershim
+    focal's hit goal lost (12 of 36), so it fails both rules and, as fixed before, seed 1's average does not ship."""
+    _assert_same_best_of_six("accuracy_candidate_rjdc_ranking_s1_long2_p10_average.json",
+                             "accuracy_candidate_rjdc_ranking_s2_long2_p10_average.json")
+    rows = release_rule.model_rows(_report("accuracy_candidate_rjdc_ranking_s2_long2_p10_average.json"))
+    assert round(rows["lankershim-focal"]["model"]["top1-hit"] * 36) == 12
+    goal, trajectory = _rejected("rjdc_ranking_s2_long2_p10_average")
+    assert abs(goal[1] - 1.0061) < 5e-5
+    assert _failed(goal[0]) == ["mean scored minFDE1 ratio below 1",
+                                "minFDE1 on lankershim-scored and us101-scored at most 3% worse",
+                                "keeps every goal the release meets"]
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
+                                      "keeps every goal the release meets"]
+
+
+def test_session_39_the_average_of_both_seeds_heads_fails_on_its_mean_and_lankershims_top_mode():
+    """The weight average of the four heads of both seeds' averages: the best of six unchanged, but worse than either
+    seed on US-101 scored's top mode (its comparison layers start from unrelated seeds), so it fails both rules."""
+    _assert_same_best_of_six("accuracy_candidate_rjdc_ranking_s1_long2_p10_average.json",
+                             "accuracy_candidate_rjdc_ranking_seeds_average.json")
+    seeds = [release_rule.model_rows(_report(f"accuracy_candidate_rjdc_ranking_{name}.json"))["us101-scored"]["model"]
+             for name in ("s1_long2_p10_average", "s2_long2_p10_average", "seeds_average")]
+    assert seeds[2]["minFDE1"] > max(seeds[0]["minFDE1"], seeds[1]["minFDE1"])
+    goal, trajectory = _rejected("rjdc_ranking_seeds_average")
+    assert abs(goal[1] - 1.0126) < 5e-5
+    assert _failed(goal[0]) == ["mean scored minFDE1 ratio below 1",
+                                "minFDE1 on lankershim-scored and us101-scored at most 3% worse"]
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse"]
