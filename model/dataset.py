@@ -26,6 +26,7 @@ from macformer.data import cut_window, get_protocol, load_scenario
 from macformer.evaluation.metrics import heading_change, turning
 from macformer.evaluation.runner import evaluation_targets, scenario_paths
 from macformer.runtime.batching import pack_batches
+from macformer.runtime.contract import POINT_ATTRIBUTE_INDEX
 from macformer.runtime.geometry import agent_frames, latest_observed_step, select_segments
 
 ARRAYS = ("agent_history", "agent_valid", "agent_future", "future_valid", "lane_points", "lane_valid")
@@ -199,14 +200,50 @@ class SampleSet:
         return {name: self.arrays[name][a:b] if name in AGENT_ARRAYS else self.arrays[name][c:d] for name in ARRAYS}
 
 
+def bow_junction_lanes(lane_points: np.ndarray, lane_valid: np.ndarray, max_bow_m: float,
+                       rng: np.random.Generator) -> np.ndarray:
+    """Each junction segment bent sideways by its own offset, drawn uniformly in [-max_bow_m, max_bow_m] and at most a
+    tenth of its length (so its ends turn by 17 degrees at most): the full offset at its middle, none at its ends (a
+    half sine along its length), so it still meets the lanes before and after it; the tangent attributes follow the
+    bend. Drivers do not all take a junction's mapped arcs (MODEL_CARD,
+    "Where the lanes and the turning drivers part"); this shows training maps whose arcs are off either way."""
+    points = lane_points.copy()  # [S, P, 15]
+    x, y, cos, sin, inside = (POINT_ATTRIBUTE_INDEX[name] for name in ("x", "y", "dir_cos", "dir_sin", "is_intersection"))
+    bows = rng.uniform(-1.0, 1.0, len(points))  # [S] one draw per segment, used by the junction ones
+    for s in range(len(points)):
+        valid = lane_valid[s]  # [P]
+        segment = points[s, valid]  # [V, 15]
+        if len(segment) < 3 or not (segment[:, inside] > 0.5).any():
+            continue
+        steps = np.hypot(*np.diff(segment[:, [x, y]], axis=0).T)  # [V - 1]
+        arc = np.concatenate([[0.0], np.cumsum(steps)])  # [V] metres along the segment
+        length = arc[-1]
+        if length < 1.0:
+            continue
+        bow = bows[s] * min(max_bow_m, length / 10)
+        phase = np.pi * arc / length
+        offset = bow * np.sin(phase)  # [V] metres to the left of the centerline
+        slope = bow * np.pi / length * np.cos(phase)  # [V] d offset / d arc
+        tangent, normal = segment[:, [cos, sin]], np.stack([-segment[:, sin], segment[:, cos]], axis=1)  # [V, 2] each
+        segment[:, [x, y]] += offset[:, None] * normal
+        bent = tangent + slope[:, None] * normal
+        segment[:, [cos, sin]] = bent / np.linalg.norm(bent, axis=1, keepdims=True)
+        points[s, valid] = segment
+    return points
+
+
 @dataclass(frozen=True)
 class Augmentation:
-    """Robustness augmentation of the history (the paper's imperfect-tracklet setting)."""
+    """Robustness augmentation of the history (the paper's imperfect-tracklet setting) and of junction lanes."""
 
     drop_frames: float = 0.0  # probability that each observed history frame goes missing
     position_noise_m: float = 0.0  # std of Gaussian noise on observed history positions
+    junction_bow_m: float = 0.0  # largest sideways bend of a junction segment (bow_junction_lanes)
 
     def apply(self, sample: dict, rng: np.random.Generator) -> dict:
+        if self.junction_bow_m:
+            sample = {**sample, "lane_points": bow_junction_lanes(sample["lane_points"], sample["lane_valid"],
+                                                                  self.junction_bow_m, rng)}
         if not (self.drop_frames or self.position_noise_m):
             return sample
         history, valid = sample["agent_history"].copy(), sample["agent_valid"].copy()

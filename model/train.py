@@ -73,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="leave this split's recordings out of --data (e.g. us101-heldout, validated on instead)")
     p.add_argument("--drop-frames", type=float, default=0.0, help="augmentation: drop each history frame with this probability")
     p.add_argument("--position-noise", type=float, default=0.0, help="augmentation: std (m) of history position noise")
+    p.add_argument("--junction-bow", type=float, default=0.0, metavar="M",
+                   help="augmentation: bend each junction lane segment sideways by up to M metres at its middle, so "
+                        "that the map's junction arcs are not exactly the drivers' paths")
     p.add_argument("--init", default=None, help="start from this checkpoint's weights (fine-tuning); parameters it lacks, "
                                                    "or that another recipe gives another meaning, start fresh")
     p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
@@ -216,7 +219,7 @@ class Trainer:
         self.step, self.best = 0, math.inf
         self.fitted_schedule_steps = None  # set by --time-budget, kept in checkpoints so a resume keeps the cut
         self._plan = (-1, None)  # (epoch, its batches)
-        self.augmentation = Augmentation(args.drop_frames, args.position_noise)
+        self.augmentation = Augmentation(args.drop_frames, args.position_noise, args.junction_bow)
         self.ddp = torch.nn.parallel.DistributedDataParallel(self.model) if world > 1 else None
         if args.resume:
             self._resume(self.out / "last.pt")
@@ -393,6 +396,8 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"error: --turn-repeat must be at least 1, got {args.turn_repeat}")
     if args.ranking_passes < 1:
         raise SystemExit(f"error: --ranking-passes must be at least 1, got {args.ranking_passes}")
+    if args.junction_bow < 0:
+        raise SystemExit(f"error: --junction-bow must be a distance of 0 m or more, got {args.junction_bow}")
     if args.ranking_passes > 1:
         if args.trainable != "ranking_head":
             raise SystemExit("error: --ranking-passes keeps the frozen network's outputs: it needs --trainable ranking_head")

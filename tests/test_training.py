@@ -15,8 +15,9 @@ from macformer.model import dataset
 from macformer.data import cut_window, get_protocol, load_scenario
 from macformer.evaluation.metrics import heading_change, turning
 from macformer.evaluation.runner import evaluation_targets
-from macformer.model.dataset import (Augmentation, SampleSet, build_cache, collate, repeat_turns, repeated_indices,
+from macformer.model.dataset import (Augmentation, SampleSet, bow_junction_lanes, build_cache, collate, repeat_turns, repeated_indices,
                                      samples_of_scenario, turning_targets)
+from macformer.runtime.contract import POINT_ATTRIBUTE_INDEX
 from macformer.runtime.geometry import latest_observed_step
 from macformer.model.checkpoint import load_checkpoint
 from macformer.model.train import CALIBRATION_STEPS, Trainer, build_parser, model_config
@@ -152,6 +153,44 @@ def test_collate_pads_and_augmentation_keeps_targets_observed(cache):
         assert (augmented["agent_valid"].any(1) == original["agent_valid"].any(1)).all()  # no agent vanishes
         assert augmented["agent_valid"].sum() < original["agent_valid"].sum()
         assert (augmented["agent_history"][~augmented["agent_valid"]] == 0).all()
+
+
+def _tangent_alignment(path: np.ndarray) -> np.ndarray:
+    """[V - 1] cosine between each chord of a segment's points [V, 15] and the mean tangent of its two ends."""
+    x, y, cos, sin = (POINT_ATTRIBUTE_INDEX[n] for n in ("x", "y", "dir_cos", "dir_sin"))
+    chords = np.diff(path[:, [x, y]], axis=0)  # [V - 1, 2]
+    chords /= np.linalg.norm(chords, axis=1, keepdims=True)
+    return np.sum(chords * (path[:-1, [cos, sin]] + path[1:, [cos, sin]]) / 2, axis=1)
+
+
+def test_junction_bow_bends_only_junction_segments_and_keeps_their_ends(cache):
+    """Lankershim samples (they have junctions): each junction segment moves by at most the bow, most at its middle,
+    not at its ends; its tangents follow the bend; every other point and attribute stays as it was."""
+    x, y, cos, sin, inside = (POINT_ATTRIBUTE_INDEX[n] for n in ("x", "y", "dir_cos", "dir_sin", "is_intersection"))
+    samples, rng, bent_segments = SampleSet.load(cache / "val"), np.random.default_rng(0), 0
+    for i in range(len(samples)):
+        sample = samples.sample(i)
+        points, valid = sample["lane_points"], sample["lane_valid"]  # [S, P, 15], [S, P]
+        bent = bow_junction_lanes(points, valid, 1.5, rng)
+        junction = ((points[..., inside] > 0.5) & valid).any(1)  # [S]
+        moved = np.hypot(*(bent[..., [x, y]] - points[..., [x, y]]).transpose(2, 0, 1))  # [S, P] metres
+        assert moved.max() <= 1.5 + 1e-4
+        assert (bent[~junction] == points[~junction]).all() and (bent[~valid] == points[~valid]).all()
+        assert (np.delete(bent, [x, y, cos, sin], axis=-1) == np.delete(points, [x, y, cos, sin], axis=-1)).all()
+        for s in np.flatnonzero(junction):
+            path = bent[s, valid[s]]  # [V, 15]
+            if len(path) < 3 or moved[s].max() < 0.05:
+                continue
+            bent_segments += 1
+            ends = moved[s, valid[s]][[0, -1]]
+            assert ends.max() < 1e-4, ends  # it still meets the lanes before and after it
+            # The tangents agree with the bent chords as well as the map's own agree with its chords (to 0.01).
+            assert _tangent_alignment(path).min() > _tangent_alignment(points[s, valid[s]]).min() - 0.01
+            assert np.allclose(np.hypot(path[:, cos], path[:, sin]), 1, atol=1e-5)
+    assert bent_segments > 10
+    assert Augmentation().apply(samples.sample(0), rng) is not None
+    with pytest.raises(SystemExit, match="--junction-bow must be"):
+        train_main(["--data", "d", "--val", "v", "--out", "o", "--junction-bow", "-1"])
 
 
 def test_a_few_steps_reduce_the_loss(tmp_path):
