@@ -562,3 +562,19 @@ def test_session_39_the_average_of_both_seeds_heads_fails_on_its_mean_and_lanker
     assert _failed(goal[0]) == ["mean scored minFDE1 ratio below 1",
                                 "minFDE1 on lankershim-scored and us101-scored at most 3% worse"]
     assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse"]
+
+
+def test_session_39_junction_bow_probe_moves_lankershims_ranking_by_less_than_the_seed_spread():
+    """rjdc-ranking seed 1 with --junction-bow 1.75 against the same run without it (same seed, same batches): the best
+    of six the same, Lankershim scored's top mode 0.5 % better (1.715 against 1.723), less than the two seeds' 3 %;
+    it fails both rules, on the freeway focal top mode and three hit goals among others."""
+    _assert_same_best_of_six("accuracy_candidate_rjdc_ranking_s1.json", "accuracy_candidate_rjdc_ranking_bow_s1.json")
+    bow, plain = (release_rule.model_rows(_report(f"accuracy_candidate_rjdc_ranking_{name}.json"))["lankershim-scored"]
+                  ["model"]["minFDE1"] for name in ("bow_s1", "s1"))
+    assert 0.99 < bow / plain < 1.0
+    goal, trajectory = _rejected("rjdc_ranking_bow_s1")
+    assert abs(goal[1] - 1.0061) < 5e-5
+    assert _failed(goal[0]) == ["minFDE1 below cv on all four real rows", "mean scored minFDE1 ratio below 1",
+                                "keeps every goal the release meets"]
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
+                                      "keeps every goal the release meets"]
