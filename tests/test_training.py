@@ -188,7 +188,12 @@ def test_junction_bow_bends_only_junction_segments_and_keeps_their_ends(cache):
             assert _tangent_alignment(path).min() > _tangent_alignment(points[s, valid[s]]).min() - 0.01
             assert np.allclose(np.hypot(path[:, cos], path[:, sin]), 1, atol=1e-5)
     assert bent_segments > 10
-    assert Augmentation().apply(samples.sample(0), rng) is not None
+    # Through Augmentation: the lanes bent, the history as it was; with no bow, nothing changes.
+    sample = samples.sample(0)
+    augmented = Augmentation(junction_bow_m=1.5).apply(sample, rng)
+    assert (augmented["agent_history"] == sample["agent_history"]).all()
+    assert not np.array_equal(augmented["lane_points"], sample["lane_points"])
+    assert Augmentation().apply(sample, rng) is sample
     with pytest.raises(SystemExit, match="--junction-bow must be"):
         train_main(["--data", "d", "--val", "v", "--out", "o", "--junction-bow", "-1"])
 
