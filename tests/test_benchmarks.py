@@ -258,3 +258,32 @@ def test_the_least_risk_top_mode_is_the_one_least_far_from_the_mixture():
     assert ranked.trajectories is trajectories
     assert int(np.argmax(ranked.probabilities)) in (0, 1) and sorted(ranked.probabilities) == sorted(probabilities)
     assert probabilities.tolist() == [0.3, 0.3, 0.4]  # the model's own answer is not changed in place
+
+
+def test_a_probability_ensemble_averages_the_heads_and_refuses_members_of_other_networks():
+    """Two heads over the same modes: the ensemble keeps the trajectories and averages p; a member whose
+    trajectories differ (another network, not another head) is refused with both names."""
+    from macformer.benchmarks.ranking_ensemble import ProbabilityEnsemble
+    from macformer.data.prediction import Prediction
+
+    steps = np.linspace(0.1, 1.0, 30)[:, None]
+    trajectories = np.stack([steps * [30.0, 0.0], steps * [30.0, 3.0], steps * [0.0, 0.0]])  # [3, 30, 2]
+
+    class Head:
+        num_modes = 3
+
+        def __init__(self, name, probabilities, shift=0.0):
+            self.name, self.probabilities, self.shift = name, np.array(probabilities), shift
+
+        def predict(self, window, targets):
+            return {t: Prediction(trajectories + self.shift, self.probabilities) for t in targets}
+
+    window = type("Window", (), {"scenario_id": "s"})()
+    ensemble = ProbabilityEnsemble([Head("a", [0.5, 0.1, 0.4]), Head("b", [0.1, 0.7, 0.2])], "ensemble:a+b")
+    mean = ensemble.predict(window, ["t"])["t"]
+    np.testing.assert_array_equal(mean.trajectories, trajectories)
+    np.testing.assert_allclose(mean.probabilities, [0.3, 0.4, 0.3])  # neither member's top mode (0 and 1) by itself
+    with pytest.raises(SystemExit, match="c predicts other trajectories than a"):
+        ProbabilityEnsemble([Head("a", [0.5, 0.1, 0.4]), Head("c", [0.1, 0.7, 0.2], shift=0.5)], "ensemble:a+c").predict(window, ["t"])
+    with pytest.raises(SystemExit, match="at least two members"):
+        ProbabilityEnsemble([Head("a", [1.0, 0.0, 0.0])], "ensemble:a")

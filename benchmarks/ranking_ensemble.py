@@ -1,0 +1,98 @@
+"""Rank one network's modes by the mean probability of several ranking heads (a probability ensemble).
+
+    python -m macformer.benchmarks.ranking_ensemble --ensemble A.pt,B.pt [--ensemble A.pt,B.pt,C.pt ...] \
+        --sumo-val data/sumo-val --sumo-limit 200 --json results/accuracy_candidate_E2.json [--json ...]
+
+Each member is a checkpoint of the same network whose ranking head alone was trained
+(`macformer train --trainable ranking_head`), so every member predicts the same trajectories and
+only the probabilities differ. A weight average of such heads is only meaningful when they were
+fine-tuned from one start; heads whose layers started from different seeds need their
+probabilities averaged instead (MODEL_CARD, "Many passes over one ranking's inputs"). An ensemble
+predicts the members' common trajectories with p = mean_i p_i, and refuses members whose
+trajectories differ. Each `--json` is written in the accuracy benchmark's format (the ensemble
+first, then the baselines), so `python -m macformer.benchmarks.release_rule` reads it as any
+candidate. Members shared by several ensembles run once per window.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from macformer.benchmarks.accuracy import evaluate_sets
+from macformer.benchmarks.top_mode import LastCall
+from macformer.data import AV1
+from macformer.data.prediction import Prediction
+from macformer.evaluation.baselines import BASELINES
+from macformer.evaluation.runner import load_predictor
+
+TRAJECTORY_TOLERANCE_M = 1e-4  # members are one network: their trajectories agree to float rounding
+
+
+class ProbabilityEnsemble:
+    """The members' common trajectories with the mean of their mode probabilities."""
+
+    def __init__(self, members: list, name: str):
+        if len(members) < 2:
+            raise SystemExit(f"--ensemble {name}: an ensemble needs at least two members")
+        self.members, self.name, self.num_modes = members, name, members[0].num_modes
+
+    def predict(self, window, targets: list[str]) -> dict[str, Prediction]:
+        per_member = [member.predict(window, targets) for member in self.members]
+        ensemble = {}
+        for track in targets:
+            predictions = [member[track] for member in per_member]
+            trajectories = predictions[0].trajectories  # [K, f, 2]
+            for member, prediction in zip(self.members[1:], predictions[1:]):
+                gap = float(np.abs(prediction.trajectories - trajectories).max())
+                if gap > TRAJECTORY_TOLERANCE_M:
+                    raise SystemExit(f"--ensemble {self.name}: {member.name} predicts other trajectories than "
+                                     f"{self.members[0].name} ({gap:.3g} m apart on {window.scenario_id}/{track}); "
+                                     "members must differ in the ranking head only")
+            probabilities = np.mean([p.probabilities for p in predictions], axis=0)  # [K]
+            ensemble[track] = Prediction(trajectories, probabilities)
+        return ensemble
+
+
+def reports(sets: dict, ensembles: list[ProbabilityEnsemble]) -> list[dict]:
+    """One accuracy-benchmark report per ensemble: its rows and the baselines', the ensemble first."""
+    out = []
+    for ensemble in ensembles:
+        keep = lambda results: {name: m for name, m in results.items() if name == ensemble.name or name.startswith("baseline:")}
+        report_sets = {}
+        for title, result in sets.items():
+            report_sets[title] = dict(result, results=keep(result["results"]),
+                                      by_motion={group: keep(rows) for group, rows in result["by_motion"].items()})
+        out.append({"model": ensemble.name, "protocol": AV1.name, "sets": report_sets})
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ensemble", action="append", required=True, help="comma-separated member checkpoints (repeatable)")
+    parser.add_argument("--json", action="append", required=True, help="accuracy JSON to write, one per --ensemble")
+    parser.add_argument("--sumo-val", help="a SUMO validation set from unseen seeds")
+    parser.add_argument("--sumo-limit", type=int, default=None)
+    args = parser.parse_args()
+    if len(args.json) != len(args.ensemble):
+        raise SystemExit(f"--json: {len(args.json)} given for {len(args.ensemble)} --ensemble; give one each")
+    members = {}  # checkpoint -> predictor, shared between ensembles
+    ensembles = []
+    for spec in args.ensemble:
+        paths = [p for p in spec.split(",") if p]
+        for path in paths:
+            if path not in members:
+                members[path] = LastCall(load_predictor(path))
+        ensembles.append(ProbabilityEnsemble([members[p] for p in paths], "ensemble:" + "+".join(Path(p).name for p in paths)))
+    predictors = [*ensembles, *(cls() for cls in BASELINES.values())]
+    sets = evaluate_sets(predictors, args.sumo_val, args.sumo_limit)
+    for path, report in zip(args.json, reports(sets, ensembles)):
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(report, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
