@@ -578,3 +578,23 @@ def test_session_39_junction_bow_probe_moves_lankershims_ranking_by_less_than_th
                                 "keeps every goal the release meets"]
     assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
                                       "keeps every goal the release meets"]
+
+
+def test_session_40_probability_ensembles_of_the_rjdc_heads_fail():
+    """E2 (both seeds' averages) and E3 (with the release's own head on the rjdc anchors), their probabilities
+    averaged: the best of six of the rjdc anchors, and neither passes. E2 ranks Lankershim scored no better than the
+    weight average of the same heads (+3.9 %); E3 fails the goal rule only on its mean (1.0019) and SUMO's hit goal."""
+    _assert_same_best_of_six("accuracy_candidate_rjdc_ranking_s1_long2_p10_average.json", "accuracy_candidate_rjdc_E2.json")
+    _assert_same_best_of_six("accuracy_candidate_rjdc_ranking_s1_long2_p10_average.json", "accuracy_candidate_rjdc_E3.json")
+    goal, trajectory = _rejected("rjdc_E2")
+    assert abs(goal[1] - 1.0076) < 5e-5
+    assert _failed(goal[0]) == ["mean scored minFDE1 ratio below 1",
+                                "minFDE1 on lankershim-scored and us101-scored at most 3% worse"]
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse"]
+    goal, trajectory = _rejected("rjdc_E3")
+    assert abs(goal[1] - 1.0019) < 5e-5
+    assert _failed(goal[0]) == ["mean scored minFDE1 ratio below 1", "keeps every goal the release meets"]
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
+                                      "keeps every goal the release meets"]
+    sumo = release_rule.model_rows(_report("accuracy_candidate_rjdc_E3.json"))["sumo"]["model"]
+    assert round(sumo["top1-hit"] * 200) == 68
