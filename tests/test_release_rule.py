@@ -598,3 +598,22 @@ def test_session_40_probability_ensembles_of_the_rjdc_heads_fail():
                                       "keeps every goal the release meets"]
     sumo = release_rule.model_rows(_report("accuracy_candidate_rjdc_E3.json"))["sumo"]["model"]
     assert round(sumo["top1-hit"] * 200) == 68
+
+
+def test_session_40_the_junction_bow_replicates_on_lankershims_turning_agents_on_seed_2():
+    """rjdc-ranking seed 2 with --junction-bow 1.75 against the same run without it: Lankershim scored's 64 turning
+    agents' top mode falls by at least the pre-registered 0.17 m (it fell 0.34 m on seed 1), the best of six the same;
+    as a 330-step head it fails both rules."""
+    _assert_same_best_of_six("accuracy_candidate_rjdc_ranking_s2.json", "accuracy_candidate_rjdc_ranking_bow_s2.json")
+
+    def turning(name: str) -> float:
+        result = _report(f"accuracy_candidate_rjdc_ranking_{name}.json")["sets"]["NGSIM Lankershim val (real), scored agents"]
+        group = result["by_motion"]["moving, turns (> 30 deg by the horizon)"]
+        model = next(key for key in group if not key.startswith("baseline:"))
+        assert group[model]["agents"] == 64
+        return group[model]["minFDE1"]
+
+    assert turning("s1") - turning("bow_s1") > 0.17 and turning("s2") - turning("bow_s2") > 0.17
+    goal, trajectory = _rejected("rjdc_ranking_bow_s2")
+    assert abs(goal[1] - 1.0261) < 5e-5
+    assert "keeps every goal the release meets" in _failed(goal[0]) and "keeps every goal the release meets" in _failed(trajectory[0])
