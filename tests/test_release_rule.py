@@ -617,3 +617,17 @@ def test_session_40_the_junction_bow_replicates_on_lankershims_turning_agents_on
     goal, trajectory = _rejected("rjdc_ranking_bow_s2")
     assert abs(goal[1] - 1.0261) < 5e-5
     assert "keeps every goal the release meets" in _failed(goal[0]) and "keeps every goal the release meets" in _failed(trajectory[0])
+
+
+def test_session_41_the_ensemble_of_the_bowed_heads_trained_twice_as_long_fails_on_its_mean_alone():
+    """Both seeds' bowed rjdc heads at 660 steps, their probabilities averaged: the best of six of the rjdc anchors;
+    the goal rule fails on its mean alone (1.0046), every goal the release meets kept and SUMO's best-of-six goal met;
+    the trajectory rule fails on Lankershim scored's top mode."""
+    _assert_same_best_of_six("accuracy_candidate_rjdc_E2.json", "accuracy_candidate_rjdc_bow_long_E2.json")
+    goal, trajectory = _rejected("rjdc_bow_long_E2")
+    assert abs(goal[1] - 1.0046) < 5e-5
+    assert _failed(goal[0]) == ["mean scored minFDE1 ratio below 1"]
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse"]
+    sumo = release_rule.model_rows(_report("accuracy_candidate_rjdc_bow_long_E2.json"))["sumo"]
+    assert round(sumo["model"]["top1-hit"] * 200) == 70
+    assert sumo["model"]["minFDE6"] <= 0.8 * sumo["baseline:lane"]["minFDE6"]
