@@ -631,3 +631,17 @@ def test_session_41_the_ensemble_of_the_bowed_heads_trained_twice_as_long_fails_
     sumo = release_rule.model_rows(_report("accuracy_candidate_rjdc_bow_long_E2.json"))["sumo"]
     assert round(sumo["model"]["top1-hit"] * 200) == 70
     assert sumo["model"]["minFDE6"] <= 0.8 * sumo["baseline:lane"]["minFDE6"]
+
+
+def test_session_41_the_third_round_of_the_bowed_heads_passes_the_mean_and_loses_two_hit_goals():
+    """The same ensemble after 330 more steps of each head: the mean scored minFDE1 ratio below 1 (0.9941), Lankershim
+    focal's and SUMO's top-1 hit goals lost by one agent each; the release stands."""
+    _assert_same_best_of_six("accuracy_candidate_rjdc_bow_long_E2.json", "accuracy_candidate_rjdc_bow_long2_E2.json")
+    goal, trajectory = _rejected("rjdc_bow_long2_E2")
+    assert abs(goal[1] - 0.9941) < 5e-5
+    assert _failed(goal[0]) == ["keeps every goal the release meets"]
+    assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse",
+                                      "keeps every goal the release meets"]
+    rows = release_rule.model_rows(_report("accuracy_candidate_rjdc_bow_long2_E2.json"))
+    assert round(rows["lankershim-focal"]["model"]["top1-hit"] * 36) == 12
+    assert round(rows["sumo"]["model"]["top1-hit"] * 200) == 69
