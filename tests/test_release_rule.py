@@ -628,9 +628,9 @@ def test_session_41_the_ensemble_of_the_bowed_heads_trained_twice_as_long_fails_
     assert abs(goal[1] - 1.0046) < 5e-5
     assert _failed(goal[0]) == ["mean scored minFDE1 ratio below 1"]
     assert _failed(trajectory[0]) == ["minFDE1 on lankershim-scored and us101-scored at most 1% worse"]
-    sumo = release_rule.model_rows(_report("accuracy_candidate_rjdc_bow_long_E2.json"))["sumo"]
-    assert round(sumo["model"]["top1-hit"] * 200) == 70
-    assert sumo["model"]["minFDE6"] <= 0.8 * sumo["baseline:lane"]["minFDE6"]
+    rows = release_rule.model_rows(_report("accuracy_candidate_rjdc_bow_long_E2.json"))
+    assert round(rows["sumo"]["model"]["top1-hit"] * 200) == 70
+    assert release_rule.issue_goals(rows)["sumo minFDE6 <= 0.8 x lane"]
 
 
 def test_session_41_the_third_round_of_the_bowed_heads_passes_the_mean_and_loses_two_hit_goals():
