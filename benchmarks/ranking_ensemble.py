@@ -1,7 +1,9 @@
-"""Rank one network's modes by the mean probability of several ranking heads (a probability ensemble).
+"""Rank one network's modes by the mean probability of several ranking heads (a probability ensemble), or pool the
+modes of several such predictors as one mixture.
 
     python -m macformer.benchmarks.ranking_ensemble --ensemble A.pt,B.pt [--ensemble A.pt,B.pt,C.pt ...] \
         --sumo-val data/sumo-val --sumo-limit 200 --json results/accuracy_candidate_E2.json [--json ...]
+    python -m macformer.benchmarks.ranking_ensemble --ensemble "R.pt;A.pt,B.pt" --json results/accuracy_candidate_M.json
 
 Each member is a checkpoint of the same network whose ranking head alone was trained
 (`macformer train --trainable ranking_head`), so every member predicts the same trajectories and
@@ -12,6 +14,10 @@ predicts the members' common trajectories with p = mean_i p_i, and refuses membe
 trajectories differ. Each `--json` is written in the accuracy benchmark's format (the ensemble
 first, then the baselines), so `python -m macformer.benchmarks.release_rule` reads it as any
 candidate. Members shared by several ensembles run once per window.
+
+A `;` in an `--ensemble` separates the components of a mixture, each a checkpoint or a `,`-list of heads as above,
+whose modes may differ (e.g. this release's kinematic modes and another anchor set's lane modes): every component
+weighs 1/C, and its K modes with p / C are reduced to K modes by `reduce_mixture`.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ from macformer.evaluation.baselines import BASELINES
 from macformer.evaluation.runner import load_predictor
 
 TRAJECTORY_TOLERANCE_M = 1e-4  # members are one network: their trajectories agree to float rounding
+MERGE_RADIUS_M = 2.0  # AV1's miss threshold: endpoints closer than this are the same hit, so one mode
 
 
 class ProbabilityEnsemble:
@@ -57,6 +64,50 @@ class ProbabilityEnsemble:
         return ensemble
 
 
+def reduce_mixture(trajectories: np.ndarray, weights: np.ndarray, num_modes: int,
+                   radius_m: float = MERGE_RADIUS_M) -> Prediction:
+    """M weighted modes reduced to K, heaviest first (greedy, as endpoint NMS): a mode whose endpoint lies within
+    `radius_m` of a kept one adds its weight to the nearest kept mode; one beyond every kept mode is kept while fewer
+    than K are, and dropped after. Should fewer than K stay apart, the absorbed mode farthest from every kept one is
+    kept, its weight taken back from the mode that absorbed it, until K are. Returns the kept modes by weight."""
+    endpoints = trajectories[:, -1]  # [M, 2]
+    mass = weights.astype(np.float64).copy()  # [M] weight of each mode once the modes it absorbs are added
+    kept, absorbed_by = [], {}
+    for mode in np.argsort(-weights, kind="stable"):
+        gaps = np.hypot(*(endpoints[kept] - endpoints[mode]).T) if kept else np.empty(0)  # [len(kept)]
+        if len(gaps) and gaps.min() < radius_m:
+            absorbed_by[mode] = kept[int(gaps.argmin())]
+            mass[absorbed_by[mode]] += weights[mode]
+        elif len(kept) < num_modes:
+            kept.append(mode)
+    while len(kept) < num_modes and absorbed_by:
+        spare = list(absorbed_by)
+        farthest = spare[int(np.argmax([np.hypot(*(endpoints[kept] - endpoints[m]).T).min() for m in spare]))]
+        mass[absorbed_by.pop(farthest)] -= weights[farthest]
+        kept.append(farthest)
+    kept = np.array(kept)[np.argsort(-mass[kept], kind="stable")]  # [K] heaviest first
+    return Prediction(trajectories[kept], (mass[kept] / mass[kept].sum()).astype(np.float32))
+
+
+class MixtureEnsemble:
+    """Equal-weight mixture of predictors whose modes may differ, reduced to K modes (`reduce_mixture`)."""
+
+    def __init__(self, components: list, name: str):
+        if len(components) < 2:
+            raise SystemExit(f"--ensemble {name}: a mixture needs at least two components")
+        self.components, self.name, self.num_modes = components, name, components[0].num_modes
+
+    def predict(self, window, targets: list[str]) -> dict[str, Prediction]:
+        per_component = [component.predict(window, targets) for component in self.components]
+        mixture = {}
+        for track in targets:
+            predictions = [component[track] for component in per_component]
+            trajectories = np.concatenate([p.trajectories for p in predictions])  # [C K, f, 2]
+            weights = np.concatenate([p.probabilities for p in predictions]) / len(predictions)  # [C K]
+            mixture[track] = reduce_mixture(trajectories, weights, self.num_modes)
+        return mixture
+
+
 def reports(sets: dict, ensembles: list[ProbabilityEnsemble]) -> list[dict]:
     """One accuracy-benchmark report per ensemble: its rows and the baselines', the ensemble first."""
     out = []
@@ -72,7 +123,7 @@ def reports(sets: dict, ensembles: list[ProbabilityEnsemble]) -> list[dict]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--ensemble", action="append", required=True, help="comma-separated member checkpoints (repeatable)")
+    parser.add_argument("--ensemble", action="append", required=True, help="comma-separated heads of one network; `;` between the components of a mixture (repeatable)")
     parser.add_argument("--json", action="append", required=True, help="accuracy JSON to write, one per --ensemble")
     parser.add_argument("--sumo-val", help="a SUMO validation set from unseen seeds")
     parser.add_argument("--sumo-limit", type=int, default=None)
@@ -80,13 +131,26 @@ def main() -> None:
     if len(args.json) != len(args.ensemble):
         raise SystemExit(f"--json: {len(args.json)} given for {len(args.ensemble)} --ensemble; give one each")
     members = {}  # checkpoint -> predictor, shared between ensembles
-    ensembles = []
-    for spec in args.ensemble:
+
+    def heads(spec: str):
+        """One component: a checkpoint, or a probability ensemble of a `,`-list of heads."""
         paths = [p for p in spec.split(",") if p]
         for path in paths:
             if path not in members:
                 members[path] = LastCall(load_predictor(path))
-        ensembles.append(ProbabilityEnsemble([members[p] for p in paths], "ensemble:" + "+".join(Path(p).name for p in paths)))
+        if len(paths) == 1:
+            return members[paths[0]]
+        return ProbabilityEnsemble([members[p] for p in paths], "ensemble:" + "+".join(Path(p).name for p in paths))
+
+    ensembles = []
+    for spec in args.ensemble:
+        components = [heads(part) for part in spec.split(";") if part]
+        if len(components) > 1:
+            ensembles.append(MixtureEnsemble(components, "mixture:" + ";".join(c.name for c in components)))
+        elif isinstance(components[0], ProbabilityEnsemble):
+            ensembles.append(components[0])
+        else:
+            raise SystemExit(f"--ensemble {spec}: an ensemble needs at least two members")
     predictors = [*ensembles, *(cls() for cls in BASELINES.values())]
     sets = evaluate_sets(predictors, args.sumo_val, args.sumo_limit)
     for path, report in zip(args.json, reports(sets, ensembles)):
