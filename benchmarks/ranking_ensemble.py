@@ -140,17 +140,19 @@ def main() -> None:
                 members[path] = LastCall(load_predictor(path))
         if len(paths) == 1:
             return members[paths[0]]
-        return ProbabilityEnsemble([members[p] for p in paths], "ensemble:" + "+".join(Path(p).name for p in paths))
+        return ProbabilityEnsemble([members[p] for p in paths], "ensemble:" + "+".join(paths))
 
     ensembles = []
     for spec in args.ensemble:
         components = [heads(part) for part in spec.split(";") if part]
         if len(components) > 1:
-            ensembles.append(MixtureEnsemble(components, "mixture:" + ";".join(c.name for c in components)))
+            ensembles.append(MixtureEnsemble(components, "mixture:" + spec))
         elif isinstance(components[0], ProbabilityEnsemble):
             ensembles.append(components[0])
         else:
             raise SystemExit(f"--ensemble {spec}: an ensemble needs at least two members")
+    if len({e.name for e in ensembles}) < len(ensembles):
+        raise SystemExit("--ensemble: the same ensemble is given twice; each is evaluated once")
     predictors = [*ensembles, *(cls() for cls in BASELINES.values())]
     sets = evaluate_sets(predictors, args.sumo_val, args.sumo_limit)
     for path, report in zip(args.json, reports(sets, ensembles)):

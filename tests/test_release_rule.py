@@ -645,3 +645,18 @@ def test_session_41_the_third_round_of_the_bowed_heads_passes_the_mean_and_loses
     rows = release_rule.model_rows(_report("accuracy_candidate_rjdc_bow_long2_E2.json"))
     assert round(rows["lankershim-focal"]["model"]["top1-hit"] * 36) == 12
     assert round(rows["sumo"]["model"]["top1-hit"] * 200) == 69
+
+
+@pytest.mark.parametrize("name, mean, sumo_hits", [("mixture_M660", 0.9998, 61), ("mixture_M990", 0.9963, 67)])
+def test_session_42_the_mixtures_of_this_release_and_the_bowed_heads_lose_only_sumos_hit_goal(name, mean, sumo_hits):
+    """This release's modes and the bowed lane-mode heads' pooled and reduced to six: the mean scored minFDE1 ratio
+    below 1, every real row's best of six better than the release's and SUMO's best-of-six goal met; both rules fail
+    on SUMO's top-1 hit goal alone (70 of 200 needed)."""
+    goal, trajectory = _rejected(name)
+    assert abs(goal[1] - mean) < 5e-5
+    assert _failed(goal[0]) == _failed(trajectory[0]) == ["keeps every goal the release meets"]
+    rows, release = (release_rule.model_rows(_report(f)) for f in (f"accuracy_candidate_{name}.json", RELEASE_WISE))
+    assert round(rows["sumo"]["model"]["top1-hit"] * 200) == sumo_hits
+    assert all(rows[key]["model"]["minFDE6"] < release[key]["model"]["minFDE6"] for key in rows if key != "sumo")
+    assert release_rule.issue_goals(rows)["sumo minFDE6 <= 0.8 x lane"]
+
