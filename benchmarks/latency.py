@@ -33,7 +33,7 @@ from macformer.benchmarks import SCENES, environment, time_call
 from macformer.data import cut_window, get_protocol, read_scenario
 from macformer.export.onnx_export import GraphModule, export
 from macformer.export.variants import quantize_int8
-from macformer.model.checkpoint import load_checkpoint, save_checkpoint
+from macformer.model.checkpoint import load_model, save_checkpoint
 from macformer.model.config import preset
 from macformer.model.macformer import MacFormer, count_parameters
 from macformer.runtime.batching import PackedBatch, pack_batches
@@ -81,7 +81,7 @@ def scene_size(model: MacFormer, batch: PackedBatch) -> dict:
 
 def measure_model(checkpoint: Path, workdir: Path, batches: dict, runs: int, threads: int, label: str) -> dict:
     """Every engine on every scene in batches (name -> PackedBatch), one export."""
-    model, _ = load_checkpoint(checkpoint)
+    model, _ = load_model(checkpoint)
     onnx_path = export(checkpoint, workdir / f"{label}.onnx").path
     int8_path = quantize_int8(onnx_path, workdir / f"{label}-int8.onnx")
     graph = GraphModule(model).eval()

@@ -17,7 +17,7 @@ candidate. Members shared by several ensembles run once per window.
 
 A `;` in an `--ensemble` separates the components of a mixture, each a checkpoint or a `,`-list of heads as above,
 whose modes may differ (e.g. this release's kinematic modes and another anchor set's lane modes): every component
-weighs 1/C, and its K modes with p / C are reduced to K modes by `reduce_mixture`.
+weighs 1/C, and its K modes with p / C are reduced to K modes by `macformer.model.mixture.reduce_modes`.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from macformer.benchmarks.accuracy import evaluate_sets
 from macformer.benchmarks.top_mode import LastCall
@@ -34,9 +35,9 @@ from macformer.data import AV1
 from macformer.data.prediction import Prediction
 from macformer.evaluation.baselines import BASELINES
 from macformer.evaluation.runner import load_predictor
+from macformer.model.mixture import reduce_modes
 
 TRAJECTORY_TOLERANCE_M = 1e-4  # members are one network: their trajectories agree to float rounding
-MERGE_RADIUS_M = 2.0  # AV1's miss threshold: endpoints closer than this are the same hit, so one mode
 
 
 class ProbabilityEnsemble:
@@ -64,33 +65,9 @@ class ProbabilityEnsemble:
         return ensemble
 
 
-def reduce_mixture(trajectories: np.ndarray, weights: np.ndarray, num_modes: int,
-                   radius_m: float = MERGE_RADIUS_M) -> Prediction:
-    """M weighted modes reduced to K, heaviest first (greedy, as endpoint NMS): a mode whose endpoint lies within
-    `radius_m` of a kept one adds its weight to the nearest kept mode; one beyond every kept mode is kept while fewer
-    than K are, and dropped after. Should fewer than K stay apart, the absorbed mode farthest from every kept one is
-    kept, its weight taken back from the mode that absorbed it, until K are. Returns the kept modes by weight."""
-    endpoints = trajectories[:, -1]  # [M, 2]
-    mass = weights.astype(np.float64).copy()  # [M] weight of each mode once the modes it absorbs are added
-    kept, absorbed_by = [], {}
-    for mode in np.argsort(-weights, kind="stable"):
-        gaps = np.hypot(*(endpoints[kept] - endpoints[mode]).T) if kept else np.empty(0)  # [len(kept)]
-        if len(gaps) and gaps.min() < radius_m:
-            absorbed_by[mode] = kept[int(gaps.argmin())]
-            mass[absorbed_by[mode]] += weights[mode]
-        elif len(kept) < num_modes:
-            kept.append(mode)
-    while len(kept) < num_modes and absorbed_by:
-        spare = list(absorbed_by)
-        farthest = spare[int(np.argmax([np.hypot(*(endpoints[kept] - endpoints[m]).T).min() for m in spare]))]
-        mass[absorbed_by.pop(farthest)] -= weights[farthest]
-        kept.append(farthest)
-    kept = np.array(kept)[np.argsort(-mass[kept], kind="stable")]  # [K] heaviest first
-    return Prediction(trajectories[kept], (mass[kept] / mass[kept].sum()).astype(np.float32))
-
-
 class MixtureEnsemble:
-    """Equal-weight mixture of predictors whose modes may differ, reduced to K modes (`reduce_mixture`)."""
+    """Equal-weight mixture of predictors whose modes may differ, reduced to K modes (model/mixture.reduce_modes, as
+    a mixture checkpoint does in its graph)."""
 
     def __init__(self, components: list, name: str):
         if len(components) < 2:
@@ -104,7 +81,8 @@ class MixtureEnsemble:
             predictions = [component[track] for component in per_component]
             trajectories = np.concatenate([p.trajectories for p in predictions])  # [C K, f, 2]
             weights = np.concatenate([p.probabilities for p in predictions]) / len(predictions)  # [C K]
-            mixture[track] = reduce_mixture(trajectories, weights, self.num_modes)
+            reduced, probabilities = reduce_modes(torch.from_numpy(trajectories)[None], torch.from_numpy(weights)[None], self.num_modes)
+            mixture[track] = Prediction(reduced[0].numpy(), probabilities[0].numpy())
         return mixture
 
 

@@ -25,7 +25,7 @@ from macformer.benchmarks.latency import RESULTS, benchmark_checkpoint
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.export.onnx_export import GraphModule, export
 from macformer.export.variants import quantize_int8
-from macformer.model.checkpoint import load_checkpoint
+from macformer.model.checkpoint import load_model
 from macformer.runtime.batching import PackedBatch
 from macformer.runtime.latency import bench_batch
 from macformer.runtime.predictor import Predictor
@@ -48,7 +48,7 @@ def measure_preset(name: str, workdir: Path, batches: dict[str, PackedBatch], co
     onnx_path = export(checkpoint, workdir / f"{name}.onnx").path
     engines = {"onnxruntime_fp32": Predictor(onnx_path, threads=threads),
                "onnxruntime_int8": Predictor(quantize_int8(onnx_path, workdir / f"{name}-int8.onnx"), threads=threads)}
-    graph = GraphModule(load_checkpoint(checkpoint)[0]).eval()
+    graph = GraphModule(load_model(checkpoint)[0]).eval()
     torch.set_num_threads(threads)
 
     def torch_eager(inputs: dict) -> None:

@@ -25,9 +25,10 @@ from torch import Tensor, nn
 
 from macformer import __version__
 from macformer.data import cut_window, load_scenario
-from macformer.model.checkpoint import load_checkpoint
+from macformer.model.checkpoint import load_model
 from macformer.model.layers import standard_onnx_attention
 from macformer.model.macformer import MacFormer
+from macformer.model.mixture import ModeMixture
 from macformer.runtime.batching import PackedBatch, pack_batches
 from macformer.runtime.contract import AGENT_STATE, FORMAT, POINT_ATTRIBUTES, input_specs, output_specs
 from macformer.runtime.predictor import weights_sha256
@@ -45,7 +46,7 @@ class GraphModule(nn.Module):
     one target costs about 1/32 of 32. Other slots get zeros.
     """
 
-    def __init__(self, model: MacFormer):
+    def __init__(self, model: MacFormer | ModeMixture):
         super().__init__()
         self.model = model
 
@@ -69,8 +70,9 @@ class GraphModule(nn.Module):
                 probabilities.index_copy(0, targets, out["probabilities"][0] * keep[:, None]))
 
 
-def metadata(model: MacFormer, checkpoint: Path, sha256: str, recorded: dict | None = None) -> dict[str, str]:
-    """The ONNX metadata_props; `recorded` is the checkpoint dict (its training record goes in too)."""
+def metadata(model: MacFormer | ModeMixture, checkpoint: Path, sha256: str, recorded: dict | None = None) -> dict[str, str]:
+    """The ONNX metadata_props; `recorded` is the checkpoint dict (its training record goes in too; a mixture's
+    components, their configs and sources, in `macformer.mixture`, `macformer.config` being the first's)."""
     config = model.config
     protocol = config.proto
     training = {key: recorded[key] for key in ("step", "best_validation_minFDE", "training") if (recorded or {}).get(key) is not None}
@@ -87,6 +89,9 @@ def metadata(model: MacFormer, checkpoint: Path, sha256: str, recorded: dict | N
         "macformer.point_attributes": json.dumps(list(POINT_ATTRIBUTES)),
         "macformer.config": json.dumps(config.to_dict()),
         "macformer.weights_sha256": sha256,
+        **({"macformer.mixture": json.dumps({"merge_radius_m": model.merge_radius_m, "components": [
+            {"sources": component["sources"], "config": component["config"]} for component in recorded["components"]]})}
+           if isinstance(model, ModeMixture) else {}),
     }
 
 
@@ -139,7 +144,7 @@ def export(checkpoint: str | Path, out: str | Path, opset: int = OPSET, validate
     com.microsoft.MultiHeadAttention (for other runtimes; slower on onnxruntime).
     """
     checkpoint = Path(checkpoint)
-    model, recorded = load_checkpoint(checkpoint)
+    model, recorded = load_model(checkpoint)
     graph = GraphModule(model).eval()
     protocol = model.config.proto
     out = Path(out)
@@ -168,7 +173,7 @@ def export(checkpoint: str | Path, out: str | Path, opset: int = OPSET, validate
 
 def validate(checkpoint: str | Path, onnx_path: str | Path, validate_on: list[str | Path] = ()) -> ExportReport:
     """export()'s checks on a file exported before (the bundled model, say), against the checkpoint it came from."""
-    model, _ = load_checkpoint(Path(checkpoint))
+    model, _ = load_model(Path(checkpoint))
     onnx_path = Path(onnx_path)
     report = ExportReport(onnx_path, 0.0, onnx_path.stat().st_size, weights_sha256(onnx.load(str(onnx_path))))  # nothing exported
     _check(GraphModule(model).eval(), onnx_path, example_batch(model.config.proto), validate_on, report)

@@ -151,6 +151,21 @@ def cmd_average(args) -> None:
     print(f"wrote the average of {len(args.checkpoints)} checkpoints: {args.out}")
 
 
+def cmd_mix(args) -> None:
+    try:
+        from macformer.model.checkpoint import save_mixture
+    except ImportError:
+        raise SystemExit("mixing checkpoints needs torch: pip install 'macformer[train]'") from None
+    components = [[path for path in spec.split(",") if path] for spec in args.components]
+    if args.merge_radius is not None and not args.merge_radius > 0:
+        raise ScenarioError("--merge-radius", f"must be a distance above 0 m, got {args.merge_radius}")
+    try:
+        save_mixture(components, args.out, **({} if args.merge_radius is None else {"merge_radius_m": args.merge_radius}))
+    except (FileNotFoundError, ValueError) as error:
+        raise ScenarioError("components", str(error)) from None
+    print(f"wrote the mixture of {len(components)} components: {args.out}")
+
+
 def cmd_export(args) -> None:
     try:
         from macformer.export.onnx_export import OPSET, export, format_report
@@ -243,11 +258,11 @@ def cmd_bench(args) -> None:
         except ImportError:
             raise SystemExit("error: --vs torch runs the PyTorch model: pip install 'macformer[train]'") from None
         from macformer.export.onnx_export import GraphModule
-        from macformer.model.checkpoint import load_checkpoint
+        from macformer.model.checkpoint import load_model
 
         if args.threads:
             torch.set_num_threads(args.threads)
-        graph = GraphModule(load_checkpoint(args.checkpoint)[0]).eval()
+        graph = GraphModule(load_model(args.checkpoint)[0]).eval()
     predictor = _load_predictor(args)
     windows = _bench_windows(predictor.protocol)
     report = {"model": str(predictor.path), "provider": predictor.providers[0], "fallback": predictor.fallback,
@@ -378,6 +393,13 @@ def build_parser() -> argparse.ArgumentParser:
     average.add_argument("checkpoints", nargs="+", help="two or more .pt checkpoints of one config")
     average.add_argument("--out", required=True, help="the averaged .pt checkpoint to write")
     average.set_defaults(run=cmd_average)
+    mix = commands.add_parser("mix", help="one model from several networks' modes: an equal-weight mixture reduced to K modes")
+    mix.add_argument("components", nargs="+",
+                     help="a network's .pt checkpoint, or it and more ranking heads of it as a comma-separated list (their probabilities averaged); two or more")
+    mix.add_argument("--merge-radius", type=float, metavar="M",
+                     help="modes whose endpoints lie closer than this are merged into one (default 2 m, AV1's miss threshold)")
+    mix.add_argument("--out", required=True, help="the mixture .pt checkpoint to write (predicts and exports like one network)")
+    mix.set_defaults(run=cmd_mix)
 
     export = commands.add_parser("export", help="export a checkpoint to ONNX (fixed 32-agent batch) and validate it")
     export.add_argument("--checkpoint", required=True, help="a .pt checkpoint from macformer train")
@@ -438,7 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # Files each command writes, by argument name: their folders are made before the work, so a
 # folder that cannot be made fails in one line up front, not with a traceback at the end.
-OUTPUT_FILES = {"schema": ("out",), "average": ("out",), "plot": ("out",), "predict": ("out", "plot"), "eval": ("json", "submission"),
+OUTPUT_FILES = {"schema": ("out",), "average": ("out",), "mix": ("out",), "plot": ("out",), "predict": ("out", "plot"), "eval": ("json", "submission"),
                 "bench": ("json",)}
 
 

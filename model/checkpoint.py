@@ -7,9 +7,11 @@ from pathlib import Path
 import torch
 
 from macformer.model.config import TRAINING_ONLY_FIELDS, MacFormerConfig
-from macformer.model.macformer import MacFormer
+from macformer.model.macformer import RANKING_HEAD_MODULES, MacFormer
+from macformer.model.mixture import MERGE_RADIUS_M, ModeMixture
 
 FORMAT = "macformer-checkpoint/1"
+MIXTURE_FORMAT = "macformer-mixture/1"
 
 
 def save_checkpoint(path: str | Path, model: MacFormer, **extra) -> None:
@@ -17,19 +19,94 @@ def save_checkpoint(path: str | Path, model: MacFormer, **extra) -> None:
     torch.save({"format": FORMAT, "config": model.config.to_dict(), "state_dict": model.state_dict(), **extra}, path)
 
 
-def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[MacFormer, dict]:
-    """(model in eval mode, the whole checkpoint dict). Never unpickles arbitrary objects."""
+def _read(path: str | Path, map_location: str) -> dict:
+    """The checkpoint dict of a MacFormer or mixture file. Never unpickles arbitrary objects."""
     try:
         checkpoint = torch.load(path, map_location=map_location, weights_only=True)
     except FileNotFoundError:
         raise FileNotFoundError(f"no checkpoint at {path}") from None
     except Exception as error:  # torch raises several types for a file that is not a checkpoint
         raise ValueError(f"{path}: cannot be read as a MacFormer checkpoint ({type(error).__name__})") from None
-    if not isinstance(checkpoint, dict) or checkpoint.get("format") != FORMAT:
+    if not isinstance(checkpoint, dict) or checkpoint.get("format") not in (FORMAT, MIXTURE_FORMAT):
         raise ValueError(f"{path}: not a MacFormer checkpoint (expected format {FORMAT!r})")
-    model = MacFormer(MacFormerConfig.from_dict(checkpoint["config"]))
-    model.load_state_dict(checkpoint["state_dict"])
-    return model.eval(), checkpoint
+    return checkpoint
+
+
+def _network(config: dict, state_dict: dict) -> MacFormer:
+    model = MacFormer(MacFormerConfig.from_dict(config))
+    model.load_state_dict(state_dict)
+    return model.eval()
+
+
+def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[MacFormer, dict]:
+    """(one network in eval mode, the whole checkpoint dict): what training, averaging and the probes take."""
+    checkpoint = _read(path, map_location)
+    if checkpoint["format"] == MIXTURE_FORMAT:
+        raise ValueError(f"{path}: a mixture of networks ({MIXTURE_FORMAT}); it predicts and exports, "
+                         "but only a single network's checkpoint can be trained, averaged or probed")
+    return _network(checkpoint["config"], checkpoint["state_dict"]), checkpoint
+
+
+def load_model(path: str | Path, map_location: str = "cpu") -> tuple[MacFormer | ModeMixture, dict]:
+    """(the network or mixture in eval mode, the whole checkpoint dict): what prediction and export take."""
+    checkpoint = _read(path, map_location)
+    if checkpoint["format"] == FORMAT:
+        return _network(checkpoint["config"], checkpoint["state_dict"]), checkpoint
+    components = []
+    for component in checkpoint["components"]:
+        network_state = component["state_dict"]
+        heads = [_network(component["config"], {**network_state, **head}) for head in component["heads"]]
+        components.append([_network(component["config"], network_state), *heads])
+    networks = [network for component in components for network in component]
+    for network in networks[1:]:
+        share_equal_weights(network, networks[0])
+    for network, *heads in components:
+        for head in heads:
+            share_equal_weights(head, network)
+    return ModeMixture(components, checkpoint["merge_radius_m"]).eval(), checkpoint
+
+
+def share_equal_weights(network: MacFormer, source: MacFormer) -> None:
+    """Point network's submodules and own parameters at source's where they hold equal weights (a mixture's networks
+    often share their encoder): one copy in memory and in the exported graph, whose optimiser can then compute the
+    shared layers once. The answers are unchanged: the weights are equal."""
+    for name, module in list(network.named_children()):
+        theirs = getattr(source, name, None)
+        if type(theirs) is type(module) and _equal_states(module.state_dict(), theirs.state_dict()):
+            setattr(network, name, theirs)
+    for name, parameter in list(network.named_parameters(recurse=False)):
+        theirs = getattr(source, name, None)
+        if isinstance(theirs, torch.nn.Parameter) and theirs.shape == parameter.shape and torch.equal(theirs, parameter):
+            setattr(network, name, theirs)
+
+
+def _equal_states(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(a[k].shape == b[k].shape and torch.equal(a[k], b[k]) for k in a)
+
+
+def save_mixture(components: list[list[str | Path]], target: str | Path, merge_radius_m: float = MERGE_RADIUS_M) -> None:
+    """Write the mixture of `components` (model/mixture.py): each a network's checkpoint and, after it, checkpoints
+    of more ranking heads of that network, whose other weights must be the network's (only the head is stored)."""
+    modules, stored = [], []
+    for paths in components:
+        network, checkpoint = load_checkpoint(paths[0])
+        own = network.state_dict()
+        heads = [load_checkpoint(path)[0] for path in paths[1:]]
+        for path, head in zip(paths[1:], heads):
+            state = head.state_dict()
+            differs = [name for name in own if not name.startswith(RANKING_HEAD_MODULES)
+                       and (name not in state or not torch.equal(own[name], state[name]))]
+            if _network_config(head) != _network_config(network) or differs:
+                raise ValueError(f"{path}: not a ranking head of {paths[0]} (its config or its weights outside the "
+                                 f"ranking head differ{': ' + ', '.join(differs[:3]) if differs else ''})")
+        modules.append([network, *heads])
+        stored.append({"config": network.config.to_dict(), "state_dict": own, "sources": [str(path) for path in paths],
+                       "heads": [{name: value for name, value in head.state_dict().items() if name.startswith(RANKING_HEAD_MODULES)}
+                                 for head in heads],
+                       "training": checkpoint.get("training")})
+    ModeMixture(modules, merge_radius_m)  # refuses components that cannot be mixed
+    torch.save({"format": MIXTURE_FORMAT, "components": stored, "merge_radius_m": merge_radius_m}, target)
+
 
 
 def load_compatible(model: MacFormer, source: MacFormer) -> list[str]:

@@ -28,6 +28,7 @@ from macformer.model.layers import MLP, BilateralQuery, Linear, MultiScaleNode, 
 
 POSITION_SCALE_M = 10.0  # metres per unit of the ranking head's path inputs
 LEAD_SCALE = (10.0, 10.0, 1.0)  # units of the ranking head's lead-vehicle inputs: gap (m), speed (m/s), found
+RANKING_HEAD_MODULES = ("probability_head.", "mode_path_embed.", "lead_embed.", "mode_compare")  # parameter name prefixes
 
 
 def masked_max(x: Tensor, mask: Tensor, dim: int) -> Tensor:
@@ -119,8 +120,7 @@ class MacFormer(nn.Module):
 
     def ranking_head_parameters(self) -> list[nn.Parameter]:
         """The parameters that only the mode probabilities depend on (`macformer train --trainable ranking_head`)."""
-        heads = ("probability_head.", "mode_path_embed.", "lead_embed.", "mode_compare")
-        return [p for name, p in self.named_parameters() if name.startswith(heads)]
+        return [p for name, p in self.named_parameters() if name.startswith(RANKING_HEAD_MODULES)]
 
     # --- geometry ------------------------------------------------------------------
 

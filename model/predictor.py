@@ -9,13 +9,13 @@ import torch
 
 from macformer.data.prediction import Prediction
 from macformer.data.scenario import Scenario
-from macformer.model.checkpoint import load_checkpoint
+from macformer.model.checkpoint import load_model
 from macformer.runtime.batching import pack_batches
 
 
 class TorchPredictor:
     def __init__(self, checkpoint: str | Path, device: str = "cpu"):
-        self.model, _ = load_checkpoint(checkpoint, map_location=device)
+        self.model, _ = load_model(checkpoint, map_location=device)
         self.model.to(device)
         self.device = device
         self.name = f"macformer:{Path(checkpoint).name}"

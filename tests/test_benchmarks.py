@@ -289,17 +289,16 @@ def test_a_probability_ensemble_averages_the_heads_and_refuses_members_of_other_
         ProbabilityEnsemble([Head("a", [1.0, 0.0, 0.0])], "ensemble:a")
 
 
-def test_a_mixture_merges_modes_within_the_miss_radius_and_keeps_k_modes():
-    """Two components' modes pooled with weight 1/2 each: modes ending within 2 m of a heavier one add their weight to
-    it, the rest are kept heaviest first up to K; when fewer than K stay apart, the absorbed mode farthest from the kept
-    ones comes back with its own weight."""
-    from macformer.benchmarks.ranking_ensemble import MixtureEnsemble, reduce_mixture
+def test_a_mixture_of_predictors_pools_their_modes_with_weight_one_over_c():
+    """Two predictors' modes pooled with p / 2 and reduced to K = 3 (model/mixture.reduce_modes): b's [31, 0.5] absorbs
+    a's [30, 0], and the two lightest, beyond every kept mode, are dropped."""
+    from macformer.benchmarks.ranking_ensemble import MixtureEnsemble
     from macformer.data.prediction import Prediction
 
     steps = np.linspace(0.1, 1.0, 30)[:, None]
     ends = lambda *xy: np.stack([steps * e for e in xy])  # [M, 30, 2] straight paths to the endpoints
-    a = Prediction(ends([30.0, 0.0], [30.0, 6.0], [0.0, 0.0]), np.array([0.5, 0.3, 0.2]))
-    b = Prediction(ends([31.0, 0.5], [20.0, 0.0], [30.0, -6.0]), np.array([0.6, 0.3, 0.1]))
+    a = Prediction(ends([30.0, 0.0], [30.0, 6.0], [0.0, 0.0]), np.array([0.5, 0.32, 0.18]))
+    b = Prediction(ends([31.0, 0.5], [20.0, 0.0], [30.0, -6.0]), np.array([0.6, 0.28, 0.12]))
 
     class Component:
         num_modes = 3
@@ -312,14 +311,7 @@ def test_a_mixture_merges_modes_within_the_miss_radius_and_keeps_k_modes():
 
     window = type("Window", (), {"scenario_id": "s"})()
     mixture = MixtureEnsemble([Component("a", a), Component("b", b)], "mixture:a;b").predict(window, ["t"])["t"]
-    # b's [31, 0.5] (0.30) is the heaviest and absorbs a's [30, 0] (0.25, 1.1 m away); then a's [30, 6] (0.15) and
-    # b's [20, 0] (0.15) are kept; a's [0, 0] (0.10) and b's [30, -6] (0.05) are beyond every kept mode and dropped.
     np.testing.assert_allclose(mixture.trajectories[:, -1], [[31.0, 0.5], [30.0, 6.0], [20.0, 0.0]])
-    np.testing.assert_allclose(mixture.probabilities, np.array([0.55, 0.15, 0.15]) / 0.85, rtol=1e-6)
-
-    # one point and two near it: all merge, then the farthest absorbed one comes back until K = 3 are kept
-    near = reduce_mixture(ends([10.0, 0.0], [10.5, 0.0], [11.5, 0.0]), np.array([0.5, 0.3, 0.2]), num_modes=3)
-    np.testing.assert_allclose(near.trajectories[:, -1], [[10.0, 0.0], [10.5, 0.0], [11.5, 0.0]])
-    np.testing.assert_allclose(near.probabilities, [0.5, 0.3, 0.2], rtol=1e-6)
+    np.testing.assert_allclose(mixture.probabilities, np.array([0.55, 0.16, 0.14]) / 0.85, rtol=1e-6)
     with pytest.raises(SystemExit, match="at least two components"):
         MixtureEnsemble([Component("a", a)], "mixture:a")

@@ -1,0 +1,90 @@
+"""Several MacFormers' modes as one prediction: an equal-weight mixture reduced to K modes.
+
+A component is one network, ranked by its own head and, optionally, by more ranking heads of the same network
+(re-trained with `macformer train --trainable ranking_head`, so the trajectories are the network's): the heads'
+probabilities are averaged. Components may predict different modes (e.g. kinematic modes and lane modes); each
+weighs 1/C, and their C x K modes are reduced to K by `reduce_modes`. The module has MacFormer's forward signature
+and its `trajectories` / `probabilities` outputs, so the predictor and the ONNX export take it as they take one
+network.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from macformer.model.macformer import MacFormer
+
+MERGE_RADIUS_M = 2.0  # AV1's miss threshold: endpoints closer than this are the same hit, so one mode
+
+
+def reduce_modes(trajectories: Tensor, weights: Tensor, num_modes: int, radius_m: float = MERGE_RADIUS_M) -> tuple[Tensor, Tensor]:
+    """M weighted modes per row reduced to K, heaviest first (greedy, as endpoint NMS).
+
+    trajectories [N, M, f, 2], weights [N, M] -> trajectories [N, K, f, 2], probabilities [N, K] by weight.
+    Taken heaviest first, a mode whose endpoint lies within `radius_m` of a kept one adds its weight to the nearest
+    kept mode; one beyond every kept mode is kept while fewer than K are, and dropped after. Should fewer than K
+    stay apart, the absorbed mode farthest from every kept one comes back with its own weight, until K are kept.
+    Fixed loops over M and K (no data-dependent control flow), so the export unrolls them.
+    """
+    m = weights.shape[1]
+    weights, order = torch.topk(weights, m, dim=-1)  # [N, M] heaviest first (topk: ONNX has no stable sort)
+    trajectories = trajectories.gather(1, order[:, :, None, None].expand_as(trajectories))  # [N, M, f, 2]
+    ends = trajectories[:, :, -1]  # [N, M, 2]
+    gaps = torch.linalg.vector_norm(ends[:, :, None] - ends[:, None], dim=-1)  # [N, M, M] endpoint distances
+    modes = torch.arange(m, device=weights.device)  # [M]
+    kept = torch.zeros_like(weights, dtype=torch.bool)  # [N, M]
+    owner = torch.full_like(order, -1)  # [N, M]: the kept mode that absorbed each mode, -1 if none
+    for i in range(m):
+        to_kept = gaps[:, i].masked_fill(~kept, float("inf"))  # [N, M]
+        nearest_gap, nearest = to_kept.min(dim=-1)  # [N]
+        absorbed = nearest_gap < radius_m
+        keep = ~absorbed & (kept.sum(dim=-1) < num_modes)
+        kept = kept | ((modes == i) & keep[:, None])
+        owner = torch.where((modes == i) & absorbed[:, None], nearest[:, None], owner)
+    for _ in range(num_modes - 1):  # at most K - 1 come back: the first mode is always kept
+        spare = (owner >= 0) & ~kept  # [N, M]
+        room = (kept.sum(dim=-1) < num_modes) & spare.any(dim=-1)  # [N]
+        to_kept = gaps.masked_fill(~kept[:, None, :], float("inf")).amin(dim=-1)  # [N, M] each mode to its nearest kept
+        back = to_kept.masked_fill(~spare, -1.0).argmax(dim=-1)  # [N]
+        returned = (modes == back[:, None]) & room[:, None]  # [N, M]
+        kept = kept | returned
+        owner = owner.masked_fill(returned, -1)
+    absorbed_weight = torch.zeros_like(weights).scatter_add(1, owner.clamp(min=0), weights * (owner >= 0))  # [N, M]
+    mass = (weights + absorbed_weight).masked_fill(~kept, float("-inf"))  # [N, M]
+    mass, top = torch.topk(mass, num_modes, dim=-1)  # [N, K] the kept modes by weight
+    return trajectories.gather(1, top[:, :, None, None].expand(-1, -1, *trajectories.shape[2:])), mass / mass.sum(-1, keepdim=True)
+
+
+class ModeMixture(nn.Module):
+    """components[c] = [network, more ranking heads of it ...]: each component's modes with the mean probability of
+    its heads, weighted 1/C, reduced to K modes."""
+
+    def __init__(self, components: list[list[MacFormer]], merge_radius_m: float = MERGE_RADIUS_M):
+        super().__init__()
+        if len(components) < 2:
+            raise ValueError(f"a mixture needs at least two components, got {len(components)}")
+        self.components = nn.ModuleList(nn.ModuleList(component) for component in components)
+        self.config = components[0][0].config  # the contract's fields (protocol, K) are every component's
+        self.merge_radius_m = merge_radius_m
+        for network, *_ in components[1:]:
+            if (network.config.num_modes, network.config.proto) != (self.config.num_modes, self.config.proto):
+                raise ValueError("mixture components must predict the same number of modes on the same protocol")
+
+    def forward(self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor,
+                target_slots: Tensor | None = None) -> dict:
+        """MacFormer's inputs; returns trajectories [G, Bt, K, f, 2] (packing frame) and probabilities [G, Bt, K]."""
+        trajectories, weights = [], []
+        for network, *heads in self.components:
+            out = network(agent_history, agent_valid, lane_points, lane_valid, target_slots)
+            probabilities = out["probabilities"]  # [G, Bt, K]
+            for head in heads:  # the same modes ranked by another head of this network
+                logits = head.score_modes(**out["ranking_inputs"])  # [N, K]
+                probabilities = probabilities + torch.softmax(logits.float(), dim=-1).reshape(probabilities.shape)
+            trajectories.append(out["trajectories"])
+            weights.append(probabilities / (len(heads) + 1) / len(self.components))
+        pooled = torch.cat(trajectories, dim=2)  # [G, Bt, C K, f, 2]
+        g, bt, _, f, _ = pooled.shape
+        k = self.config.num_modes
+        reduced, probabilities = reduce_modes(pooled.flatten(0, 1), torch.cat(weights, dim=2).flatten(0, 1), k, self.merge_radius_m)
+        return {"trajectories": reduced.reshape(g, bt, k, f, 2), "probabilities": probabilities.reshape(g, bt, k)}

@@ -1,0 +1,111 @@
+"""A mixture of networks' modes as one model: the reduction, the checkpoint, and the export."""
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from conftest import AV2_FIXTURE, tiny_deploy_model  # noqa: E402
+from macformer.data import AV1, cut_window, read_scenario  # noqa: E402
+from macformer.evaluation.runner import evaluation_targets  # noqa: E402
+from macformer.model.checkpoint import load_checkpoint, load_model, save_checkpoint, save_mixture  # noqa: E402
+from macformer.model.mixture import ModeMixture, reduce_modes  # noqa: E402
+from macformer.runtime.batching import pack_batches  # noqa: E402
+
+STEPS = np.linspace(0.1, 1.0, 30)[:, None]
+
+
+def _paths(*endpoints) -> torch.Tensor:
+    return torch.from_numpy(np.stack([STEPS * e for e in endpoints]))[None]  # [1, M, 30, 2] straight paths
+
+
+def test_modes_within_the_radius_merge_into_the_heaviest_and_k_stay():
+    """Heaviest first: [31, 0.5] absorbs [30, 0] (1.1 m away), [30, 6] and [20, 0] are kept, and the two beyond every
+    kept mode once K = 3 are kept are dropped (the probabilities renormalised)."""
+    trajectories = _paths([30.0, 0.0], [30.0, 6.0], [0.0, 0.0], [31.0, 0.5], [20.0, 0.0], [30.0, -6.0])
+    weights = torch.tensor([[0.25, 0.16, 0.10, 0.30, 0.14, 0.05]], dtype=torch.float64)
+    reduced, probabilities = reduce_modes(trajectories, weights, num_modes=3)
+    np.testing.assert_allclose(reduced[0, :, -1].numpy(), [[31.0, 0.5], [30.0, 6.0], [20.0, 0.0]])
+    np.testing.assert_allclose(probabilities[0].numpy(), np.array([0.55, 0.16, 0.14]) / 0.85, rtol=1e-6)
+
+
+def test_when_fewer_than_k_stay_apart_the_farthest_absorbed_modes_come_back():
+    """All three end within 2 m of the heaviest: it absorbs both, then the farthest ([11.5, 0]) and the next come
+    back with their own weights."""
+    reduced, probabilities = reduce_modes(_paths([10.0, 0.0], [10.5, 0.0], [11.5, 0.0]),
+                                          torch.tensor([[0.5, 0.3, 0.2]], dtype=torch.float64), num_modes=3)
+    np.testing.assert_allclose(reduced[0, :, -1].numpy(), [[10.0, 0.0], [10.5, 0.0], [11.5, 0.0]])
+    np.testing.assert_allclose(probabilities[0].numpy(), [0.5, 0.3, 0.2], rtol=1e-6)
+
+
+def _networks():
+    """Two networks with other anchors (kinematic modes, lane modes) and a second ranking head of the second."""
+    kinematic = tiny_deploy_model(num_segments=16)
+    lanes = tiny_deploy_model(num_segments=16, lane_turns=True, junction_turns=True, mode_comparison=True)
+    second_head = tiny_deploy_model(num_segments=16, lane_turns=True, junction_turns=True, mode_comparison=True)
+    second_head.load_state_dict(lanes.state_dict())
+    torch.manual_seed(1)
+    for parameter in second_head.ranking_head_parameters():
+        torch.nn.init.normal_(parameter, std=0.3)
+    return kinematic, lanes, second_head
+
+
+@pytest.fixture(scope="module")
+def mixture_file(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mixture")
+    for name, network in zip(("kinematic", "lanes", "second_head"), _networks()):
+        save_checkpoint(root / f"{name}.pt", network)
+    save_mixture([[root / "kinematic.pt"], [root / "lanes.pt", root / "second_head.pt"]], root / "mixture.pt")
+    return root
+
+
+def test_a_mixture_checkpoint_predicts_its_components_pooled(mixture_file):
+    """The loaded mixture's answer is the components' modes, the second ranked by the mean of its two heads, each
+    component weighing 1/2, reduced to K; the heads share the network's trajectories."""
+    mixture, _ = load_model(mixture_file / "mixture.pt")
+    assert isinstance(mixture, ModeMixture)
+    kinematic, lanes, second_head = _networks()
+    batch = pack_batches(cut_window(read_scenario(AV2_FIXTURE), AV1))[0]
+    inputs = [torch.from_numpy(x)[None] for x in batch.scene_inputs().values()]
+    with torch.no_grad():
+        got = mixture(*inputs)
+        a, b, c = (network(*inputs) for network in (kinematic, lanes, second_head))
+    torch.testing.assert_close(b["trajectories"], c["trajectories"])
+    assert not torch.allclose(b["probabilities"], c["probabilities"])  # the second head ranks otherwise
+    g, bt, k = a["probabilities"].shape
+    pooled = torch.cat([a["trajectories"], b["trajectories"]], dim=2).flatten(0, 1)  # [N, 2 K, f, 2]
+    weights = torch.cat([a["probabilities"] / 2, (b["probabilities"] + c["probabilities"]) / 4], dim=2).flatten(0, 1)
+    expected, probabilities = reduce_modes(pooled, weights, k)
+    torch.testing.assert_close(got["trajectories"], expected.reshape(g, bt, k, *expected.shape[2:]))
+    torch.testing.assert_close(got["probabilities"], probabilities.reshape(g, bt, k))
+    assert not torch.allclose(got["probabilities"], a["probabilities"])  # not one component's answer
+
+
+def test_a_head_of_another_network_and_a_mixture_as_a_network_are_refused(mixture_file, tmp_path):
+    with pytest.raises(ValueError, match="kinematic.pt: not a ranking head of .*lanes.pt"):
+        save_mixture([[mixture_file / "lanes.pt", mixture_file / "kinematic.pt"], [mixture_file / "kinematic.pt"]], tmp_path / "m.pt")
+    with pytest.raises(ValueError, match="at least two components"):
+        save_mixture([[mixture_file / "kinematic.pt"]], tmp_path / "m.pt")
+    with pytest.raises(ValueError, match="a mixture of networks .* only a single network's checkpoint can be trained"):
+        load_checkpoint(mixture_file / "mixture.pt")
+
+
+def test_a_mixture_exports_to_the_same_contract_and_matches_pytorch(mixture_file, ngsim_val_dirs):
+    from macformer.evaluation.runner import load_predictor
+    from macformer.export.onnx_export import export
+
+    report = export(mixture_file / "mixture.pt", mixture_file / "mixture.onnx", validate_on=[AV2_FIXTURE, ngsim_val_dirs[0]])
+    assert report.passed, report.checks
+    recorded = json.loads({p.key: p.value for p in onnx.load(str(report.path)).metadata_props}["macformer.mixture"])
+    assert recorded["merge_radius_m"] == 2.0
+    assert [len(c["sources"]) for c in recorded["components"]] == [1, 2]
+    window = cut_window(read_scenario(ngsim_val_dirs[0]), AV1)
+    targets = evaluation_targets(window, "scored")
+    onnx_answer, torch_answer = (load_predictor(str(path)).predict(window, targets)
+                                 for path in (report.path, mixture_file / "mixture.pt"))
+    for track in targets:
+        np.testing.assert_allclose(onnx_answer[track].trajectories, torch_answer[track].trajectories, atol=1e-3)
+        np.testing.assert_allclose(onnx_answer[track].probabilities, torch_answer[track].probabilities, atol=1e-4)
