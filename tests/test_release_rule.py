@@ -647,7 +647,8 @@ def test_session_41_the_third_round_of_the_bowed_heads_passes_the_mean_and_loses
     assert round(rows["sumo"]["model"]["top1-hit"] * 200) == 69
 
 
-@pytest.mark.parametrize("name, mean, sumo_hits", [("mixture_M660", 0.9998, 61), ("mixture_M990", 0.9963, 67)])
+@pytest.mark.parametrize("name, mean, sumo_hits", [("mixture_M660", 0.9998, 61), ("mixture_M990", 0.9963, 67),
+                                                    ("mixture_M1320", 0.9961, 65)])
 def test_session_42_the_mixtures_of_this_release_and_the_bowed_heads_lose_only_sumos_hit_goal(name, mean, sumo_hits):
     """This release's modes and the bowed lane-mode heads' pooled and reduced to six: the mean scored minFDE1 ratio
     below 1, every real row's best of six better than the release's and SUMO's best-of-six goal met; both rules fail
