@@ -68,8 +68,8 @@ def load_model(path: str | Path, map_location: str = "cpu") -> tuple[MacFormer |
 
 def share_equal_weights(network: MacFormer, source: MacFormer) -> None:
     """Point network's submodules and own parameters at source's where they hold equal weights (a mixture's networks
-    often share their encoder): one copy in memory and in the exported graph, whose optimiser can then compute the
-    shared layers once. The answers are unchanged: the weights are equal."""
+    often share their encoder): one copy in memory and in the exported graph; both networks still run them. The
+    answers are unchanged: the weights are equal."""
     for name, module in list(network.named_children()):
         theirs = getattr(source, name, None)
         if type(theirs) is type(module) and _equal_states(module.state_dict(), theirs.state_dict()):
@@ -106,7 +106,6 @@ def save_mixture(components: list[list[str | Path]], target: str | Path, merge_r
                        "training": checkpoint.get("training")})
     ModeMixture(modules, merge_radius_m)  # refuses components that cannot be mixed
     torch.save({"format": MIXTURE_FORMAT, "components": stored, "merge_radius_m": merge_radius_m}, target)
-
 
 
 def load_compatible(model: MacFormer, source: MacFormer) -> list[str]:

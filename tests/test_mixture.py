@@ -1,6 +1,8 @@
 """A mixture of networks' modes as one model: the reduction, the checkpoint, and the export."""
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import onnx
@@ -58,8 +60,13 @@ def mixture_file(tmp_path_factory):
     root = tmp_path_factory.mktemp("mixture")
     for name, network in zip(("kinematic", "lanes", "second_head"), _networks()):
         save_checkpoint(root / f"{name}.pt", network)
-    save_mixture([[root / "kinematic.pt"], [root / "lanes.pt", root / "second_head.pt"]], root / "mixture.pt")
+    made = _mix(str(root / "kinematic.pt"), f"{root / 'lanes.pt'},{root / 'second_head.pt'}", "--out", str(root / "mixture.pt"))
+    assert made.returncode == 0, made.stderr
     return root
+
+
+def _mix(*arguments):
+    return subprocess.run([sys.executable, "-m", "macformer", "mix", *arguments], capture_output=True, text=True, timeout=300)
 
 
 def test_a_mixture_checkpoint_predicts_its_components_pooled(mixture_file):
@@ -91,6 +98,11 @@ def test_a_head_of_another_network_and_a_mixture_as_a_network_are_refused(mixtur
         save_mixture([[mixture_file / "kinematic.pt"]], tmp_path / "m.pt")
     with pytest.raises(ValueError, match="a mixture of networks .* only a single network's checkpoint can be trained"):
         load_checkpoint(mixture_file / "mixture.pt")
+    refused = _mix(f"{mixture_file / 'lanes.pt'},{mixture_file / 'kinematic.pt'}", str(mixture_file / "kinematic.pt"),
+                   "--out", str(tmp_path / "bad.pt"))
+    assert refused.returncode == 2 and "not a ranking head" in refused.stderr and not (tmp_path / "bad.pt").exists()
+    refused = _mix(str(mixture_file / "kinematic.pt"), str(mixture_file / "lanes.pt"), "--merge-radius", "0", "--out", str(tmp_path / "bad.pt"))
+    assert refused.returncode == 2 and "--merge-radius" in refused.stderr
 
 
 def test_a_mixture_exports_to_the_same_contract_and_matches_pytorch(mixture_file, ngsim_val_dirs):
