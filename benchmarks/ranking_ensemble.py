@@ -40,50 +40,48 @@ from macformer.model.mixture import reduce_modes
 TRAJECTORY_TOLERANCE_M = 1e-4  # members are one network: their trajectories agree to float rounding
 
 
-class ProbabilityEnsemble:
-    """The members' common trajectories with the mean of their mode probabilities."""
+class _PerTrack:
+    """Several predictors as one: each track's answer combines theirs (`combine`, defined by the kind)."""
 
-    def __init__(self, members: list, name: str):
-        if len(members) < 2:
-            raise SystemExit(f"--ensemble {name}: an ensemble needs at least two members")
-        self.members, self.name, self.num_modes = members, name, members[0].num_modes
+    too_few = ""  # the refusal of fewer than two parts
+
+    def __init__(self, parts: list, name: str):
+        if len(parts) < 2:
+            raise SystemExit(f"--ensemble {name}: {self.too_few}")
+        self.parts, self.name, self.num_modes = parts, name, parts[0].num_modes
 
     def predict(self, window, targets: list[str]) -> dict[str, Prediction]:
-        per_member = [member.predict(window, targets) for member in self.members]
-        ensemble = {}
-        for track in targets:
-            predictions = [member[track] for member in per_member]
-            trajectories = predictions[0].trajectories  # [K, f, 2]
-            for member, prediction in zip(self.members[1:], predictions[1:]):
-                gap = float(np.abs(prediction.trajectories - trajectories).max())
-                if gap > TRAJECTORY_TOLERANCE_M:
-                    raise SystemExit(f"--ensemble {self.name}: {member.name} predicts other trajectories than "
-                                     f"{self.members[0].name} ({gap:.3g} m apart on {window.scenario_id}/{track}); "
-                                     "members must differ in the ranking head only")
-            probabilities = np.mean([p.probabilities for p in predictions], axis=0)  # [K]
-            ensemble[track] = Prediction(trajectories, probabilities)
-        return ensemble
+        per_part = [part.predict(window, targets) for part in self.parts]
+        return {track: self.combine(window, track, [answers[track] for answers in per_part]) for track in targets}
 
 
-class MixtureEnsemble:
+class ProbabilityEnsemble(_PerTrack):
+    """The members' common trajectories with the mean of their mode probabilities."""
+
+    too_few = "an ensemble needs at least two members"
+
+    def combine(self, window, track: str, predictions: list[Prediction]) -> Prediction:
+        trajectories = predictions[0].trajectories  # [K, f, 2]
+        for member, prediction in zip(self.parts[1:], predictions[1:]):
+            gap = float(np.abs(prediction.trajectories - trajectories).max())
+            if gap > TRAJECTORY_TOLERANCE_M:
+                raise SystemExit(f"--ensemble {self.name}: {member.name} predicts other trajectories than "
+                                 f"{self.parts[0].name} ({gap:.3g} m apart on {window.scenario_id}/{track}); "
+                                 "members must differ in the ranking head only")
+        return Prediction(trajectories, np.mean([p.probabilities for p in predictions], axis=0))  # p [K]
+
+
+class MixtureEnsemble(_PerTrack):
     """Equal-weight mixture of predictors whose modes may differ, reduced to K modes (model/mixture.reduce_modes, as
     a mixture checkpoint does in its graph)."""
 
-    def __init__(self, components: list, name: str):
-        if len(components) < 2:
-            raise SystemExit(f"--ensemble {name}: a mixture needs at least two components")
-        self.components, self.name, self.num_modes = components, name, components[0].num_modes
+    too_few = "a mixture needs at least two components"
 
-    def predict(self, window, targets: list[str]) -> dict[str, Prediction]:
-        per_component = [component.predict(window, targets) for component in self.components]
-        mixture = {}
-        for track in targets:
-            predictions = [component[track] for component in per_component]
-            trajectories = np.concatenate([p.trajectories for p in predictions])  # [C K, f, 2]
-            weights = np.concatenate([p.probabilities for p in predictions]) / len(predictions)  # [C K]
-            reduced, probabilities = reduce_modes(torch.from_numpy(trajectories)[None], torch.from_numpy(weights)[None], self.num_modes)
-            mixture[track] = Prediction(reduced[0].numpy(), probabilities[0].numpy())
-        return mixture
+    def combine(self, window, track: str, predictions: list[Prediction]) -> Prediction:
+        trajectories = np.concatenate([p.trajectories for p in predictions])  # [C K, f, 2]
+        weights = np.concatenate([p.probabilities for p in predictions]) / len(predictions)  # [C K]
+        reduced, probabilities = reduce_modes(torch.from_numpy(trajectories)[None], torch.from_numpy(weights)[None], self.num_modes)
+        return Prediction(reduced[0].numpy(), probabilities[0].numpy())
 
 
 def reports(sets: dict, ensembles: list[ProbabilityEnsemble]) -> list[dict]:
