@@ -63,7 +63,22 @@ def load_model(path: str | Path, map_location: str = "cpu") -> tuple[MacFormer |
     for network, *heads in components:
         for head in heads:
             share_equal_weights(head, network)
-    return ModeMixture(components, checkpoint["merge_radius_m"]).eval(), checkpoint
+    mixture = ModeMixture(components, checkpoint["merge_radius_m"])
+    if "pooled_ranking" in checkpoint:
+        mixture.add_pooled_ranking().load_state_dict(checkpoint["pooled_ranking"])
+    return mixture.eval(), checkpoint
+
+
+def is_mixture(path: str | Path) -> bool:
+    """Whether the checkpoint at path is a mixture (macformer mix) rather than one network."""
+    return _read(path, "cpu")["format"] == MIXTURE_FORMAT
+
+
+def save_pooled_mixture(path: str | Path, mixture: ModeMixture, record: dict, **extra) -> None:
+    """Write a mixture read from the checkpoint dict `record` with its pooled ranking's weights, plus `extra`
+    (what `macformer train` keeps to resume); the components are stored as `record` stores them."""
+    torch.save({"format": MIXTURE_FORMAT, "components": record["components"], "merge_radius_m": record["merge_radius_m"],
+                "pooled_ranking": mixture.pooled_ranking.state_dict(), **extra}, path)
 
 
 def share_equal_weights(network: MacFormer, source: MacFormer) -> None:

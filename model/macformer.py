@@ -252,18 +252,24 @@ class MacFormer(nn.Module):
             inputs["lead"] = geo["lead"].reshape(n, 3)
         return inputs
 
-    def score_modes(self, refs: Tensor, final_state: Tensor | None = None, target_now: Tensor | None = None,
-                    path: Tensor | None = None, lead: Tensor | None = None) -> Tensor:
-        """Unnormalised log-probabilities [N, K] of the modes from ranking_inputs' tensors: refs [N, K, D] (the
+    def mode_features(self, refs: Tensor, final_state: Tensor, target_now: Tensor, path: Tensor,
+                      lead: Tensor | None = None) -> Tensor:
+        """The mode_state head's feature of each mode [N, K, 4D] from ranking_inputs' tensors: refs [N, K, D] (the
         mean F_psi), final_state [N, K, D], target_now [N, D], path [N, K, 6] (mid point, end point and end
-        against its anchor, metres) and lead [N, 3]; the paper's head reads refs only."""
-        if self.config.ranking_head == "paper":
-            return self.probability_head(refs)[..., 0]
+        against its anchor, metres) and lead [N, 3]."""
         k = refs.shape[1]
         path = self.mode_path_embed(path / POSITION_SCALE_M)  # [N, K, D]
         if lead is not None:
             target_now = target_now + self.lead_embed(lead / lead.new_tensor(LEAD_SCALE))
-        features = torch.cat([refs, final_state, target_now[:, None].expand(-1, k, -1), path], dim=-1)  # [N, K, 4D]
+        return torch.cat([refs, final_state, target_now[:, None].expand(-1, k, -1), path], dim=-1)  # [N, K, 4D]
+
+    def score_modes(self, refs: Tensor, final_state: Tensor | None = None, target_now: Tensor | None = None,
+                    path: Tensor | None = None, lead: Tensor | None = None) -> Tensor:
+        """Unnormalised log-probabilities [N, K] of the modes from ranking_inputs' tensors (see mode_features);
+        the paper's head reads refs only."""
+        if self.config.ranking_head == "paper":
+            return self.probability_head(refs)[..., 0]
+        features = self.mode_features(refs, final_state, target_now, path, lead)  # [N, K, 4D]
         scores = self.probability_head(features)[..., 0]  # [N, K]
         if self.config.mode_comparison:
             compared = self.mode_compare(self.mode_compare_in(features))  # [N, K, D]: each mode against the others

@@ -13,7 +13,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from macformer.model.macformer import MacFormer
+from macformer.model.layers import MLP, Linear, TransformerLayer
+from macformer.model.macformer import POSITION_SCALE_M, MacFormer
 
 MERGE_RADIUS_M = 2.0  # AV1's miss threshold: endpoints closer than this are the same hit, so one mode
 
@@ -56,9 +57,36 @@ def reduce_modes(trajectories: Tensor, weights: Tensor, num_modes: int, radius_m
     return trajectories.gather(1, top[:, :, None, None].expand(-1, -1, *trajectories.shape[2:])), mass / mass.sum(-1, keepdim=True)
 
 
+class PooledRanking(nn.Module):
+    """Log-weights [N, C K] of a mixture's pooled modes: the components' own (their heads' probabilities, averaged
+    and weighted 1/C) plus a correction read from every pooled mode against all the others.
+
+    Each mode is a token of its component's ranking feature (MacFormer.mode_features, projected to D), its path (mid
+    and end points in the target's frame, the same for every component) and its own log-weight; one attention layer
+    compares the C x K tokens. The correction's output layer starts at zero, so an untrained pooled ranking is the
+    plain mixture."""
+
+    def __init__(self, feature_dims: list[int], dim: int, heads: int, inner: int, ffn_hidden: int):
+        super().__init__()
+        self.feature_in = nn.ModuleList(Linear(features, dim) for features in feature_dims)
+        self.component_embedding = nn.Parameter(torch.randn(len(feature_dims), dim) * 0.02)
+        self.mode_embed = MLP(4 + 1, dim, dim)  # mid point, end point (x, y each) and the log-weight
+        self.compare = TransformerLayer(dim, heads, inner, ffn_hidden)
+        self.correction = Linear(dim, 1)
+        nn.init.zeros_(self.correction.weight)
+        nn.init.zeros_(self.correction.bias)
+
+    def forward(self, features: list[Tensor], paths: Tensor, log_weights: Tensor) -> Tensor:
+        """features[c] [N, K, F_c], paths [N, C K, 4] (metres), log_weights [N, C K] -> log-weights [N, C K]."""
+        tokens = torch.cat([project(feature) + embedding for project, feature, embedding
+                            in zip(self.feature_in, features, self.component_embedding)], dim=1)  # [N, C K, D]
+        tokens = tokens + self.mode_embed(torch.cat([paths / POSITION_SCALE_M, log_weights[..., None]], dim=-1))
+        return log_weights + self.correction(self.compare(tokens))[..., 0]
+
+
 class ModeMixture(nn.Module):
     """components[c] = [network, more ranking heads of it ...]: each component's modes with the mean probability of
-    its heads, weighted 1/C, reduced to K modes."""
+    its heads, weighted 1/C, optionally re-weighted by a pooled ranking, reduced to K modes."""
 
     def __init__(self, components: list[list[MacFormer]], merge_radius_m: float = MERGE_RADIUS_M):
         super().__init__()
@@ -67,14 +95,36 @@ class ModeMixture(nn.Module):
         self.components = nn.ModuleList(nn.ModuleList(component) for component in components)
         self.config = components[0][0].config  # the contract's fields (protocol, K) are every component's
         self.merge_radius_m = merge_radius_m
+        self.pooled_ranking: PooledRanking | None = None
         for network, *_ in components[1:]:
             if (network.config.num_modes, network.config.proto) != (self.config.num_modes, self.config.proto):
                 raise ValueError("mixture components must predict the same number of modes on the same protocol")
 
+    def add_pooled_ranking(self) -> PooledRanking:
+        """A fresh pooled ranking (the plain mixture until trained); the components' heads must read mode features."""
+        networks = [network for network, *_ in self.components]
+        if any(network.config.ranking_head != "mode_state" for network in networks):
+            raise ValueError("a pooled ranking reads the components' mode features: every component needs the "
+                             "mode_state ranking head")
+        c = self.config
+        self.pooled_ranking = PooledRanking([4 * network.config.dim for network in networks], c.dim, c.heads,
+                                            c.attention_dim, c.ffn_hidden)
+        return self.pooled_ranking
+
+    def ranking_head_parameters(self) -> list[nn.Parameter]:
+        """What `macformer train --trainable ranking_head` trains in a mixture: its pooled ranking alone."""
+        return list(self.pooled_ranking.parameters()) if self.pooled_ranking is not None else []
+
+    def score_modes(self, log_weights: Tensor, paths: Tensor, **features: Tensor) -> Tensor:
+        """The pooled ranking's log-weights [N, C K] from ranking_inputs' tensors (features_c [N, K, F_c])."""
+        return self.pooled_ranking([features[f"features_{c}"] for c in range(len(features))], paths, log_weights)
+
     def forward(self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor,
                 target_slots: Tensor | None = None) -> dict:
-        """MacFormer's inputs; returns trajectories [G, Bt, K, f, 2] (packing frame) and probabilities [G, Bt, K]."""
-        trajectories, weights = [], []
+        """MacFormer's inputs; returns trajectories [G, Bt, K, f, 2] (packing frame) and probabilities [G, Bt, K];
+        with a pooled ranking also what training it needs: the pooled modes' local_states [G, Bt, C K, f, 5], the
+        ranking_inputs, target_slots and the (first component's, the same for all) target frames."""
+        trajectories, weights, outputs = [], [], []
         for network, *heads in self.components:
             out = network(agent_history, agent_valid, lane_points, lane_valid, target_slots)
             probabilities = out["probabilities"]  # [G, Bt, K]
@@ -83,8 +133,22 @@ class ModeMixture(nn.Module):
                 probabilities = probabilities + torch.softmax(logits.float(), dim=-1).reshape(probabilities.shape)
             trajectories.append(out["trajectories"])
             weights.append(probabilities / (len(heads) + 1) / len(self.components))
+            outputs.append(out)
         pooled = torch.cat(trajectories, dim=2)  # [G, Bt, C K, f, 2]
         g, bt, _, f, _ = pooled.shape
         k = self.config.num_modes
-        reduced, probabilities = reduce_modes(pooled.flatten(0, 1), torch.cat(weights, dim=2).flatten(0, 1), k, self.merge_radius_m)
-        return {"trajectories": reduced.reshape(g, bt, k, f, 2), "probabilities": probabilities.reshape(g, bt, k)}
+        pooled_weights = torch.cat(weights, dim=2).flatten(0, 1)  # [N, C K]
+        extra = {}
+        if self.pooled_ranking is not None:
+            local = torch.cat([out["local_states"] for out in outputs], dim=2)  # [G, Bt, C K, f, 5]
+            ranking_inputs = {
+                "log_weights": torch.log(pooled_weights.clamp(min=1e-12)),
+                "paths": local[..., [f // 2 - 1, f - 1], :2].flatten(-2).flatten(0, 1),  # [N, C K, 4] mid and end points
+                **{f"features_{c}": network.mode_features(**out["ranking_inputs"])
+                   for c, ((network, *_), out) in enumerate(zip(self.components, outputs))},
+            }
+            pooled_weights = torch.softmax(self.score_modes(**ranking_inputs).float(), dim=-1)
+            extra = {"local_states": local, "ranking_inputs": ranking_inputs, "target_slots": outputs[0]["target_slots"],
+                     "geometry": outputs[0]["geometry"]}
+        reduced, probabilities = reduce_modes(pooled.flatten(0, 1), pooled_weights, k, self.merge_radius_m)
+        return {"trajectories": reduced.reshape(g, bt, k, f, 2), "probabilities": probabilities.reshape(g, bt, k), **extra}

@@ -24,7 +24,8 @@ from tqdm import tqdm
 
 from macformer.data.splits import SPLITS
 from macformer.evaluation.metrics import TURN_DEG, agent_metrics, merge, summarise
-from macformer.model.checkpoint import load_checkpoint, load_compatible, save_checkpoint
+from macformer.model.checkpoint import (is_mixture, load_checkpoint, load_compatible, load_model, save_checkpoint,
+                                        save_pooled_mixture)
 from macformer.model.config import RECIPES, REGRESSION_LOSSES, MacFormerConfig, preset
 from macformer.model.dataset import (Augmentation, SampleSet, build_cache, collate, repeat_turns, repeated_indices,
                                      turning_targets)
@@ -77,7 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="augmentation: bend each junction lane segment sideways by up to M metres at its middle, so "
                         "that the map's junction arcs are not exactly the drivers' paths")
     p.add_argument("--init", default=None, help="start from this checkpoint's weights (fine-tuning); parameters it lacks, "
-                                                   "or that another recipe gives another meaning, start fresh")
+                                                   "or that another recipe gives another meaning, start fresh. A mixture "
+                                                   "(macformer mix) trains its pooled ranking alone")
     p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
     p.add_argument("--val-every", type=int, default=None, help="validate every N steps (default: every epoch)")
     p.add_argument("--val-limit", type=int, default=None, help="validate on the first N validation samples only")
@@ -198,8 +200,15 @@ class Trainer:
         self.device = torch.device(args.device)
         self.out = Path(args.out)
         torch.manual_seed(args.seed)
-        self.model = MacFormer(self.config).to(self.device)
-        if args.init:
+        self.mixture_record = None  # the --init mixture's checkpoint dict, when its pooled ranking is trained
+        if args.init and is_mixture(args.init):
+            self.model, self.mixture_record = load_model(args.init, map_location=str(self.device))
+            if self.model.pooled_ranking is None:
+                self.model.add_pooled_ranking()
+            self.model.to(self.device)
+        else:
+            self.model = MacFormer(self.config).to(self.device)
+        if args.init and self.mixture_record is None:
             initial, _ = load_checkpoint(args.init)
             fresh = load_compatible(self.model, initial)
             if rank == 0 and fresh:
@@ -363,12 +372,16 @@ class Trainer:
         return {k: float(v) for k, v in zip(sorted(terms), values)}
 
     def _save(self, path: Path) -> None:
-        save_checkpoint(path, self.model, optimizer=self.optimizer.state_dict(), scheduler=self.scheduler.state_dict(),
-                        step=self.step, best=self.best, args=vars(self.args), torch_rng=torch.get_rng_state(),
-                        fitted_schedule_steps=self.fitted_schedule_steps)
+        state = dict(optimizer=self.optimizer.state_dict(), scheduler=self.scheduler.state_dict(), step=self.step,
+                     best=self.best, args=vars(self.args), torch_rng=torch.get_rng_state(),
+                     fitted_schedule_steps=self.fitted_schedule_steps)
+        if self.mixture_record is None:
+            save_checkpoint(path, self.model, **state)
+        else:
+            save_pooled_mixture(path, self.model, self.mixture_record, **state)
 
     def _resume(self, path: Path) -> None:
-        model, checkpoint = load_checkpoint(path, map_location=str(self.device))
+        model, checkpoint = load_model(path, map_location=str(self.device))
         self.model.load_state_dict(model.state_dict())
         self.optimizer.load_state_dict(checkpoint["optimizer"])
         self.scheduler.load_state_dict(checkpoint["scheduler"])
@@ -398,6 +411,9 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"error: --ranking-passes must be at least 1, got {args.ranking_passes}")
     if args.junction_bow < 0:
         raise SystemExit(f"error: --junction-bow must be a distance of 0 m or more, got {args.junction_bow}")
+    if args.init and is_mixture(args.init) and (args.trainable != "ranking_head" or args.ranking_passes < 2):
+        raise SystemExit(f"error: {args.init} is a mixture: only its pooled ranking trains, on kept inputs "
+                         "(--trainable ranking_head --ranking-passes N, N >= 2)")
     if args.ranking_passes > 1:
         if args.trainable != "ranking_head":
             raise SystemExit("error: --ranking-passes keeps the frozen network's outputs: it needs --trainable ranking_head")
