@@ -89,8 +89,9 @@ def metadata(model: MacFormer | ModeMixture, checkpoint: Path, sha256: str, reco
         "macformer.point_attributes": json.dumps(list(POINT_ATTRIBUTES)),
         "macformer.config": json.dumps(config.to_dict()),
         "macformer.weights_sha256": sha256,
-        **({"macformer.mixture": json.dumps({"merge_radius_m": model.merge_radius_m, "components": [
-            {"sources": component["sources"], "config": component["config"]} for component in recorded["components"]]})}
+        **({"macformer.mixture": json.dumps({"merge_radius_m": model.merge_radius_m, "pooled_ranking": model.pooled_ranking is not None,
+                                             "components": [{"sources": component["sources"], "config": component["config"]}
+                                                            for component in recorded["components"]]})}
            if isinstance(model, ModeMixture) else {}),
     }
 

@@ -1,4 +1,4 @@
-"""A mixture of networks' modes as one model: the reduction, the checkpoint, and the export."""
+"""A mixture of networks' modes as one model: the reduction, the checkpoint, the pooled ranking, and the export."""
 
 import json
 import subprocess
@@ -13,7 +13,7 @@ torch = pytest.importorskip("torch")
 from conftest import AV2_FIXTURE, tiny_deploy_model  # noqa: E402
 from macformer.data import AV1, cut_window, read_scenario  # noqa: E402
 from macformer.evaluation.runner import evaluation_targets  # noqa: E402
-from macformer.model.checkpoint import load_checkpoint, load_model, save_checkpoint, save_mixture  # noqa: E402
+from macformer.model.checkpoint import load_checkpoint, load_model, save_checkpoint, save_mixture, save_pooled_mixture  # noqa: E402
 from macformer.model.mixture import ModeMixture, reduce_modes  # noqa: E402
 from macformer.runtime.batching import pack_batches  # noqa: E402
 
@@ -75,8 +75,7 @@ def test_a_mixture_checkpoint_predicts_its_components_pooled(mixture_file):
     mixture, _ = load_model(mixture_file / "mixture.pt")
     assert isinstance(mixture, ModeMixture)
     kinematic, lanes, second_head = _networks()
-    batch = pack_batches(cut_window(read_scenario(AV2_FIXTURE), AV1))[0]
-    inputs = [torch.from_numpy(x)[None] for x in batch.scene_inputs().values()]
+    inputs = _scene_inputs()
     with torch.no_grad():
         got = mixture(*inputs)
         a, b, c = (network(*inputs) for network in (kinematic, lanes, second_head))
@@ -105,19 +104,54 @@ def test_a_head_of_another_network_and_a_mixture_as_a_network_are_refused(mixtur
     assert refused.returncode == 2 and "--merge-radius" in refused.stderr
 
 
-def test_a_mixture_exports_to_the_same_contract_and_matches_pytorch(mixture_file, ngsim_val_dirs):
+def _scene_inputs():
+    batch = pack_batches(cut_window(read_scenario(AV2_FIXTURE), AV1))[0]
+    return [torch.from_numpy(x)[None] for x in batch.scene_inputs().values()]
+
+
+def _with_trained_pooled_ranking(mixture: ModeMixture) -> ModeMixture:
+    """The mixture with a pooled ranking whose correction is not zero (as if trained)."""
+    torch.manual_seed(2)
+    torch.nn.init.normal_(mixture.add_pooled_ranking().correction.weight, std=1.0)
+    return mixture
+
+
+def test_a_pooled_ranking_starts_as_the_plain_mixture_and_reweights_its_pooled_modes(mixture_file):
+    """Untrained, a pooled ranking gives the plain mixture's answer; with a correction it picks and weighs the same
+    pooled modes otherwise, and hands training the pooled modes' states and ranking inputs."""
+    mixture, _ = load_model(mixture_file / "mixture.pt")
+    inputs = _scene_inputs()
+    with torch.no_grad():
+        plain = mixture(*inputs)
+        mixture.add_pooled_ranking()
+        untrained = mixture(*inputs)
+        trained = _with_trained_pooled_ranking(mixture)(*inputs)
+        pooled_ends = torch.cat([network(*inputs)["trajectories"][..., -1, :] for network, *_ in mixture.components], dim=2)
+    torch.testing.assert_close(untrained["trajectories"], plain["trajectories"])
+    torch.testing.assert_close(untrained["probabilities"], plain["probabilities"])
+    assert not torch.allclose(trained["probabilities"], plain["probabilities"], atol=1e-3)
+    k = mixture.config.num_modes
+    assert trained["local_states"].shape[2] == 2 * k and trained["ranking_inputs"]["log_weights"].shape[-1] == 2 * k
+    gaps = (trained["trajectories"][..., -1, :][:, :, :, None] - pooled_ends[:, :, None]).norm(dim=-1)  # [G, Bt, K, 2 K]
+    assert gaps.amin(dim=-1).max() < 1e-5  # every mode it keeps is one of the pooled modes
+    torch.testing.assert_close(trained["probabilities"].sum(-1), torch.ones(trained["probabilities"].shape[:2]))
+
+
+def test_a_mixture_with_a_pooled_ranking_exports_to_the_same_contract_and_matches_pytorch(mixture_file, ngsim_val_dirs):
     from macformer.evaluation.runner import load_predictor
     from macformer.export.onnx_export import export
 
-    report = export(mixture_file / "mixture.pt", mixture_file / "mixture.onnx", validate_on=[AV2_FIXTURE, ngsim_val_dirs[0]])
+    mixture, record = load_model(mixture_file / "mixture.pt")
+    save_pooled_mixture(mixture_file / "pooled.pt", _with_trained_pooled_ranking(mixture), record)
+    report = export(mixture_file / "pooled.pt", mixture_file / "pooled.onnx", validate_on=[AV2_FIXTURE, ngsim_val_dirs[0]])
     assert report.passed, report.checks
     recorded = json.loads({p.key: p.value for p in onnx.load(str(report.path)).metadata_props}["macformer.mixture"])
-    assert recorded["merge_radius_m"] == 2.0
+    assert recorded["merge_radius_m"] == 2.0 and recorded["pooled_ranking"]
     assert [len(c["sources"]) for c in recorded["components"]] == [1, 2]
     window = cut_window(read_scenario(ngsim_val_dirs[0]), AV1)
     targets = evaluation_targets(window, "scored")
     onnx_answer, torch_answer = (load_predictor(str(path)).predict(window, targets)
-                                 for path in (report.path, mixture_file / "mixture.pt"))
+                                 for path in (report.path, mixture_file / "pooled.pt"))
     for track in targets:
         np.testing.assert_allclose(onnx_answer[track].trajectories, torch_answer[track].trajectories, atol=1e-3)
         np.testing.assert_allclose(onnx_answer[track].probabilities, torch_answer[track].probabilities, atol=1e-4)

@@ -19,7 +19,7 @@ from macformer.model.dataset import (Augmentation, SampleSet, bow_junction_lanes
                                      samples_of_scenario, turning_targets)
 from macformer.runtime.contract import POINT_ATTRIBUTE_INDEX
 from macformer.runtime.geometry import latest_observed_step
-from macformer.model.checkpoint import load_checkpoint
+from macformer.model.checkpoint import load_checkpoint, load_model, save_mixture
 from macformer.model.train import CALIBRATION_STEPS, Trainer, build_parser, model_config
 from macformer.model import train as train_module
 from macformer.model.train import main as train_main
@@ -410,3 +410,35 @@ def test_ranking_passes_train_the_head_on_inputs_computed_once(tmp_path, ranking
     after = torch.load(tmp_path / "passes" / "last.pt", weights_only=True)["state_dict"]
     moved = [key for key in before if not torch.equal(before[key], after[key])]
     assert moved and all(key.startswith(("probability_head.", "mode_path_embed.")) for key in moved), moved
+
+
+def test_a_mixture_trains_its_pooled_ranking_alone_and_resumes_exactly(tmp_path, ranking_start):
+    """`--init MIXTURE.pt`: the pooled ranking trains on both networks' kept outputs and its loss goes down; the
+    networks and their heads stay exactly as they were; a run stopped and resumed ends where an unbroken one does."""
+    args, root = ranking_start
+    other = tmp_path / "other"
+    train_main(args + ["--out", str(other), "--recipe", "deploy", "--init", str(root / "paper" / "last.pt"),
+                       "--epochs", "1", "--seed", "1"])
+    save_mixture([[root / "deploy" / "last.pt"], [other / "last.pt"]], tmp_path / "mixture.pt")
+    pooled = args + ["--recipe", "deploy", "--init", str(tmp_path / "mixture.pt"), "--trainable", "ranking_head", "--epochs", "2"]
+    with pytest.raises(SystemExit, match="is a mixture: only its pooled ranking trains"):
+        train_main(pooled + ["--out", str(tmp_path / "refused"), "--cache", str(tmp_path / "unbuilt")])
+    assert not (tmp_path / "unbuilt").exists()
+
+    first_pass = 2 * (len(SampleSet.load(root / "cache" / "train")) // 4)
+    train_main(pooled + ["--ranking-passes", "3", "--out", str(tmp_path / "whole")])
+    rows = [row for row in _log(tmp_path / "whole") if "total" in row]
+    assert rows[-1]["step"] == 3 * first_pass and rows[-1]["ranking"] < rows[0]["ranking"], [r["ranking"] for r in rows]
+    trained, checkpoint = load_model(tmp_path / "whole" / "last.pt")
+    start, _ = load_model(tmp_path / "mixture.pt")
+    assert checkpoint["step"] == 3 * first_pass and trained.pooled_ranking is not None
+    assert trained.pooled_ranking.correction.weight.abs().max() > 0  # it left the plain mixture
+    networks = {k: v for k, v in trained.state_dict().items() if not k.startswith("pooled_ranking.")}
+    assert networks.keys() == start.state_dict().keys()
+    assert all(torch.equal(value, start.state_dict()[key]) for key, value in networks.items())
+
+    train_main(pooled + ["--ranking-passes", "3", "--max-steps", str(first_pass + 1), "--out", str(tmp_path / "broken")])
+    train_main(pooled + ["--ranking-passes", "3", "--resume", "--out", str(tmp_path / "broken")])
+    resumed, _ = load_model(tmp_path / "broken" / "last.pt")
+    for key, value in trained.pooled_ranking.state_dict().items():
+        torch.testing.assert_close(resumed.pooled_ranking.state_dict()[key], value)
