@@ -29,6 +29,13 @@ from macformer.model.layers import MLP, BilateralQuery, Linear, MultiScaleNode, 
 POSITION_SCALE_M = 10.0  # metres per unit of the ranking head's path inputs
 LEAD_SCALE = (10.0, 10.0, 1.0)  # units of the ranking head's lead-vehicle inputs: gap (m), speed (m/s), found
 RANKING_HEAD_MODULES = ("probability_head.", "mode_path_embed.", "lead_embed.", "mode_compare")  # parameter name prefixes
+# What MacFormer.encode computes with and depends on: two networks equal in these decode one encoding (shares_encoder).
+ENCODER_MODULES = ("time_embedding", "agent_embed", "point_embed", "topo_gate", "relative_embed", "motion_gate", "map_fuse",
+                   "agent_temporal", "agent_social", "map_social", "fusion", "mode_tokens", "mode_embedding", "token_fuse",
+                   "reference_cross", "reference_self", "direct_modes", "couple_attention", "couple_head")
+ENCODER_FIELDS = ("dim", "heads", "attention_dim", "ffn_multiplier", "num_modes", "protocol", "num_segments",
+                  "points_per_segment", "point_attributes", "msn_kernels", "dropout", "context_fusion", "relative_motions",
+                  "reference_extractor", "lead_vehicle")
 
 
 def masked_max(x: Tensor, mask: Tensor, dim: int) -> Tensor:
@@ -146,17 +153,13 @@ class MacFormer(nn.Module):
         relative, relative_valid = geometry.relative_motions(target_xy, target_valid, segment_xy, map_valid, heading)
         motion = geometry.agent_motion(agent_history, agent_valid, origin, heading, target_present)  # [G, Bt, A, h, 5]
         extra = {}
-        if self.config.anchor != "none" or self.config.ranking_head == "mode_state":
-            extra["anchors"], extra["velocity"] = geometry.kinematic_rollouts(
-                target_state, target_valid, heading, self.config.anchor_modes or ((0.0, 0.0, False),), self.config.future, TIMESTEP_S)
-            if self.config.lane_turns:
-                extra["anchors"] = geometry.with_lane_turns(extra["anchors"], map_points, map_valid, self.config.lane_changes,
-                                                           self.config.junction_turns, self.config.keep_turn_lanes,
-                                                           self.config.distinct_turn_modes, self.config.junction_keep)
         if self.config.lead_vehicle:
             extra["lead"] = geometry.lead_vehicle(motion[..., h - 1, :], agent_valid[..., h - 1])  # [G, Bt, 3]
         return {
-            **extra,  # anchors [G, Bt, 1 or K, f, 2] (the first keeps the speed), velocity [G, Bt, 2]: each target's own, in its frame
+            **self.anchor_inputs(target_state, target_valid, heading, map_points, map_valid),
+            **extra,
+            "target_state": target_state,  # [G, Bt, h, 5] packing frame
+            "target_valid": target_valid,  # [G, Bt, h]
             "origin": origin,  # [G, Bt, 2]
             "heading": heading,  # [G, Bt]
             "context_agents": geometry.context_agents(agent_origin, present, origin),  # [G, Bt, A]
@@ -168,6 +171,21 @@ class MacFormer(nn.Module):
             "relative_motion": relative,  # [G, Bt, M, h, 3]
             "relative_valid": relative_valid,  # [G, Bt, M, h]
         }
+
+    def anchor_inputs(self, target_state: Tensor, target_valid: Tensor, heading: Tensor, map_points: Tensor,
+                      map_valid: Tensor) -> dict:
+        """Each target's own rollouts, in its frame: anchors [G, Bt, 1 or K, f, 2] (the first keeps the speed) and
+        velocity [G, Bt, 2]; none for the paper's decoder and head. The only inputs that depend on the decoder's
+        config (anchor and lane switches), so a network with other anchors can decode another's encoding."""
+        cfg = self.config
+        if cfg.anchor == "none" and cfg.ranking_head != "mode_state":
+            return {}
+        anchors, velocity = geometry.kinematic_rollouts(target_state, target_valid, heading, cfg.anchor_modes or ((0.0, 0.0, False),),
+                                                        cfg.future, TIMESTEP_S)
+        if cfg.lane_turns:
+            anchors = geometry.with_lane_turns(anchors, map_points, map_valid, cfg.lane_changes, cfg.junction_turns,
+                                               cfg.keep_turn_lanes, cfg.distinct_turn_modes, cfg.junction_keep)
+        return {"anchors": anchors, "velocity": velocity}
 
     # --- network (time-major after the temporal layers: [N, T, L, D]) ----------------
 
@@ -276,21 +294,18 @@ class MacFormer(nn.Module):
             scores = scores + self.mode_compare_out(compared)[..., 0]
         return scores
 
-    def forward(
+    def encode(
         self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor, target_slots: Tensor | None = None
     ) -> dict:
-        """agent_history [G, A, h, 5], agent_valid [G, A, h], lane_points [G, S, P, 15], lane_valid [G, S, P].
-
-        target_slots [G, Bt] (default: every slot, joint prediction). Returns trajectories
-        [G, Bt, K, f, 2] (packing frame) and probabilities [G, Bt, K], plus what the MTOS
-        losses need.
-        """
+        """The inputs of forward -> everything the decoder reads that does not depend on the anchors: the targets'
+        geometry, their encoded features, the coupled motion R and the references F_psi. A network whose encoder
+        layers and encoder config are another's (ENCODER_MODULES, ENCODER_FIELDS) decodes this encoding as its own."""
         cfg = self.config
         g, a, h = agent_valid.shape
         if target_slots is None:
             target_slots = torch.arange(a, device=agent_valid.device)[None].expand(g, a)
         bt = target_slots.shape[1]
-        n, f, k = g * bt, cfg.future, cfg.num_modes
+        n, f = g * bt, cfg.future
         geo = self.coupled_inputs(agent_history, agent_valid, lane_points, lane_valid, target_slots)
         m, p = geo["map_valid"].shape[2:]
 
@@ -307,10 +322,26 @@ class MacFormer(nn.Module):
         own = target_slots.reshape(n)  # each target's own slot among its context agents
         target = torch.gather(agents, 2, own[:, None, None, None].expand(-1, agents.shape[1], 1, cfg.dim))[:, :, 0]  # [N, T, D]
 
-        # MTOS: coupled motion R and motion capture J on the future timestamps.
+        # MTOS: coupled motion R on the future timestamps (motion capture J, an anchor's correction, is decoded).
         future_mask = segment_mask[:, None, :].expand(n, f, m)  # [N, f, M]
         coupled = self.couple_attention(segments[:, h:].reshape(n * f, m, -1), key_mask=future_mask.reshape(n * f, m))
-        coupled_motion = self.couple_head(coupled.reshape(n, f, m, -1))  # R [N, f, M, 3]
+        return {
+            "geometry": geo,
+            "target_slots": target_slots,  # [G, Bt]
+            "target": target,  # [N, T, D]
+            "future_mask": future_mask,  # [N, f, M]
+            "coupled_motion": self.couple_head(coupled.reshape(n, f, m, -1)),  # R [N, f, M, 3]
+            "refs": self.references(segments, segment_mask, target),  # F_psi [N, T, K, D]
+        }
+
+    def decode(self, encoded: dict) -> dict:
+        """encode's output (its geometry's anchors this network's own) -> forward's outputs."""
+        cfg = self.config
+        geo, target_slots, target, future_mask = encoded["geometry"], encoded["target_slots"], encoded["target"], encoded["future_mask"]
+        coupled_motion, refs = encoded["coupled_motion"], encoded["refs"]
+        g, bt = target_slots.shape
+        n, f, k, m = g * bt, cfg.future, cfg.num_modes, future_mask.shape[-1]
+        h = geo["target_valid"].shape[-1]
         motion_capture = self.capture_head(target[:, h:])  # J [N, f, 2]
         if cfg.anchor != "none":  # J, too, is a correction to the first anchor (constant velocity, or keep speed and turn rate)
             motion_capture = motion_capture + geo["anchors"][:, :, 0].reshape(n, f, 2)
@@ -318,7 +349,6 @@ class MacFormer(nn.Module):
         z_pooled = masked_max(z, future_mask, dim=2)  # Pool(Z) [N, f, D]
 
         # Primary task: map-conditioned regression guided by the references.
-        refs = self.references(segments, segment_mask, target)  # F_psi [N, T, K, D]
         decoder_input = self.decoder_in.of_concat(refs[:, h:], z_pooled[:, :, None])  # [N, f, K, D]
         hidden, _ = self.decoder_lstm(decoder_input.transpose(1, 2).reshape(n * k, f, -1))  # over the f steps
         steps = self.decoder_out(hidden).float().reshape(g, bt, k, f, 5)  # fp32 even under bf16 autocast: summed below
@@ -350,6 +380,29 @@ class MacFormer(nn.Module):
             "geometry": geo,
             "ranking_inputs": ranking_inputs,  # what the ranking head reads (MacFormer.ranking_inputs)
         }
+
+    def reanchored(self, encoded: dict) -> dict:
+        """Another network's encoding (shares_encoder) with this network's anchors in its geometry, ready to decode."""
+        geo = encoded["geometry"]
+        anchors = self.anchor_inputs(geo["target_state"], geo["target_valid"], geo["heading"], geo["map_points"], geo["map_valid"])
+        return {**encoded, "geometry": {**geo, **anchors}}
+
+    def shares_encoder(self, other: "MacFormer") -> bool:
+        """Whether this network's encoding is other's: the same encoder config and the very same encoder layers
+        (as checkpoint.share_equal_weights makes them where the weights are equal)."""
+        same_config = all(getattr(self.config, name) == getattr(other.config, name) for name in ENCODER_FIELDS)
+        return same_config and all(getattr(self, name, None) is getattr(other, name, None) for name in ENCODER_MODULES)
+
+    def forward(
+        self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor, target_slots: Tensor | None = None
+    ) -> dict:
+        """agent_history [G, A, h, 5], agent_valid [G, A, h], lane_points [G, S, P, 15], lane_valid [G, S, P].
+
+        target_slots [G, Bt] (default: every slot, joint prediction). Returns trajectories
+        [G, Bt, K, f, 2] (packing frame) and probabilities [G, Bt, K], plus what the MTOS
+        losses need.
+        """
+        return self.decode(self.encode(agent_history, agent_valid, lane_points, lane_valid, target_slots))
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -96,9 +96,14 @@ class ModeMixture(nn.Module):
         self.config = components[0][0].config  # the contract's fields (protocol, K) are every component's
         self.merge_radius_m = merge_radius_m
         self.pooled_ranking: PooledRanking | None = None
-        for network, *_ in components[1:]:
+        networks = [network for network, *_ in components]
+        for network in networks[1:]:
             if (network.config.num_modes, network.config.proto) != (self.config.num_modes, self.config.proto):
                 raise ValueError("mixture components must predict the same number of modes on the same protocol")
+        # The component whose encoding each decodes: the first with the same encoder (often all of them, e.g. networks
+        # that differ only in their anchors and heads), so a shared encoder runs once.
+        self.encoder_sources = tuple(next(j for j in range(c + 1) if network.shares_encoder(networks[j]))
+                                     for c, network in enumerate(networks))
 
     def add_pooled_ranking(self) -> PooledRanking:
         """A fresh pooled ranking (the plain mixture until trained); the components' heads must read mode features."""
@@ -124,9 +129,14 @@ class ModeMixture(nn.Module):
         """MacFormer's inputs; returns trajectories [G, Bt, K, f, 2] (packing frame) and probabilities [G, Bt, K];
         with a pooled ranking also what training it needs: the pooled modes' local_states [G, Bt, C K, f, 5], the
         ranking_inputs, target_slots and the (first component's, the same for all) target frames."""
-        trajectories, weights, outputs = [], [], []
-        for network, *heads in self.components:
-            out = network(agent_history, agent_valid, lane_points, lane_valid, target_slots)
+        trajectories, weights, outputs, encodings = [], [], [], {}
+        for c, (network, *heads) in enumerate(self.components):
+            source = self.encoder_sources[c]
+            if source == c:
+                encodings[c] = network.encode(agent_history, agent_valid, lane_points, lane_valid, target_slots)
+                out = network.decode(encodings[c])
+            else:  # the same encoder's answer, decoded from this network's own anchors
+                out = network.decode(network.reanchored(encodings[source]))
             probabilities = out["probabilities"]  # [G, Bt, K]
             for head in heads:  # the same modes ranked by another head of this network
                 logits = head.score_modes(**out["ranking_inputs"])  # [N, K]

@@ -90,6 +90,32 @@ def test_a_mixture_checkpoint_predicts_its_components_pooled(mixture_file):
     assert not torch.allclose(got["probabilities"], a["probabilities"])  # not one component's answer
 
 
+def test_networks_with_one_encoder_run_it_once_and_answer_as_if_run_apart(mixture_file, monkeypatch):
+    """The fixture's networks differ in their anchors and heads only: the loaded mixture encodes once and decodes
+    twice, with the answer of each network run on its own; a network with other encoder weights runs its own."""
+    from macformer.model.macformer import MacFormer
+
+    mixture, _ = load_model(mixture_file / "mixture.pt")
+    assert mixture.encoder_sources == (0, 0)
+    encodings = []
+    original_encode = MacFormer.encode
+    monkeypatch.setattr(MacFormer, "encode", lambda self, *a, **k: encodings.append(self) or original_encode(self, *a, **k))
+    inputs = _scene_inputs()
+    with torch.no_grad():
+        shared = mixture(*inputs)
+        assert len(encodings) == 1
+        mixture.encoder_sources = (0, 1)  # as if the encoders differed: each network runs its own
+        apart = mixture(*inputs)
+    assert len(encodings) == 2 + 1
+    torch.testing.assert_close(shared["trajectories"], apart["trajectories"], rtol=0, atol=0)
+    torch.testing.assert_close(shared["probabilities"], apart["probabilities"], rtol=0, atol=0)
+
+    kinematic, lanes, _ = _networks()
+    with torch.no_grad():
+        lanes.agent_social.norm1.bias.add_(0.1)  # one encoder weight differs
+    assert ModeMixture([[kinematic], [lanes]]).encoder_sources == (0, 1)
+
+
 def test_a_head_of_another_network_and_a_mixture_as_a_network_are_refused(mixture_file, tmp_path):
     with pytest.raises(ValueError, match="kinematic.pt: not a ranking head of .*lanes.pt"):
         save_mixture([[mixture_file / "lanes.pt", mixture_file / "kinematic.pt"], [mixture_file / "kinematic.pt"]], tmp_path / "m.pt")
