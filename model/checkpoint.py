@@ -77,6 +77,8 @@ def is_mixture(path: str | Path) -> bool:
 def save_pooled_mixture(path: str | Path, mixture: ModeMixture, record: dict, **extra) -> None:
     """Write a mixture read from the checkpoint dict `record` with its pooled ranking's weights, plus `extra`
     (what `macformer train` keeps to resume); the components are stored as `record` stores them."""
+    if mixture.pooled_ranking is None:
+        raise ValueError("this mixture has no pooled ranking to save; `macformer mix` writes a plain one")
     torch.save({"format": MIXTURE_FORMAT, "components": record["components"], "merge_radius_m": record["merge_radius_m"],
                 "pooled_ranking": mixture.pooled_ranking.state_dict(), **extra}, path)
 
@@ -179,6 +181,11 @@ def average_checkpoints(sources: list[str | Path], target: str | Path, **extra) 
 
 
 def release_checkpoint(source: str | Path, target: str | Path, **extra) -> None:
-    """Copy only the config and weights of a training checkpoint (no optimizer state), plus `extra`."""
-    model, checkpoint = load_checkpoint(source)
-    save_checkpoint(target, model, step=checkpoint.get("step"), best_validation_minFDE=checkpoint.get("best"), **extra)
+    """Copy only the config and weights of a training checkpoint (no optimizer state), plus `extra`; of a mixture's
+    pooled-ranking run, the mixture with its pooled ranking."""
+    model, checkpoint = load_model(source)
+    kept = dict(step=checkpoint.get("step"), best_validation_minFDE=checkpoint.get("best"), **extra)
+    if isinstance(model, ModeMixture):
+        save_pooled_mixture(target, model, checkpoint, **kept)
+    else:
+        save_checkpoint(target, model, **kept)

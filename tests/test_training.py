@@ -19,7 +19,7 @@ from macformer.model.dataset import (Augmentation, SampleSet, bow_junction_lanes
                                      samples_of_scenario, turning_targets)
 from macformer.runtime.contract import POINT_ATTRIBUTE_INDEX
 from macformer.runtime.geometry import latest_observed_step
-from macformer.model.checkpoint import load_checkpoint, load_model, save_mixture
+from macformer.model.checkpoint import load_checkpoint, load_model, release_checkpoint, save_mixture
 from macformer.model.train import CALIBRATION_STEPS, Trainer, build_parser, model_config
 from macformer.model import train as train_module
 from macformer.model.train import main as train_main
@@ -436,6 +436,10 @@ def test_a_mixture_trains_its_pooled_ranking_alone_and_resumes_exactly(tmp_path,
     networks = {k: v for k, v in trained.state_dict().items() if not k.startswith("pooled_ranking.")}
     assert networks.keys() == start.state_dict().keys()
     assert all(torch.equal(value, start.state_dict()[key]) for key, value in networks.items())
+    release_checkpoint(tmp_path / "whole" / "last.pt", tmp_path / "released.pt")  # no optimizer state, the same model
+    released, kept = load_model(tmp_path / "released.pt")
+    assert "optimizer" not in kept and kept["step"] == 3 * first_pass
+    assert all(torch.equal(value, trained.state_dict()[key]) for key, value in released.state_dict().items())
 
     train_main(pooled + ["--ranking-passes", "3", "--max-steps", str(first_pass + 1), "--out", str(tmp_path / "broken")])
     train_main(pooled + ["--ranking-passes", "3", "--resume", "--out", str(tmp_path / "broken")])
