@@ -36,7 +36,8 @@ from macformer.model.macformer import MacFormer
 from macformer.model.train import _predict_targets, _to_tensors
 
 RESULTS = Path(__file__).resolve().parent / "results"
-DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "model" / "checkpoints" / "macformer-s-av1.pt"
+# The shipped mixture's kinematic network (its component 0): the probe measures one network's training losses.
+DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "model" / "checkpoints" / "macformer-s-av1-kinematic.pt"
 # Parameter groups by the first part of a parameter's name.
 GROUPS = {
     "shared": ("time_embedding", "agent_embed", "point_embed", "topo_gate", "relative_embed", "motion_gate", "map_fuse",

@@ -14,7 +14,7 @@ git ignores `.oneshot`: carry it. There, from the repository root, in one run of
 
     python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tmp/site .oneshot/wheels/*.whl . \\
       && PYTHONPATH=/tmp/site python3 -m macformer.model.oneshot run --bundle .oneshot --minutes 8 --out $OUT -- \\
-         --repeat 8 1 1 --targets scored --preset S --recipe deploy --init model/checkpoints/macformer-s-av1.pt ...
+         --repeat 8 1 1 --targets scored --preset S --recipe deploy --init model/checkpoints/macformer-s-av1-kinematic.pt ...
 
 `run` unpacks the bundle, builds the caches on every core, then trains with `--device cuda
 --precision bf16 --time-budget` set to what is left of --minutes (less a reserve for loading the

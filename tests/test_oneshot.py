@@ -86,4 +86,4 @@ def test_the_readme_commands_parse():
     parsed = oneshot.build_parser().parse_args(run_words)
     assert parsed.command == "run" and parsed.train[0] == "--"
     train = train_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", *parsed.train[1:]])
-    assert train.recipe == "deploy" and train.init == "model/checkpoints/macformer-s-av1.pt"
+    assert train.recipe == "deploy" and train.init == "model/checkpoints/macformer-s-av1-kinematic.pt"

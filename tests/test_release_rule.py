@@ -12,9 +12,10 @@ from macformer.benchmarks.release_rule import RESULTS, decide, goal_rule, trajec
 RELEASE_7860D2D = "accuracy_deploy_v6.json"  # the release (git 7860d2d) the candidates of sessions 15-21 were decided against
 RELEASE_FFB3E2D = "accuracy_deploy_v7.json"  # the release (git ffb3e2d) the candidates of sessions 22-27 were decided against
 RELEASE_STAY = "accuracy_deploy_v8.json"  # the release of session 27 (ffb3e2d's weights with the stay mode), sessions 28-29
-# The release of session 29 (the interpolation of RELEASE_STAY with r27/r28); the session that replaces it keeps
-# this file under a versioned name (as accuracy_deploy_v8.json) and points here.
-RELEASE_WISE = "accuracy.json"
+RELEASE_WISE = "accuracy_deploy_v9.json"  # the release of session 29 (RELEASE_STAY interpolated with r27/r28), sessions 29-43
+# The release of session 43 (the mixture P2); the session that replaces it keeps this file under a versioned name (as
+# accuracy_deploy_v9.json) and points here.
+RELEASE_POOLED = "accuracy.json"
 
 
 def _report(name: str) -> dict:
@@ -661,3 +662,18 @@ def test_session_42_the_mixtures_of_this_release_and_the_bowed_heads_lose_only_s
     assert all(rows[key]["model"]["minFDE6"] < release[key]["model"]["minFDE6"] for key in rows if key != "sumo")
     assert release_rule.issue_goals(rows)["sumo minFDE6 <= 0.8 x lane"]
 
+
+
+def test_session_43_both_seeds_of_the_pooled_ranking_pass_the_goal_rule_and_p2_ships():
+    """M1320's 12 pooled modes re-weighted by a pooled ranking trained alone, seeds 11 and 12: both pass the goal rule
+    (the card's condition), every goal these files measure is met, and the lower mean, P2, ships with its figures."""
+    pick, verdicts = _decide(("pooled_P1", "pooled_P2"), RELEASE_WISE)
+    assert pick == "pooled_P2"
+    goal = verdicts["goal rule (session 14)"]
+    assert not _failed(goal["pooled_P1"][0]) and not _failed(goal["pooled_P2"][0])
+    assert abs(goal["pooled_P1"][1] - 0.9874) < 5e-5 and abs(goal["pooled_P2"][1] - 0.9830) < 5e-5
+    for name, sumo_hits in (("pooled_P1", 75), ("pooled_P2", 70)):
+        rows = release_rule.model_rows(_report(f"accuracy_candidate_{name}.json"))
+        assert all(release_rule.issue_goals(rows).values()), name  # SUMO's best-of-six goal too, which v9 missed
+        assert round(rows["sumo"]["model"]["top1-hit"] * 200) == sumo_hits
+    _assert_same_results(RELEASE_POOLED, "accuracy_candidate_pooled_P2.json")  # the shipped checkpoint measured again

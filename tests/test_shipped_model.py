@@ -51,9 +51,9 @@ def test_bundled_onnx_is_the_export_of_the_bundled_checkpoint():
     import onnx
 
     from macformer.runtime.predictor import weights_sha256
-    from macformer.model.checkpoint import load_checkpoint
+    from macformer.model.checkpoint import load_model
 
-    model, _ = load_checkpoint(CHECKPOINT)
+    model, _ = load_model(CHECKPOINT)  # a network or a mixture of them
     names = {t.name: onnx.numpy_helper.to_array(t) for t in onnx.load(str(BUNDLED_MODEL)).graph.initializer}
     state = {f"model.{k}": v for k, v in model.state_dict().items()}  # the export wraps the model as `model`
     shared = [k for k in state if k in names]
