@@ -153,7 +153,7 @@ class ModeMixture(nn.Module):
             local = torch.cat([out["local_states"] for out in outputs], dim=2)  # [G, Bt, C K, f, 5]
             ranking_inputs = {
                 "log_weights": torch.log(pooled_weights.clamp(min=1e-12)),
-                "paths": local[..., [f // 2 - 1, f - 1], :2].flatten(-2).flatten(0, 1),  # [N, C K, 4] mid and end points
+                "paths": torch.cat([out["ranking_inputs"]["path"][..., :4] for out in outputs], dim=1),  # [N, C K, 4] mid, end
                 **{f"features_{c}": network.mode_features(**out["ranking_inputs"])
                    for c, ((network, *_), out) in enumerate(zip(self.components, outputs))},
             }
