@@ -10,6 +10,7 @@ WORKDIR /src
 # Dependencies first, pinned: this layer is rebuilt only when requirements/serve.txt changes.
 COPY requirements/serve.txt requirements/serve.txt
 RUN pip install --no-cache-dir -r requirements/serve.txt
+# The package's code and the ONNX model only (.dockerignore keeps checkpoints, results, tests and docs out).
 COPY pyproject.toml README.md ./
 COPY macformer macformer
 COPY runtime runtime

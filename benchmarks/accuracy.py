@@ -17,17 +17,20 @@ import json
 from pathlib import Path
 
 from macformer import shared_data_dir
+from macformer.benchmarks.reports import RESULTS_DIR
 from macformer.data import AV1
 from macformer.evaluation.baselines import BASELINES
 from macformer.evaluation.runner import evaluate, format_motion_table, format_table, load_predictor, scenario_paths
 
-RESULTS = Path(__file__).resolve().parent / "results"
 SHARED = shared_data_dir()
 
 
 def evaluate_sets(predictors: list, sumo_val: str | None, sumo_limit: int | None) -> dict:
     """Every predictor on the real sets (focal and scored agents) and, if given, a SUMO val set; one table each."""
-    lankershim, us101 = scenario_paths([SHARED / "ngsim" / "val"]), scenario_paths([SHARED / "ngsim" / "train"], split="us101-heldout")
+    lankershim, us101 = (
+        scenario_paths([SHARED / "ngsim" / "val"]),
+        scenario_paths([SHARED / "ngsim" / "train"], split="us101-heldout"),
+    )
     sets = {
         "NGSIM Lankershim val (real), focal agents": (lankershim, "focal"),
         "NGSIM Lankershim val (real), scored agents": (lankershim, "scored"),
@@ -50,7 +53,7 @@ def main() -> None:
     parser.add_argument("--model", required=True)
     parser.add_argument("--sumo-val", help="a SUMO validation set from unseen seeds (macformer generate --seed 2)")
     parser.add_argument("--sumo-limit", type=int, default=None)
-    parser.add_argument("--json", default=str(RESULTS / "accuracy.json"))
+    parser.add_argument("--json", default=str(RESULTS_DIR / "accuracy.json"))
     args = parser.parse_args()
     predictors = [load_predictor(args.model)] + [cls() for cls in BASELINES.values()]
     report = {"model": args.model, "protocol": AV1.name, "sets": evaluate_sets(predictors, args.sumo_val, args.sumo_limit)}

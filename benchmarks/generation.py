@@ -14,11 +14,9 @@ import os
 import tempfile
 from pathlib import Path
 
-from macformer.benchmarks import environment
+from macformer.benchmarks.reports import RESULTS_DIR, environment
 from macformer.data import get_protocol
 from macformer.sim.generate import generate
-
-RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def main() -> None:
@@ -27,7 +25,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--protocol", choices=("av1", "av2"), default="av1")
     parser.add_argument("--seed", type=int, default=2026)
-    parser.add_argument("--json", default=str(RESULTS / "generation.json"))
+    parser.add_argument("--json", default=str(RESULTS_DIR / "generation.json"))
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as out:
         summary = generate(Path(out), args.scenarios, args.seed, get_protocol(args.protocol), workers=args.workers)
@@ -35,7 +33,7 @@ def main() -> None:
     summary |= {
         "bytes_per_scenario": size / summary["scenarios"],
         "workers": args.workers,
-        **environment("generation"),
+        **environment("macformer.benchmarks.generation"),
     }
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")

@@ -36,13 +36,12 @@ import torch
 from macformer import shared_data_dir
 from macformer.benchmarks import time_call
 from macformer.benchmarks.latency import SHIPPED, benchmark_checkpoint
+from macformer.benchmarks.reports import RESULTS_DIR
 from macformer.data import cut_window, get_protocol, read_scenario
 from macformer.export.onnx_export import GraphModule, export
 from macformer.export.variants import convert_fp16
 from macformer.model.checkpoint import load_checkpoint
-from macformer.runtime.batching import pack_batches
-
-RESULTS = Path(__file__).resolve().parent / "results"
+from macformer.runtime.packing import pack_batches
 
 
 def onnxruntime_engines(onnx_path: Path, fp16_path: Path, cache: Path) -> dict:
@@ -98,8 +97,9 @@ def measure_preset(name: str, protocol: str, batch, workdir: Path, runs: int, de
     for engine, fp16 in (("torch_cuda_fp32", False), ("torch_cuda_fp16", True)):
         engines[engine] = _guarded(lambda fp16=fp16: measure_torch(graph, inputs, reference, runs, fp16), deadline)
     for engine, (path, providers) in onnxruntime_engines(onnx_path, fp16_path, workdir / "trt-cache").items():
-        engines[engine] = _guarded(lambda path=path, providers=providers: measure_onnxruntime(path, providers, inputs, reference, runs),
-                                   deadline)
+        engines[engine] = _guarded(
+            lambda path=path, providers=providers: measure_onnxruntime(path, providers, inputs, reference, runs), deadline
+        )
     return {"weights": "shipped" if checkpoint == SHIPPED else "random", "engines": engines}
 
 
@@ -114,7 +114,11 @@ def _guarded(measure, deadline: float) -> dict:
 
 
 def device_name() -> str:
-    return torch.cuda.get_device_name(0) if torch.cuda.is_available() else f"no CUDA device ({platform.processor() or platform.machine()})"
+    return (
+        torch.cuda.get_device_name(0)
+        if torch.cuda.is_available()
+        else f"no CUDA device ({platform.processor() or platform.machine()})"
+    )
 
 
 def main() -> None:
@@ -123,19 +127,32 @@ def main() -> None:
     parser.add_argument("--protocol", choices=("av1", "av2"), default="av1")
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--budget-s", type=float, default=420.0, help="start no new engine after this many seconds")
-    parser.add_argument("--json", default=str(RESULTS / "gpu.json"))
+    parser.add_argument("--json", default=str(RESULTS_DIR / "gpu.json"))
     args = parser.parse_args()
     deadline = time.monotonic() + args.budget_s
     scene = read_scenario(shared_data_dir() / "av2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151")
     batch = pack_batches(cut_window(scene, get_protocol(args.protocol)))[0]
-    report = {"device": device_name(), "onnxruntime": ort.__version__, "onnxruntime_providers": ort.get_available_providers(),
-              "torch": torch.__version__, "runs": args.runs, "batch_agents": 32, "protocol": args.protocol, "models": {},
-              "command": "python -m macformer.benchmarks.gpu " + " ".join(sys.argv[1:])}
+    report = {
+        "device": device_name(),
+        "onnxruntime": ort.__version__,
+        "onnxruntime_providers": ort.get_available_providers(),
+        "torch": torch.__version__,
+        "runs": args.runs,
+        "batch_agents": 32,
+        "protocol": args.protocol,
+        "models": {},
+        "command": "python -m macformer.benchmarks.gpu " + " ".join(sys.argv[1:]),
+    }
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.presets:
-            report["models"][f"{name}-{args.protocol}"] = result = measure_preset(name, args.protocol, batch, Path(tmp), args.runs, deadline)
+            report["models"][f"{name}-{args.protocol}"] = result = measure_preset(
+                name, args.protocol, batch, Path(tmp), args.runs, deadline
+            )
             for engine, value in result["engines"].items():
-                print(f"{name}-{args.protocol} {engine:28s} " + (f"p50 {value['p50_ms']:8.2f} ms" if value["status"] == "ok" else value["status"]))
+                print(
+                    f"{name}-{args.protocol} {engine:28s} "
+                    + (f"p50 {value['p50_ms']:8.2f} ms" if value["status"] == "ok" else value["status"])
+                )
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
 

@@ -29,35 +29,47 @@ import torch
 from onnx import helper
 
 from macformer import shared_data_dir
-from macformer.benchmarks import SCENES, environment, time_call
+from macformer.benchmarks import SCENES, time_call
+from macformer.benchmarks.reports import RESULTS_DIR, environment
 from macformer.data import cut_window, get_protocol, read_scenario
 from macformer.export.onnx_export import GraphModule, export
 from macformer.export.variants import quantize_int8
 from macformer.model.checkpoint import load_model, save_checkpoint
 from macformer.model.config import preset
 from macformer.model.macformer import MacFormer, count_parameters
-from macformer.runtime.batching import PackedBatch, pack_batches
+from macformer.runtime.packing import PackedBatch, pack_batches
 from macformer.runtime.predictor import Predictor
 
-RESULTS = Path(__file__).resolve().parent / "results"
 SHIPPED = Path(__file__).resolve().parents[1] / "model" / "checkpoints" / "macformer-s-av1.pt"
 GEMM_SIZE = 2048
+
+
 def gemm_peak(threads: int) -> dict:
     """GFLOP/s of a large fp32 MatMul in numpy (BLAS) and in onnxruntime, on `threads` threads."""
     n = GEMM_SIZE
     a, b = np.random.default_rng(0).standard_normal((2, n, n), dtype=np.float32)
     flops = 2 * n**3
     numpy_s = time_call(lambda: a @ b, 5)["p50_ms"] / 1e3
-    graph = helper.make_graph([helper.make_node("MatMul", ["a", "b"], ["c"])], "gemm",
-                              [helper.make_tensor_value_info(x, onnx.TensorProto.FLOAT, [n, n]) for x in "ab"],
-                              [helper.make_tensor_value_info("c", onnx.TensorProto.FLOAT, [n, n])])
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["a", "b"], ["c"])],
+        "gemm",
+        [helper.make_tensor_value_info(x, onnx.TensorProto.FLOAT, [n, n]) for x in "ab"],
+        [helper.make_tensor_value_info("c", onnx.TensorProto.FLOAT, [n, n])],
+    )
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
-    session = ort.InferenceSession(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]).SerializeToString(), options,
-                                   providers=["CPUExecutionProvider"])
+    session = ort.InferenceSession(
+        helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]).SerializeToString(),
+        options,
+        providers=["CPUExecutionProvider"],
+    )
     ort_s = time_call(lambda: session.run(None, {"a": a, "b": b}), 5)["p50_ms"] / 1e3
-    return {"size": n, "numpy_gflops": flops / numpy_s / 1e9, "onnxruntime_gflops": flops / ort_s / 1e9,
-            "peak_gflops": max(flops / numpy_s, flops / ort_s) / 1e9}
+    return {
+        "size": n,
+        "numpy_gflops": flops / numpy_s / 1e9,
+        "onnxruntime_gflops": flops / ort_s / 1e9,
+        "peak_gflops": max(flops / numpy_s, flops / ort_s) / 1e9,
+    }
 
 
 def graph_flops(graph: torch.nn.Module, inputs: tuple) -> int:
@@ -75,8 +87,11 @@ def scene_size(model: MacFormer, batch: PackedBatch) -> dict:
     targets = torch.from_numpy(np.flatnonzero(batch.is_target))[None]
     with torch.no_grad():
         segments = model.coupled_inputs(*tensors, targets)["map_valid"].shape[2]
-    return {"occupied_agent_slots": int(batch.agent_valid.any(-1).sum()), "targets": int(batch.is_target.sum()),
-            "segment_slots_used": segments}
+    return {
+        "occupied_agent_slots": int(batch.agent_valid.any(-1).sum()),
+        "targets": int(batch.is_target.sum()),
+        "segment_slots_used": segments,
+    }
 
 
 def measure_model(checkpoint: Path, workdir: Path, batches: dict, runs: int, threads: int, label: str) -> dict:
@@ -87,8 +102,11 @@ def measure_model(checkpoint: Path, workdir: Path, batches: dict, runs: int, thr
     graph = GraphModule(model).eval()
     torch.set_num_threads(threads)
     best = f"onnxruntime_{threads}_threads"
-    predictors = {"onnxruntime_1_thread": Predictor(onnx_path, threads=1, warmup=1), best: Predictor(onnx_path, threads=threads, warmup=1),
-                  f"int8_{threads}_threads": Predictor(int8_path, threads=threads, warmup=1)}
+    predictors = {
+        "onnxruntime_1_thread": Predictor(onnx_path, threads=1, warmup=1),
+        best: Predictor(onnx_path, threads=threads, warmup=1),
+        f"int8_{threads}_threads": Predictor(int8_path, threads=threads, warmup=1),
+    }
     scenes = {}
     for scene, batch in batches.items():
         inputs = batch.graph_inputs()
@@ -102,12 +120,20 @@ def measure_model(checkpoint: Path, workdir: Path, batches: dict, runs: int, thr
         for name, predictor in predictors.items():
             engines[name] = time_call(lambda predictor=predictor, inputs=inputs: predictor.run_inputs(inputs), runs)
         flops = graph_flops(graph, tensors)
-        scenes[scene] = {**scene_size(model, batch), "engines": engines, "graph_gflop": flops / 1e9,
-                         "onnxruntime_gflops": flops / (engines[best]["p50_ms"] / 1e3) / 1e9,
-                         "ratio_onnxruntime_over_torch_p50": engines[best]["p50_ms"] / engines["torch_eager"]["p50_ms"],
-                         "ratio_int8_over_fp32_p50": engines[f"int8_{threads}_threads"]["p50_ms"] / engines[best]["p50_ms"]}
-    return {"parameters": count_parameters(model), "weights": "shipped" if checkpoint == SHIPPED else "random",
-            "onnx_mb": onnx_path.stat().st_size / 1e6, "scenes": scenes}
+        scenes[scene] = {
+            **scene_size(model, batch),
+            "engines": engines,
+            "graph_gflop": flops / 1e9,
+            "onnxruntime_gflops": flops / (engines[best]["p50_ms"] / 1e3) / 1e9,
+            "ratio_onnxruntime_over_torch_p50": engines[best]["p50_ms"] / engines["torch_eager"]["p50_ms"],
+            "ratio_int8_over_fp32_p50": engines[f"int8_{threads}_threads"]["p50_ms"] / engines[best]["p50_ms"],
+        }
+    return {
+        "parameters": count_parameters(model),
+        "weights": "shipped" if checkpoint == SHIPPED else "random",
+        "onnx_mb": onnx_path.stat().st_size / 1e6,
+        "scenes": scenes,
+    }
 
 
 def benchmark_checkpoint(name: str, protocol: str, workdir: Path, **changes) -> Path:
@@ -126,25 +152,40 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--ablation", action="store_true", help="also bilateral query vs stack attention (S, first protocol)")
-    parser.add_argument("--json", default=str(RESULTS / "latency.json"))
+    parser.add_argument("--json", default=str(RESULTS_DIR / "latency.json"))
     args = parser.parse_args()
     scenes = {name: read_scenario(path) for name, path in SCENES.items()}
-    report = {"gemm": gemm_peak(args.threads), "models": {}, "threads": args.threads, "runs": args.runs,
-              "scenes": {name: str(path.relative_to(shared_data_dir())) for name, path in SCENES.items()}, **environment("latency")}
+    report = {
+        "gemm": gemm_peak(args.threads),
+        "models": {},
+        "threads": args.threads,
+        "runs": args.runs,
+        "scenes": {name: str(path.relative_to(shared_data_dir())) for name, path in SCENES.items()},
+        **environment("macformer.benchmarks.latency"),
+    }
     print(f"GEMM peak: {report['gemm']['peak_gflops']:.1f} GFLOP/s")
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(tmp)
         jobs = [(name, protocol, {}) for name in args.presets for protocol in args.protocols]
         if args.ablation:
-            jobs += [("S", args.protocols[0], {"context_fusion": "stack"}), ("S", args.protocols[0], {"context_fusion": "bilateral"})]
+            jobs += [
+                ("S", args.protocols[0], {"context_fusion": "stack"}),
+                ("S", args.protocols[0], {"context_fusion": "bilateral"}),
+            ]
         for name, protocol, changes in jobs:
             label = f"{name}-{protocol}" + "".join(f"-{v}" for v in changes.values())
             batches = {scene: pack_batches(cut_window(scenario, get_protocol(protocol)))[0] for scene, scenario in scenes.items()}
-            result = measure_model(benchmark_checkpoint(name, protocol, workdir, **changes), workdir, batches, args.runs, args.threads, label)
+            result = measure_model(
+                benchmark_checkpoint(name, protocol, workdir, **changes), workdir, batches, args.runs, args.threads, label
+            )
             for scene, row in result["scenes"].items():
                 row["share_of_gemm_peak"] = row["onnxruntime_gflops"] / report["gemm"]["peak_gflops"]
-                print(label, scene, json.dumps({k: v for k, v in row.items() if k != "engines"}),
-                      {k: round(v["p50_ms"], 1) for k, v in row["engines"].items()})
+                print(
+                    label,
+                    scene,
+                    json.dumps({k: v for k, v in row.items() if k != "engines"}),
+                    {k: round(v["p50_ms"], 1) for k, v in row["engines"].items()},
+                )
             report["models"][label] = result
     if args.ablation:
         protocol = args.protocols[0]
@@ -154,8 +195,10 @@ def main() -> None:
         for scene in scenes:
             stack_ms = {k: v["p50_ms"] for k, v in stack["scenes"][scene]["engines"].items()}
             bilateral_ms = {k: v["p50_ms"] for k, v in bilateral["scenes"][scene]["engines"].items()}
-            report["context_fusion_ablation"][scene] = {"onnxruntime_speedup_bilateral_vs_stack": stack_ms[best] / bilateral_ms[best],
-                                                        "torch_speedup_bilateral_vs_stack": stack_ms["torch_eager"] / bilateral_ms["torch_eager"]}
+            report["context_fusion_ablation"][scene] = {
+                "onnxruntime_speedup_bilateral_vs_stack": stack_ms[best] / bilateral_ms[best],
+                "torch_speedup_bilateral_vs_stack": stack_ms["torch_eager"] / bilateral_ms["torch_eager"],
+            }
         print(json.dumps(report["context_fusion_ablation"]))
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2) + "\n")

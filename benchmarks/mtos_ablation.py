@@ -23,11 +23,11 @@ from pathlib import Path
 
 from macformer import shared_data_dir
 from macformer.benchmarks.accuracy import evaluate_sets
+from macformer.benchmarks.reports import RESULTS_DIR
 from macformer.data import AV1
 from macformer.evaluation.baselines import BASELINES
 from macformer.evaluation.runner import load_predictor
 
-RESULTS = Path(__file__).resolve().parent / "results"
 VARIANTS = {
     "full": [],
     "no-couple": ["--no-couple-loss"],
@@ -42,10 +42,44 @@ def run_dir(runs_dir: str, variant: str, seed: int) -> Path:
 
 def train_command(variant: str, args: argparse.Namespace, seed: int = 0) -> list[str]:
     """The one training recipe, with the variant's loss switches."""
-    command = [sys.executable, "-m", "macformer", "train", "--data", *args.data, "--val", str(shared_data_dir() / "ngsim" / "val"),
-               "--out", str(run_dir(args.runs_dir, variant, seed)), "--preset", "S", "--protocol", "av1", "--epochs", str(args.epochs),
-               "--batch-size", "32", "--lr", "0.001", "--warmup-steps", "20", "--seed", str(seed), "--precision", args.precision,
-               "--drop-frames", "0.1", "--position-noise", "0.05", "--val-every", "200", "--log-every", "20", "--save-every", "50"]
+    command = [
+        sys.executable,
+        "-m",
+        "macformer",
+        "train",
+        "--data",
+        *args.data,
+        "--val",
+        str(shared_data_dir() / "ngsim" / "val"),
+        "--out",
+        str(run_dir(args.runs_dir, variant, seed)),
+        "--preset",
+        "S",
+        "--protocol",
+        "av1",
+        "--epochs",
+        str(args.epochs),
+        "--batch-size",
+        "32",
+        "--lr",
+        "0.001",
+        "--warmup-steps",
+        "20",
+        "--seed",
+        str(seed),
+        "--precision",
+        args.precision,
+        "--drop-frames",
+        "0.1",
+        "--position-noise",
+        "0.05",
+        "--val-every",
+        "200",
+        "--log-every",
+        "20",
+        "--save-every",
+        "50",
+    ]
     if args.cache:
         command += ["--cache", args.cache]
     return command + VARIANTS[variant]
@@ -60,7 +94,9 @@ def mean_over_seeds(sets: dict, names: list[str], runs: list[tuple[str, int]]) -
         for variant in VARIANTS:
             rows = [result["results"][name] for name, (v, _) in zip(names, runs) if v == variant]
             fde = [row["minFDE6"] for row in rows]
-            means[title][variant] = {metric: sum(row[metric] for row in rows) / len(rows) for metric in ("minADE6", "minFDE6", "MR6")}
+            means[title][variant] = {
+                metric: sum(row[metric] for row in rows) / len(rows) for metric in ("minADE6", "minFDE6", "MR6")
+            }
             means[title][variant]["minFDE6_spread"] = max(fde) - min(fde)
     return means
 
@@ -75,7 +111,7 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0], help="train every variant with each of these seeds")
     parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
     parser.add_argument("--cache", help="a feature cache shared by the variants (default: one per run)")
-    parser.add_argument("--json", default=str(RESULTS / "mtos_ablation.json"))
+    parser.add_argument("--json", default=str(RESULTS_DIR / "mtos_ablation.json"))
     args = parser.parse_args()
     runs = [(variant, seed) for seed in args.seeds for variant in VARIANTS]
     for variant, seed in runs:
@@ -90,11 +126,19 @@ def main() -> None:
         predictors.append(predictor)
     predictors += [cls() for cls in BASELINES.values()]
     sets = evaluate_sets(predictors, args.sumo_val, args.sumo_limit)
-    report = {"protocol": AV1.name, "budget_epochs": args.epochs, "seeds": args.seeds, "variants": dict(VARIANTS),
-              "training": {run_dir(args.runs_dir, v, s).name: json.loads((run_dir(args.runs_dir, v, s) / "config.json").read_text())["args"]
-                           for v, s in runs},
-              "sets": sets, "mean_over_seeds": mean_over_seeds(sets, names, runs),
-              "command": "python -m macformer.benchmarks.mtos_ablation " + " ".join(sys.argv[1:])}
+    report = {
+        "protocol": AV1.name,
+        "budget_epochs": args.epochs,
+        "seeds": args.seeds,
+        "variants": dict(VARIANTS),
+        "training": {
+            run_dir(args.runs_dir, v, s).name: json.loads((run_dir(args.runs_dir, v, s) / "config.json").read_text())["args"]
+            for v, s in runs
+        },
+        "sets": sets,
+        "mean_over_seeds": mean_over_seeds(sets, names, runs),
+        "command": "python -m macformer.benchmarks.mtos_ablation " + " ".join(sys.argv[1:]),
+    }
     for title, means in report["mean_over_seeds"].items():
         print(f"\n{title}, mean over seeds {args.seeds}:")
         for variant, row in means.items():

@@ -17,12 +17,11 @@ import json
 import tempfile
 from pathlib import Path
 
-from macformer.benchmarks import SCENES, environment, write_report
+from macformer.benchmarks import SCENES
+from macformer.benchmarks.reports import RESULTS_DIR, environment, write_report
 from macformer.data import cut_window, read_scenario
-from macformer.runtime.batching import pack_batches
+from macformer.runtime.packing import pack_batches
 from macformer.runtime.predictor import BUNDLED_MODEL, Predictor
-
-RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def kernel_ms_by_op_type(model: str | Path, scene: Path, runs: int, threads: int) -> tuple[dict[str, float], list[float]]:
@@ -48,16 +47,26 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--scene", choices=sorted(SCENES), default="ngsim-dense")
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--json", default=str(RESULTS / "profile.json"))
+    parser.add_argument("--json", default=str(RESULTS_DIR / "profile.json"))
     args = parser.parse_args(argv)
     by_op, calls_ms = kernel_ms_by_op_type(args.model, SCENES[args.scene], args.runs, args.threads)
     kernels = sum(by_op.values())
     for op, ms in list(by_op.items())[:15]:
         print(f"{op:28s} {ms:9.1f} ms per call  {ms / kernels:6.1%}")
     print(f"kernels {kernels:.0f} ms per call; calls took {', '.join(f'{ms:.0f}' for ms in calls_ms)} ms")
-    write_report({"model": Path(args.model).name, "scene": args.scene, "runs": args.runs, "threads": args.threads,
-                  "kernel_ms_per_call": kernels, "call_ms": calls_ms, "ms_per_call_by_op_type": by_op,
-                  **environment("profile")}, args.json)
+    write_report(
+        {
+            "model": Path(args.model).name,
+            "scene": args.scene,
+            "runs": args.runs,
+            "threads": args.threads,
+            "kernel_ms_per_call": kernels,
+            "call_ms": calls_ms,
+            "ms_per_call_by_op_type": by_op,
+            **environment("macformer.benchmarks.profile"),
+        },
+        args.json,
+    )
 
 
 if __name__ == "__main__":

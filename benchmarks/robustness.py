@@ -14,13 +14,12 @@ from pathlib import Path
 import numpy as np
 
 from macformer import shared_data_dir
-from macformer.benchmarks import write_report
+from macformer.benchmarks.reports import RESULTS_DIR, write_report
 from macformer.data import AV1
 from macformer.evaluation.baselines import BASELINES
 from macformer.evaluation.corruption import corrupt_history
 from macformer.evaluation.runner import default_model, evaluate, load_predictor, scenario_paths
 
-RESULTS = Path(__file__).resolve().parent / "results"
 DROP_SHARES = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
 NOISE_STDS_M = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 
@@ -62,15 +61,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default=None, help="default: the shipped model")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--json", default=str(RESULTS / "robustness.json"))
+    parser.add_argument("--json", default=str(RESULTS_DIR / "robustness.json"))
     args = parser.parse_args()
     model = args.model or str(default_model())
     predictors = [load_predictor(model)] + [cls() for cls in BASELINES.values()]
     paths = scenario_paths([shared_data_dir() / "ngsim" / "val"])
-    report = {"model": Path(model).name, "scenarios": len(paths), "seed": args.seed,
-              "drop": {"levels": list(DROP_SHARES), "minFDE6": sweep(predictors, paths, "drop", DROP_SHARES, args.seed)},
-              "noise": {"levels": list(NOISE_STDS_M), "minFDE6": sweep(predictors, paths, "noise", NOISE_STDS_M, args.seed)},
-              "command": "python -m macformer.benchmarks.robustness" + (f" --model {args.model}" if args.model else "")}
+    report = {
+        "model": Path(model).name,
+        "scenarios": len(paths),
+        "seed": args.seed,
+        "drop": {"levels": list(DROP_SHARES), "minFDE6": sweep(predictors, paths, "drop", DROP_SHARES, args.seed)},
+        "noise": {"levels": list(NOISE_STDS_M), "minFDE6": sweep(predictors, paths, "noise", NOISE_STDS_M, args.seed)},
+        "command": "python -m macformer.benchmarks.robustness" + (f" --model {args.model}" if args.model else ""),
+    }
     write_report(report, args.json, plot)
 
 

@@ -33,15 +33,15 @@ from pathlib import Path
 
 import numpy as np
 
-from macformer.benchmarks import SCENES, environment, write_report
+from macformer.benchmarks import SCENES
+from macformer.benchmarks.reports import RESULTS_DIR, environment, write_report
 from macformer.benchmarks.serving import free_port, serve, small_scenes, stop
 from macformer.data import AV1, cut_window, read_scenario, scenario_to_dict
-from macformer.runtime.batching import pack_batches
-from macformer.runtime.latency import summarize
+from macformer.runtime.packing import pack_batches
 from macformer.runtime.predictor import bundled_model
+from macformer.runtime.timing import summarize
 from macformer.server.oip import HEADER_LENGTH
 
-RESULTS = Path(__file__).resolve().parent / "results"
 DENSE = SCENES["ngsim-dense"]
 
 
@@ -55,8 +55,11 @@ def rss_mib(pid: int) -> float:
 
 def metric(text: str, name: str, label: str = "") -> float:
     """The sum of a Prometheus metric's samples (any labels) whose labels contain `label`."""
-    return sum(float(value) for labels, value in re.findall(rf"^{name}(?:{{([^}}]*)}})? ([0-9.e+-]+)$", text, flags=re.M)
-               if label in labels)
+    return sum(
+        float(value)
+        for labels, value in re.findall(rf"^{name}(?:{{([^}}]*)}})? ([0-9.e+-]+)$", text, flags=re.M)
+        if label in labels
+    )
 
 
 def oip_body(inputs: dict[str, np.ndarray]) -> tuple[bytes, dict[str, str]]:
@@ -64,8 +67,14 @@ def oip_body(inputs: dict[str, np.ndarray]) -> tuple[bytes, dict[str, str]]:
     tensors, chunks = [], []
     for name, value in inputs.items():
         raw = np.ascontiguousarray(value).tobytes()
-        tensors.append({"name": name, "shape": list(value.shape), "datatype": "BOOL" if value.dtype == bool else "FP32",
-                        "parameters": {"binary_data_size": len(raw)}})
+        tensors.append(
+            {
+                "name": name,
+                "shape": list(value.shape),
+                "datatype": "BOOL" if value.dtype == bool else "FP32",
+                "parameters": {"binary_data_size": len(raw)},
+            }
+        )
         chunks.append(raw)
     header = json.dumps({"inputs": tensors, "parameters": {"binary_data_output": True}}).encode()
     return header + b"".join(chunks), {HEADER_LENGTH: str(len(header)), "Content-Type": "application/octet-stream"}
@@ -86,9 +95,12 @@ class Outcomes:
         self.seconds.setdefault(key, []).append(seconds)
 
     def report(self) -> dict:
-        return {"answers": dict(sorted(self.statuses.items())), "not_accepted": self.not_accepted,
-                "accepted_not_answered": self.lost,
-                "latency": {key: summarize(values) for key, values in sorted(self.seconds.items())}}
+        return {
+            "answers": dict(sorted(self.statuses.items())),
+            "not_accepted": self.not_accepted,
+            "accepted_not_answered": self.lost,
+            "latency": {key: summarize(values) for key, values in sorted(self.seconds.items())},
+        }
 
 
 async def send(client, outcomes: Outcomes, kind: str, path: str, **request) -> None:
@@ -109,8 +121,11 @@ async def send(client, outcomes: Outcomes, kind: str, path: str, **request) -> N
 async def hang_up(port: int, body: bytes, after_s: float) -> None:
     """Send a whole predict request on a raw connection, then close it without reading the answer."""
     reader, writer = await asyncio.open_connection("127.0.0.1", port)
-    writer.write(b"POST /v1/predict HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
-                 + f"Content-Length: {len(body)}\r\n\r\n".encode() + body)
+    writer.write(
+        b"POST /v1/predict HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+        + f"Content-Length: {len(body)}\r\n\r\n".encode()
+        + body
+    )
     await writer.drain()
     await asyncio.sleep(after_s)
     writer.close()
@@ -128,8 +143,11 @@ class Phase:
     def client(self, timeout_s: float = 120.0):
         import httpx
 
-        return httpx.AsyncClient(base_url=f"http://127.0.0.1:{self.port}", timeout=timeout_s,
-                                 limits=httpx.Limits(max_connections=256, max_keepalive_connections=0))
+        return httpx.AsyncClient(
+            base_url=f"http://127.0.0.1:{self.port}",
+            timeout=timeout_s,
+            limits=httpx.Limits(max_connections=256, max_keepalive_connections=0),
+        )
 
     def metrics(self) -> str:
         import httpx
@@ -148,12 +166,23 @@ async def burst_phase(model: Path, threads: int, dense: dict, scale: int) -> dic
         async with phase.client() as client:
             await send(client, Outcomes(), "warm-up", "/v1/predict", json=dense)  # measures seconds per target
             started = time.perf_counter()
-            await asyncio.gather(*(send(client, outcomes, "predict", "/v1/predict", json=dense) for _ in range(4 * queue * scale)))
+            await asyncio.gather(
+                *(send(client, outcomes, "predict", "/v1/predict", json=dense) for _ in range(4 * queue * scale))
+            )
             wall = time.perf_counter() - started
         text = phase.metrics()
-        return {"settings": phase.settings, "requests": 4 * queue * scale, "wall_s": wall, **outcomes.report(),
-                "refused": {reason: metric(text, "macformer_rejected_total", f'reason="{reason}"') for reason in ("queue_full", "backlog", "timeout")},
-                "rss_mib_before": before, "rss_mib_after": phase.rss()}
+        return {
+            "settings": phase.settings,
+            "requests": 4 * queue * scale,
+            "wall_s": wall,
+            **outcomes.report(),
+            "refused": {
+                reason: metric(text, "macformer_rejected_total", f'reason="{reason}"')
+                for reason in ("queue_full", "backlog", "timeout")
+            },
+            "rss_mib_before": before,
+            "rss_mib_after": phase.rss(),
+        }
     finally:
         stop(phase.server)
 
@@ -175,12 +204,20 @@ async def disconnect_phase(model: Path, threads: int, dense: dict, scale: int) -
             await send(client, after, "predict after", "/v1/predict", json=dense)
         text = phase.metrics()
         calls = metric(text, "macformer_graph_calls_total") - calls_before - calls_per_request  # less the request after
-        return {"settings": phase.settings, "clients_that_hung_up": hung_up, "graph_calls_per_request": calls_per_request,
-                "graph_calls_they_would_have_run": hung_up * calls_per_request, "graph_calls_run_for_them": calls,
-                "dropped_as_disconnected": metric(text, "macformer_rejected_total", 'reason="disconnected"'),
-                "idle": idle.report(), "after": after.report(),
-                "after_vs_idle_p50": after.report()["latency"]["predict after 200"]["p50_ms"] / idle.report()["latency"]["predict alone 200"]["p50_ms"],
-                "rss_mib_before": before, "rss_mib_after": phase.rss()}
+        return {
+            "settings": phase.settings,
+            "clients_that_hung_up": hung_up,
+            "graph_calls_per_request": calls_per_request,
+            "graph_calls_they_would_have_run": hung_up * calls_per_request,
+            "graph_calls_run_for_them": calls,
+            "dropped_as_disconnected": metric(text, "macformer_rejected_total", 'reason="disconnected"'),
+            "idle": idle.report(),
+            "after": after.report(),
+            "after_vs_idle_p50": after.report()["latency"]["predict after 200"]["p50_ms"]
+            / idle.report()["latency"]["predict alone 200"]["p50_ms"],
+            "rss_mib_before": before,
+            "rss_mib_after": phase.rss(),
+        }
     finally:
         stop(phase.server)
 
@@ -193,18 +230,29 @@ async def oip_flood_phase(model: Path, threads: int, inputs: dict, small: list[d
         outcomes, before = Outcomes(), phase.rss()
         async with phase.client() as client:
             await send(client, Outcomes(), "warm-up", f"/v2/models/{name}/infer", content=body, headers=headers)
-            flood = [send(client, outcomes, "oip", f"/v2/models/{name}/infer", content=body, headers=headers) for _ in range(12 * scale)]
+            flood = [
+                send(client, outcomes, "oip", f"/v2/models/{name}/infer", content=body, headers=headers)
+                for _ in range(12 * scale)
+            ]
 
             async def predicts():
                 await asyncio.sleep(0.5)  # once the flood is queued
-                await asyncio.gather(*(send(client, outcomes, "predict", "/v1/predict", json={"scenario": s})
-                                       for s in small * scale))
+                await asyncio.gather(
+                    *(send(client, outcomes, "predict", "/v1/predict", json={"scenario": s}) for s in small * scale)
+                )
 
             started = time.perf_counter()
             await asyncio.gather(*flood, predicts())
             wall = time.perf_counter() - started
-        return {"settings": phase.settings, "oip_requests": 12 * scale, "predict_requests": len(small) * scale, "wall_s": wall,
-                **outcomes.report(), "rss_mib_before": before, "rss_mib_after": phase.rss()}
+        return {
+            "settings": phase.settings,
+            "oip_requests": 12 * scale,
+            "predict_requests": len(small) * scale,
+            "wall_s": wall,
+            **outcomes.report(),
+            "rss_mib_before": before,
+            "rss_mib_after": phase.rss(),
+        }
     finally:
         stop(phase.server)
 
@@ -216,18 +264,29 @@ async def sigterm_phase(model: Path, threads: int, dense: dict, scale: int) -> d
         before = phase.rss()
         async with phase.client() as client:
             await send(client, Outcomes(), "warm-up", "/v1/predict", json=dense)
-            requests = [asyncio.create_task(send(client, outcomes, "predict", "/v1/predict", json=dense)) for _ in range(6 * scale)]
+            requests = [
+                asyncio.create_task(send(client, outcomes, "predict", "/v1/predict", json=dense)) for _ in range(6 * scale)
+            ]
             await asyncio.sleep(1.0)  # all sent, one or two answered
             phase.server.send_signal(signal.SIGTERM)
             signalled = time.perf_counter()
             await asyncio.sleep(0.5)  # uvicorn has closed its listening socket: these must be refused, not lost
-            late = [asyncio.create_task(send(client, outcomes, "predict sent after SIGTERM", "/v1/predict", json=dense))
-                    for _ in range(2)]
+            late = [
+                asyncio.create_task(send(client, outcomes, "predict sent after SIGTERM", "/v1/predict", json=dense))
+                for _ in range(2)
+            ]
             await asyncio.gather(*requests, *late)
         exit_code = await asyncio.to_thread(phase.server.wait, 300)
-        return {"settings": phase.settings, "requests_in_flight": 6 * scale, "requests_after_sigterm": 2, **outcomes.report(),
-                "exit_code": exit_code, "exit_code_note": "-15: uvicorn re-raises SIGTERM after its graceful shutdown",
-                "exit_s_after_sigterm": time.perf_counter() - signalled, "rss_mib_before": before}
+        return {
+            "settings": phase.settings,
+            "requests_in_flight": 6 * scale,
+            "requests_after_sigterm": 2,
+            **outcomes.report(),
+            "exit_code": exit_code,
+            "exit_code_note": "-15: uvicorn re-raises SIGTERM after its graceful shutdown",
+            "exit_s_after_sigterm": time.perf_counter() - signalled,
+            "rss_mib_before": before,
+        }
     finally:
         stop(phase.server)
 
@@ -237,23 +296,32 @@ def main() -> None:
     parser.add_argument("--model", default=None, help="default: the bundled model")
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="onnxruntime threads of the server")
     parser.add_argument("--scale", type=int, default=1, help="multiplies every phase's request count")
-    parser.add_argument("--json", default=str(RESULTS / "service_load.json"))
+    parser.add_argument("--json", default=str(RESULTS_DIR / "service_load.json"))
     args = parser.parse_args()
     model = Path(args.model) if args.model else bundled_model()
     dense_scenario = read_scenario(DENSE)
     dense = {"scenario": scenario_to_dict(dense_scenario)}
     inputs = pack_batches(cut_window(dense_scenario, AV1))[0].graph_inputs()
     small = small_scenes(4)
-    report = {"model": model.name, "threads": args.threads, "scale": args.scale, "dense_scene": DENSE.name, **environment("service_load"),
-              "phases": {}}
-    for name, run in (("burst", lambda: burst_phase(model, args.threads, dense, args.scale)),
-                      ("disconnect", lambda: disconnect_phase(model, args.threads, dense, args.scale)),
-                      ("oip_flood", lambda: oip_flood_phase(model, args.threads, inputs, small, args.scale)),
-                      ("sigterm", lambda: sigterm_phase(model, args.threads, dense, args.scale))):
+    report = {
+        "model": model.name,
+        "threads": args.threads,
+        "scale": args.scale,
+        "dense_scene": DENSE.name,
+        **environment("macformer.benchmarks.service_load"),
+        "phases": {},
+    }
+    for name, run in (
+        ("burst", lambda: burst_phase(model, args.threads, dense, args.scale)),
+        ("disconnect", lambda: disconnect_phase(model, args.threads, dense, args.scale)),
+        ("oip_flood", lambda: oip_flood_phase(model, args.threads, inputs, small, args.scale)),
+        ("sigterm", lambda: sigterm_phase(model, args.threads, dense, args.scale)),
+    ):
         report["phases"][name] = result = asyncio.run(run())
         print(name, json.dumps({k: v for k, v in result.items() if k not in ("latency", "settings")}), flush=True)
-    report["accepted_not_answered"] = sum(p.get("accepted_not_answered", 0) + p.get("after", {}).get("accepted_not_answered", 0)
-                                          for p in report["phases"].values())
+    report["accepted_not_answered"] = sum(
+        p.get("accepted_not_answered", 0) + p.get("after", {}).get("accepted_not_answered", 0) for p in report["phases"].values()
+    )
     write_report(report, args.json)
 
 

@@ -24,13 +24,11 @@ from pathlib import Path
 import numpy as np
 
 from macformer import shared_data_dir
-from macformer.benchmarks import environment
+from macformer.benchmarks.reports import RESULTS_DIR, environment
 from macformer.data import read_scenario, scenario_to_dict
 from macformer.data.json_format import parse_scenario
-from macformer.runtime.latency import summarize
 from macformer.runtime.predictor import Predictor, bundled_model
-
-RESULTS = Path(__file__).resolve().parent / "results"
+from macformer.runtime.timing import summarize
 
 
 def free_port() -> int:
@@ -81,9 +79,16 @@ def small_scene(folder: Path, name: str) -> dict:
     nearest = set(sorted(last, key=lambda i: np.hypot(*(last[i] - focal)))[:3])
     lanes = [lane for lane in doc["lanes"] if np.hypot(*(np.array(lane["centerline"])[:, :2] - focal).T).min() < 40]
     keep = {lane["id"] for lane in lanes}
-    lanes = [dict(lane, predecessors=[p for p in lane["predecessors"] if p in keep], successors=[s for s in lane["successors"] if s in keep],
-                  left_neighbor_id=lane["left_neighbor_id"] if lane["left_neighbor_id"] in keep else None,
-                  right_neighbor_id=lane["right_neighbor_id"] if lane["right_neighbor_id"] in keep else None) for lane in lanes]
+    lanes = [
+        dict(
+            lane,
+            predecessors=[p for p in lane["predecessors"] if p in keep],
+            successors=[s for s in lane["successors"] if s in keep],
+            left_neighbor_id=lane["left_neighbor_id"] if lane["left_neighbor_id"] in keep else None,
+            right_neighbor_id=lane["right_neighbor_id"] if lane["right_neighbor_id"] in keep else None,
+        )
+        for lane in lanes
+    ]
     return {**doc, "scenario_id": name, "tracks": [t for t in doc["tracks"] if t["id"] in nearest], "lanes": lanes}
 
 
@@ -92,14 +97,16 @@ def small_scenes(count: int) -> list[dict]:
     return [small_scene(folder, f"scene-{i}") for i, folder in enumerate(folders)]
 
 
-async def burst(port: int, bodies: list[dict], concurrency: int, token: str | None = None,
-                path: str = "/v1/predict") -> tuple[list, list[float], float]:
+async def burst(
+    port: int, bodies: list[dict], concurrency: int, token: str | None = None, path: str = "/v1/predict"
+) -> tuple[list, list[float], float]:
     """POST every body to `path`, `concurrency` at a time: (responses, latencies in s, wall time in s)."""
     import httpx
 
     limit = asyncio.Semaphore(concurrency)
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=600, headers=headers) as client:
+
         async def one(body):
             async with limit:
                 started = time.perf_counter()
@@ -119,7 +126,7 @@ def main() -> None:
     parser.add_argument("--concurrency", type=int, nargs="+", default=[1, 4, 16])
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="onnxruntime threads, in both measurements")
     parser.add_argument("--batch-wait-ms", type=float, default=5.0)
-    parser.add_argument("--json", default=str(RESULTS / "serving.json"))
+    parser.add_argument("--json", default=str(RESULTS_DIR / "serving.json"))
     args = parser.parse_args()
     model = Path(args.model) if args.model else bundled_model()
     scenes = small_scenes(8)
@@ -135,8 +142,15 @@ def main() -> None:
 
     for batching in (False, True):
         port = free_port()
-        server = serve(model, port, threads=args.threads, batching=str(batching).lower(), max_batch_wait_ms=args.batch_wait_ms,
-                       max_queue=1024, request_timeout_s=3600)  # a benchmark measures queueing, it does not time out
+        server = serve(
+            model,
+            port,
+            threads=args.threads,
+            batching=str(batching).lower(),
+            max_batch_wait_ms=args.batch_wait_ms,
+            max_queue=1024,
+            request_timeout_s=3600,
+        )  # a benchmark measures queueing, it does not time out
         try:
             for concurrency in args.concurrency:
                 count = max(args.requests, 2 * concurrency)
@@ -147,7 +161,11 @@ def main() -> None:
                     raise RuntimeError(f"{len(failed)} requests failed: {sorted(set(failed))}")
                 shared = sum(r.json()["shared_calls"] > 0 for r in responses)
                 key = f"{'batching' if batching else 'no_batching'}/concurrency_{concurrency}"
-                report["http"][key] = {**summarize(latencies), "requests_per_s": count / wall, "requests_sharing_a_call": shared / count}
+                report["http"][key] = {
+                    **summarize(latencies),
+                    "requests_per_s": count / wall,
+                    "requests_sharing_a_call": shared / count,
+                }
                 print(key, json.dumps(report["http"][key]), file=sys.stderr)
         finally:
             stop(server)
@@ -157,10 +175,16 @@ def main() -> None:
     report["overhead_ratio_p50"] = single["p50_ms"] / runtime_p50
     report["overhead_ratio_p99"] = single["p99_ms"] / report["runtime_predict"]["p99_ms"]
     top = max(args.concurrency)
-    report["batching_throughput_gain"] = (report["http"][f"batching/concurrency_{top}"]["requests_per_s"]
-                                          / report["http"][f"no_batching/concurrency_{top}"]["requests_per_s"])
-    report |= {"model": model.name, "threads": args.threads, "scene": "NGSIM Lankershim val: focal + 2 nearest agents, lanes within 40 m",
-               **environment("serving")}
+    report["batching_throughput_gain"] = (
+        report["http"][f"batching/concurrency_{top}"]["requests_per_s"]
+        / report["http"][f"no_batching/concurrency_{top}"]["requests_per_s"]
+    )
+    report |= {
+        "model": model.name,
+        "threads": args.threads,
+        "scene": "NGSIM Lankershim val: focal + 2 nearest agents, lanes within 40 m",
+        **environment("macformer.benchmarks.serving"),
+    }
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
     print(json.dumps({k: v for k, v in report.items() if k != "http"}, indent=2))

@@ -19,12 +19,15 @@ import re
 import sys
 from pathlib import Path
 
+from macformer.benchmarks.reports import RESULTS_DIR
 from macformer.evaluation.runner import format_motion_table
 
 REPO = Path(__file__).resolve().parents[1]
-RESULTS = {"accuracy": Path(__file__).resolve().parent / "results" / "accuracy.json",
-           "latency": Path(__file__).resolve().parent / "results" / "targets.json",
-           "robustness": Path(__file__).resolve().parent / "results" / "robustness.json"}
+RESULTS = {
+    "accuracy": RESULTS_DIR / "accuracy.json",
+    "latency": RESULTS_DIR / "targets.json",
+    "robustness": RESULTS_DIR / "robustness.json",
+}
 DOCUMENTS = (REPO / "README.md", REPO / "MODEL_CARD.md", REPO / "benchmarks" / "README.md")
 SETS = {
     "lankershim-focal": "NGSIM Lankershim val (real), focal agents",
@@ -35,7 +38,9 @@ SETS = {
 }
 SWEEPS = {"drop": "invalid frames", "noise": "noise std (m)"}  # robustness.json key -> first column's name
 COLUMNS = ("minADE6", "minFDE6", "MR6", "brier-minFDE6", "minADE1", "minFDE1", "top1-hit", "agents")
-BLOCK = re.compile(r"(<!-- (?P<kind>accuracy|motion|latency|robustness): (?P<key>[\w-]+) -->\n)(?P<table>.*?)(<!-- /(?P=kind) -->)", re.S)
+BLOCK = re.compile(
+    r"(<!-- (?P<kind>accuracy|motion|latency|robustness): (?P<key>[\w-]+) -->\n)(?P<table>.*?)(<!-- /(?P=kind) -->)", re.S
+)
 
 
 def table(result: dict) -> str:
@@ -62,8 +67,10 @@ def latency_table(report: dict, preset: str) -> str:
     """p50 ms of one preset's graph call against the number of targets, per scene and engine."""
     scenes = report["models"][preset]["scenes"]
     counts = sorted({int(n) for scene in scenes.values() for row in scene["p50_ms"].values() for n in row})
-    lines = ["| scene (occupied slots) | engine | " + " | ".join(f"{n} target{'s' * (n > 1)}" for n in counts)
-             + " | 1 target / all |", "|---" * (len(counts) + 3) + "|"]
+    lines = [
+        "| scene (occupied slots) | engine | " + " | ".join(f"{n} target{'s' * (n > 1)}" for n in counts) + " | 1 target / all |",
+        "|---" * (len(counts) + 3) + "|",
+    ]
     for name, scene in scenes.items():
         for engine, row in scene["p50_ms"].items():
             by_count = {int(n): ms for n, ms in row.items()}
@@ -83,6 +90,7 @@ def robustness_table(report: dict, sweep: str) -> str:
 
 def render(text: str, reports: dict[str, dict]) -> str:
     """`text` with every table rewritten from `reports` (kind -> report)."""
+
     def replace(match: re.Match) -> str:
         kind, key = match.group("kind"), match.group("key")
         if kind in ("accuracy", "motion"):

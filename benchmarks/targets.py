@@ -20,15 +20,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from macformer.benchmarks import SCENES, environment, time_call, write_report
-from macformer.benchmarks.latency import RESULTS, benchmark_checkpoint
+from macformer.benchmarks import SCENES, time_call
+from macformer.benchmarks.latency import benchmark_checkpoint
+from macformer.benchmarks.reports import RESULTS_DIR, environment, write_report
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.export.onnx_export import GraphModule, export
 from macformer.export.variants import quantize_int8
 from macformer.model.checkpoint import load_model
-from macformer.runtime.batching import PackedBatch
-from macformer.runtime.latency import bench_batch
+from macformer.runtime.packing import PackedBatch
 from macformer.runtime.predictor import Predictor
+from macformer.runtime.timing import bench_batch
 
 
 def scene_with_every_slot_a_target(path: Path) -> PackedBatch:
@@ -46,8 +47,10 @@ def with_targets(batch: PackedBatch, n: int) -> dict[str, np.ndarray]:
 def measure_preset(name: str, workdir: Path, batches: dict[str, PackedBatch], counts: list[int], runs: int, threads: int) -> dict:
     checkpoint = benchmark_checkpoint(name, "av1", workdir)
     onnx_path = export(checkpoint, workdir / f"{name}.onnx").path
-    engines = {"onnxruntime_fp32": Predictor(onnx_path, threads=threads),
-               "onnxruntime_int8": Predictor(quantize_int8(onnx_path, workdir / f"{name}-int8.onnx"), threads=threads)}
+    engines = {
+        "onnxruntime_fp32": Predictor(onnx_path, threads=threads),
+        "onnxruntime_int8": Predictor(quantize_int8(onnx_path, workdir / f"{name}-int8.onnx"), threads=threads),
+    }
     graph = GraphModule(load_model(checkpoint)[0]).eval()
     torch.set_num_threads(threads)
 
@@ -83,11 +86,17 @@ def plot(report: dict, path: Path) -> None:
         for preset, model in report["models"].items():
             for engine, row in model["scenes"][scene]["p50_ms"].items():
                 counts = [int(n) for n in row]
-                ax.plot(counts, list(row.values()), marker="o", label=f"{preset} {engine}",
-                        linestyle="-" if preset == "S" else "--")
+                ax.plot(
+                    counts, list(row.values()), marker="o", label=f"{preset} {engine}", linestyle="-" if preset == "S" else "--"
+                )
         occupied = report["models"][next(iter(report["models"]))]["scenes"][scene]["occupied_agent_slots"]
-        ax.set(title=f"{scene} ({occupied} occupied agent slots)", xlabel="targets in the call", ylabel="p50 latency (ms)",
-               xscale="log", yscale="log")
+        ax.set(
+            title=f"{scene} ({occupied} occupied agent slots)",
+            xlabel="targets in the call",
+            ylabel="p50 latency (ms)",
+            xscale="log",
+            yscale="log",
+        )
         ax.set_xticks(counts, [str(n) for n in counts])
         ax.grid(True, which="both", alpha=0.3)
     axes[0][0].legend(fontsize=8)
@@ -103,10 +112,10 @@ def main() -> None:
     parser.add_argument("--targets", nargs="+", type=int, default=[1, 2, 4, 8, 16, 32])
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
-    parser.add_argument("--json", default=str(RESULTS / "targets.json"))
+    parser.add_argument("--json", default=str(RESULTS_DIR / "targets.json"))
     args = parser.parse_args()
     batches = {scene: scene_with_every_slot_a_target(path) for scene, path in SCENES.items()}
-    report = {**environment("targets"), "threads": args.threads, "runs": args.runs, "models": {}}
+    report = {**environment("macformer.benchmarks.targets"), "threads": args.threads, "runs": args.runs, "models": {}}
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.presets:
             report["models"][name] = measure_preset(name, Path(tmp), batches, args.targets, args.runs, args.threads)

@@ -29,8 +29,8 @@ from macformer.model.checkpoint import load_model
 from macformer.model.layers import standard_onnx_attention
 from macformer.model.macformer import MacFormer
 from macformer.model.mixture import ModeMixture
-from macformer.runtime.batching import PackedBatch, pack_batches
 from macformer.runtime.contract import AGENT_STATE, FORMAT, POINT_ATTRIBUTES, input_specs, output_specs
+from macformer.runtime.packing import PackedBatch, pack_batches
 from macformer.runtime.predictor import weights_sha256
 
 OPSET = 18  # dynamo writes 18 even when asked for 17; 23 emits an Attention op onnxruntime 1.32 rejects
@@ -50,8 +50,9 @@ class GraphModule(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor,
-                target_mask: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(
+        self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor, target_mask: Tensor
+    ) -> tuple[Tensor, Tensor]:
         occupied = agent_valid.any(dim=-1)  # [32]
         first = torch.arange(occupied.shape[0], device=occupied.device) == 0
         predicted = target_mask & occupied  # [32]
@@ -61,13 +62,20 @@ class GraphModule(nn.Module):
         context = torch.nonzero(occupied | run)[:, 0]  # [Bc]: context slots, a dynamic size in the graph
         targets = torch.nonzero(run)[:, 0]  # [Bt]
         position = torch.cumsum((occupied | run).long(), dim=0) - 1  # [32]: each slot's row among the context slots
-        out = self.model(agent_history[context][None], agent_valid[context][None], lane_points[None], lane_valid[None],
-                         target_slots=position[targets][None])
+        out = self.model(
+            agent_history[context][None],
+            agent_valid[context][None],
+            lane_points[None],
+            lane_valid[None],
+            target_slots=position[targets][None],
+        )
         keep = predicted[targets].to(out["trajectories"].dtype)  # [Bt]: 0 for the stand-in slot 0
         trajectories = out["trajectories"].new_zeros((occupied.shape[0],) + out["trajectories"].shape[2:])  # [32, K, f, 2]
         probabilities = out["probabilities"].new_zeros((occupied.shape[0], out["probabilities"].shape[-1]))  # [32, K]
-        return (trajectories.index_copy(0, targets, out["trajectories"][0] * keep[:, None, None, None]),
-                probabilities.index_copy(0, targets, out["probabilities"][0] * keep[:, None]))
+        return (
+            trajectories.index_copy(0, targets, out["trajectories"][0] * keep[:, None, None, None]),
+            probabilities.index_copy(0, targets, out["probabilities"][0] * keep[:, None]),
+        )
 
 
 def metadata(model: MacFormer | ModeMixture, checkpoint: Path, sha256: str, recorded: dict | None = None) -> dict[str, str]:
@@ -75,11 +83,13 @@ def metadata(model: MacFormer | ModeMixture, checkpoint: Path, sha256: str, reco
     components, their configs and sources, in `macformer.mixture`, `macformer.config` being the first's)."""
     config = model.config
     protocol = config.proto
-    training = {key: recorded[key] for key in ("step", "best_validation_minFDE", "training") if (recorded or {}).get(key) is not None}
+    training = {
+        key: recorded[key] for key in ("step", "best_validation_minFDE", "training") if (recorded or {}).get(key) is not None
+    }
     return {
         "macformer.training": json.dumps(training),
         "macformer.format": FORMAT,
-        "macformer.model_version": f"{checkpoint.stem}@{__version__}",
+        "macformer.model_version": __version__,
         "macformer.protocol": protocol.name,
         "macformer.history": str(protocol.history),
         "macformer.future": str(protocol.future),
@@ -89,10 +99,22 @@ def metadata(model: MacFormer | ModeMixture, checkpoint: Path, sha256: str, reco
         "macformer.point_attributes": json.dumps(list(POINT_ATTRIBUTES)),
         "macformer.config": json.dumps(config.to_dict()),
         "macformer.weights_sha256": sha256,
-        **({"macformer.mixture": json.dumps({"merge_radius_m": model.merge_radius_m, "pooled_ranking": model.pooled_ranking is not None,
-                                             "components": [{"sources": component["sources"], "config": component["config"]}
-                                                            for component in recorded["components"]]})}
-           if isinstance(model, ModeMixture) else {}),
+        **(
+            {
+                "macformer.mixture": json.dumps(
+                    {
+                        "merge_radius_m": model.merge_radius_m,
+                        "pooled_ranking": model.pooled_ranking is not None,
+                        "components": [
+                            {"sources": component["sources"], "config": component["config"]}
+                            for component in recorded["components"]
+                        ],
+                    }
+                )
+            }
+            if isinstance(model, ModeMixture)
+            else {}
+        ),
     }
 
 
@@ -105,10 +127,19 @@ def example_batch(protocol) -> PackedBatch:
     steps = np.arange(t) * 0.1
     position = np.stack([np.stack([10 * steps + 5 * i, np.full(t, 3.5 * (i % 2))], -1) for i in range(3)])
     velocity = np.broadcast_to(np.array([10.0, 0.0]), position.shape).copy()
-    tracks = Tracks([f"a{i}" for i in range(3)], ["vehicle"] * 3, np.array([3, 2, 2]), position, np.zeros((3, t)), velocity,
-                    np.ones((3, t), bool))
-    lanes = {i: LaneSegment(i, np.array([[-50.0, 3.5 * (i - 1), 0], [150.0, 3.5 * (i - 1), 0]]), np.zeros((0, 3)), np.zeros((0, 3)))
-             for i in (1, 2)}
+    tracks = Tracks(
+        [f"a{i}" for i in range(3)],
+        ["vehicle"] * 3,
+        np.array([3, 2, 2]),
+        position,
+        np.zeros((3, t)),
+        velocity,
+        np.ones((3, t), bool),
+    )
+    lanes = {
+        i: LaneSegment(i, np.array([[-50.0, 3.5 * (i - 1), 0], [150.0, 3.5 * (i - 1), 0]]), np.zeros((0, 3)), np.zeros((0, 3)))
+        for i in (1, 2)
+    }
     scenario = Scenario("example", tracks, protocol.history, LaneMap(lanes), "a0")
     return pack_batches(scenario, targets=["a0", "a1"])[0]
 
@@ -137,8 +168,15 @@ class ExportReport:
     passed: bool = True
 
 
-def export(checkpoint: str | Path, out: str | Path, opset: int = OPSET, validate_on: list[str | Path] = (), fmt: str = "onnx",
-           name: str = "macformer", standard_ops: bool = False) -> ExportReport:
+def export(
+    checkpoint: str | Path,
+    out: str | Path,
+    opset: int = OPSET,
+    validate_on: list[str | Path] = (),
+    fmt: str = "onnx",
+    name: str = "macformer",
+    standard_ops: bool = False,
+) -> ExportReport:
     """Export, embed metadata, validate. fmt "triton" writes <out>/<name>/config.pbtxt + <out>/<name>/1/model.onnx.
 
     standard_ops: attention as standard ONNX operators, not onnxruntime's fused
@@ -157,11 +195,23 @@ def export(checkpoint: str | Path, out: str | Path, opset: int = OPSET, validate
     names = [spec.name for spec in input_specs(protocol)]
     outputs = [spec.name for spec in output_specs(protocol, model.config.num_modes)]
     with _quiet_symbolic_shapes(), standard_onnx_attention() if standard_ops else contextlib.nullcontext():
-        torch.onnx.export(graph, inputs, str(onnx_path), input_names=names, output_names=outputs, opset_version=opset, dynamo=True,
-                          external_data=False, verbose=False)
+        torch.onnx.export(
+            graph,
+            inputs,
+            str(onnx_path),
+            input_names=names,
+            output_names=outputs,
+            opset_version=opset,
+            dynamo=True,
+            external_data=False,
+            verbose=False,
+        )
     proto = onnx.load(str(onnx_path))
     sha256 = weights_sha256(proto)
-    for key, value in {**metadata(model, checkpoint, sha256, recorded), "macformer.attention": "standard" if standard_ops else "fused"}.items():
+    for key, value in {
+        **metadata(model, checkpoint, sha256, recorded),
+        "macformer.attention": "standard" if standard_ops else "fused",
+    }.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
     onnx.save(proto, str(onnx_path))  # one file: onnxruntime's quantisation tools need it
@@ -181,7 +231,9 @@ def validate(checkpoint: str | Path, onnx_path: str | Path, validate_on: list[st
     return report
 
 
-def _check(graph: GraphModule, onnx_path: Path, example: PackedBatch, validate_on: list[str | Path], report: ExportReport) -> None:
+def _check(
+    graph: GraphModule, onnx_path: Path, example: PackedBatch, validate_on: list[str | Path], report: ExportReport
+) -> None:
     """check_model, then Optimum's checks on the example batch and the first batch of each scenario."""
     onnx.checker.check_model(str(onnx_path), full_check=True)
     report.checks.append("[✓] onnx.checker.check_model(full_check=True)")
@@ -212,12 +264,14 @@ def _validate(graph: GraphModule, onnx_path: Path, batches: list[PackedBatch], r
     report.passed &= shapes_ok
     for name, difference in worst.items():
         close = difference <= ATOL
-        report.checks.append(f"[{'✓' if close else 'x'}] \"{name}\" values close (atol {ATOL}): max difference {difference:.2e}")
+        report.checks.append(f'[{"✓" if close else "x"}] "{name}" values close (atol {ATOL}): max difference {difference:.2e}')
         report.passed &= close
     report.max_difference = worst
     alone = max(_target_alone_difference(session, batch) for batch in batches)
-    report.checks.append(f"[{'✓' if alone <= ATOL else 'x'}] a target predicted alone gets its answer in the full call "
-                         f"(atol {ATOL}): max difference {alone:.2e}")
+    report.checks.append(
+        f"[{'✓' if alone <= ATOL else 'x'}] a target predicted alone gets its answer in the full call "
+        f"(atol {ATOL}): max difference {alone:.2e}"
+    )
     report.passed &= alone <= ATOL
 
 
@@ -242,17 +296,23 @@ def triton_config(name: str, protocol, num_modes: int) -> str:
 
     def block(specs) -> str:
         entries = [
-            f'  {{\n    name: "{s.name}"\n    data_type: {_TRITON_TYPES[s.dtype]}\n    dims: [ {", ".join(map(str, s.shape))} ]\n  }}'
+            f'  {{\n    name: "{s.name}"\n    data_type: {_TRITON_TYPES[s.dtype]}\n'
+            f"    dims: [ {', '.join(map(str, s.shape))} ]\n  }}"
             for s in specs
         ]
         return ",\n".join(entries)
 
-    return (f'name: "{name}"\nplatform: "onnxruntime_onnx"\nmax_batch_size: 0\n'
-            f"input [\n{block(input_specs(protocol))}\n]\noutput [\n{block(output_specs(protocol, num_modes))}\n]\n")
+    return (
+        f'name: "{name}"\nplatform: "onnxruntime_onnx"\nmax_batch_size: 0\n'
+        f"input [\n{block(input_specs(protocol))}\n]\noutput [\n{block(output_specs(protocol, num_modes))}\n]\n"
+    )
 
 
 def format_report(report: ExportReport) -> str:
     lines = [f"Validating ONNX model {report.path}..."] + [f"\t-{check}" for check in report.checks]
     status = "✅ export succeeded" if report.passed else "❌ validation failed"
-    lines.append(f"{status}: {report.path} ({report.size_bytes / 1e6:.1f} MB, {report.seconds:.1f} s, weights sha256 {report.sha256[:12]}...)")
+    lines.append(
+        f"{status}: {report.path} ({report.size_bytes / 1e6:.1f} MB, {report.seconds:.1f} s, "
+        f"weights sha256 {report.sha256[:12]}...)"
+    )
     return "\n".join(lines)

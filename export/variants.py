@@ -41,7 +41,7 @@ def calibration_inputs(folders: Iterable[str | Path], count: int) -> Iterator[di
     """The graph inputs of the first 32-agent call of up to `count` scenes from `folders` (every
     scored agent a target, as in serving), for static quantisation's calibration."""
     from macformer.data import AV1, cut_window, read_scenario
-    from macformer.runtime.batching import pack_batches
+    from macformer.runtime.packing import pack_batches
 
     scenes = sorted(p for folder in folders for p in Path(folder).iterdir() if p.is_dir())[:count]
     if not scenes:
@@ -76,9 +76,17 @@ def quantize_int8_static(model_path: str | Path, out_path: str | Path, calibrati
     prepared = out_path.with_suffix(".prepared.onnx")
     try:
         quant_pre_process(str(model_path), str(prepared), skip_optimization=True, skip_symbolic_shape=True)  # ONNX shapes
-        quantize_static(str(prepared), str(out_path), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, nodes_to_quantize=_weight_products(prepared),
-                        calibrate_method=CalibrationMethod.MinMax)  # keeps every calibration scene's activations: a few GiB for 16
+        quantize_static(
+            str(prepared),
+            str(out_path),
+            Reader(),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            nodes_to_quantize=_weight_products(prepared),
+            calibrate_method=CalibrationMethod.MinMax,
+        )  # keeps every calibration scene's activations: a few GiB for 16
     finally:
         prepared.unlink(missing_ok=True)
     _copy_metadata(onnx.load(str(model_path)), out_path, "int8-static-qdq")

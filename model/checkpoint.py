@@ -8,7 +8,8 @@ import torch
 
 from macformer.model.config import TRAINING_ONLY_FIELDS, MacFormerConfig
 from macformer.model.macformer import RANKING_HEAD_MODULES, MacFormer
-from macformer.model.mixture import MERGE_RADIUS_M, ModeMixture
+from macformer.model.mixture import ModeMixture
+from macformer.thresholds import MISS_THRESHOLD_M
 
 FORMAT = "macformer-checkpoint/1"
 MIXTURE_FORMAT = "macformer-mixture/1"
@@ -42,8 +43,10 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[MacFor
     """(one network in eval mode, the whole checkpoint dict): what training, averaging and the probes take."""
     checkpoint = _read(path, map_location)
     if checkpoint["format"] == MIXTURE_FORMAT:
-        raise ValueError(f"{path}: a mixture of networks ({MIXTURE_FORMAT}); it predicts and exports, "
-                         "but only a single network's checkpoint can be trained, averaged or probed")
+        raise ValueError(
+            f"{path}: a mixture of networks ({MIXTURE_FORMAT}); it predicts and exports, "
+            "but only a single network's checkpoint can be trained, averaged or probed"
+        )
     return _network(checkpoint["config"], checkpoint["state_dict"]), checkpoint
 
 
@@ -79,8 +82,16 @@ def save_pooled_mixture(path: str | Path, mixture: ModeMixture, record: dict, **
     (what `macformer train` keeps to resume); the components are stored as `record` stores them."""
     if mixture.pooled_ranking is None:
         raise ValueError("this mixture has no pooled ranking to save; `macformer mix` writes a plain one")
-    torch.save({"format": MIXTURE_FORMAT, "components": record["components"], "merge_radius_m": record["merge_radius_m"],
-                "pooled_ranking": mixture.pooled_ranking.state_dict(), **extra}, path)
+    torch.save(
+        {
+            "format": MIXTURE_FORMAT,
+            "components": record["components"],
+            "merge_radius_m": record["merge_radius_m"],
+            "pooled_ranking": mixture.pooled_ranking.state_dict(),
+            **extra,
+        },
+        path,
+    )
 
 
 def share_equal_weights(network: MacFormer, source: MacFormer) -> None:
@@ -101,7 +112,7 @@ def _equal_states(a: dict, b: dict) -> bool:
     return a.keys() == b.keys() and all(a[k].shape == b[k].shape and torch.equal(a[k], b[k]) for k in a)
 
 
-def save_mixture(components: list[list[str | Path]], target: str | Path, merge_radius_m: float = MERGE_RADIUS_M) -> None:
+def save_mixture(components: list[list[str | Path]], target: str | Path, merge_radius_m: float = MISS_THRESHOLD_M) -> None:
     """Write the mixture of `components` (model/mixture.py): each a network's checkpoint and, after it, checkpoints
     of more ranking heads of that network, whose other weights must be the network's (only the head is stored)."""
     modules, stored = [], []
@@ -111,16 +122,29 @@ def save_mixture(components: list[list[str | Path]], target: str | Path, merge_r
         heads = [load_checkpoint(path)[0] for path in paths[1:]]
         for path, head in zip(paths[1:], heads):
             state = head.state_dict()
-            differs = [name for name in own if not name.startswith(RANKING_HEAD_MODULES)
-                       and (name not in state or not torch.equal(own[name], state[name]))]
+            differs = [
+                name
+                for name in own
+                if not name.startswith(RANKING_HEAD_MODULES) and (name not in state or not torch.equal(own[name], state[name]))
+            ]
             if _network_config(head) != _network_config(network) or differs:
-                raise ValueError(f"{path}: not a ranking head of {paths[0]} (its config or its weights outside the "
-                                 f"ranking head differ{': ' + ', '.join(differs[:3]) if differs else ''})")
+                raise ValueError(
+                    f"{path}: not a ranking head of {paths[0]} (its config or its weights outside the "
+                    f"ranking head differ{': ' + ', '.join(differs[:3]) if differs else ''})"
+                )
         modules.append([network, *heads])
-        stored.append({"config": network.config.to_dict(), "state_dict": own, "sources": [str(path) for path in paths],
-                       "heads": [{name: value for name, value in head.state_dict().items() if name.startswith(RANKING_HEAD_MODULES)}
-                                 for head in heads],
-                       "training": checkpoint.get("training")})
+        stored.append(
+            {
+                "config": network.config.to_dict(),
+                "state_dict": own,
+                "sources": [str(path) for path in paths],
+                "heads": [
+                    {name: value for name, value in head.state_dict().items() if name.startswith(RANKING_HEAD_MODULES)}
+                    for head in heads
+                ],
+                "training": checkpoint.get("training"),
+            }
+        )
     ModeMixture(modules, merge_radius_m)  # refuses components that cannot be mixed
     torch.save({"format": MIXTURE_FORMAT, "components": stored, "merge_radius_m": merge_radius_m}, target)
 
@@ -135,8 +159,11 @@ def load_compatible(model: MacFormer, source: MacFormer) -> list[str]:
     """
     own, theirs = model.state_dict(), source.state_dict()
     anchored = ("decoder_out.", "capture_head.") if model.config.anchor != source.config.anchor else ()
-    fresh = [name for name, value in own.items()
-             if name not in theirs or theirs[name].shape != value.shape or name.startswith(anchored)]
+    fresh = [
+        name
+        for name, value in own.items()
+        if name not in theirs or theirs[name].shape != value.shape or name.startswith(anchored)
+    ]
     model.load_state_dict({**own, **{name: theirs[name] for name in own if name not in fresh}})
     return fresh
 
@@ -163,8 +190,9 @@ def average_checkpoints(sources: list[str | Path], target: str | Path, **extra) 
         config = _network_config(model)
         if config != first:
             changed = sorted(k for k in first if first[k] != config[k])
-            raise ValueError(f"{path}: its config differs from {sources[0]}'s in {', '.join(changed)}; "
-                             "only one architecture can be averaged")
+            raise ValueError(
+                f"{path}: its config differs from {sources[0]}'s in {', '.join(changed)}; only one architecture can be averaged"
+            )
     states = [model.state_dict() for model, _ in loaded]
     averaged = {}
     for name, value in states[0].items():
@@ -175,8 +203,10 @@ def average_checkpoints(sources: list[str | Path], target: str | Path, **extra) 
         else:
             raise ValueError(f"{name}: an integer buffer that differs between the checkpoints cannot be averaged")
     first_model.load_state_dict(averaged)
-    record = [{"checkpoint": str(path), "step": checkpoint.get("step"), "training": checkpoint.get("training")}
-              for path, (_, checkpoint) in zip(sources, loaded)]
+    record = [
+        {"checkpoint": str(path), "step": checkpoint.get("step"), "training": checkpoint.get("training")}
+        for path, (_, checkpoint) in zip(sources, loaded)
+    ]
     save_checkpoint(target, first_model, averaged_from=record, **extra)
 
 

@@ -25,9 +25,9 @@ from tqdm import tqdm
 from macformer.data import cut_window, get_protocol, load_scenario
 from macformer.evaluation.metrics import heading_change, turning
 from macformer.evaluation.runner import evaluation_targets, scenario_paths
-from macformer.runtime.batching import pack_batches
 from macformer.runtime.contract import POINT_ATTRIBUTE_INDEX
-from macformer.runtime.geometry import agent_frames, latest_observed_step, select_segments
+from macformer.runtime.packing import pack_batches
+from macformer.runtime.reference_geometry import agent_frames, latest_observed_step, select_segments
 
 ARRAYS = ("agent_history", "agent_valid", "agent_future", "future_valid", "lane_points", "lane_valid")
 AGENT_ARRAYS, LANE_ARRAYS = ARRAYS[:4], ARRAYS[4:]
@@ -45,14 +45,16 @@ def samples_of_scenario(path: Path, protocol_name: str, targets: str) -> list[di
         origin, _ = agent_frames(batch.agent_history[:1], batch.agent_valid[:1])
         index, selected = select_segments(batch.lane_points, batch.lane_valid, origin, batch.agent_valid[:1].any(1))
         seen = np.sort(index[0][selected[0]])
-        samples.append({
-            "agent_history": batch.agent_history[real],
-            "agent_valid": batch.agent_valid[real],
-            "agent_future": batch.agent_future[real],
-            "future_valid": batch.future_valid[real],
-            "lane_points": batch.lane_points[seen],
-            "lane_valid": batch.lane_valid[seen],
-        })
+        samples.append(
+            {
+                "agent_history": batch.agent_history[real],
+                "agent_valid": batch.agent_valid[real],
+                "agent_future": batch.agent_future[real],
+                "future_valid": batch.future_valid[real],
+                "lane_points": batch.lane_points[seen],
+                "lane_valid": batch.lane_valid[seen],
+            }
+        )
     return samples
 
 
@@ -69,7 +71,7 @@ def repeated_indices(manifest: dict, repeats: list[int] | None) -> np.ndarray:
     return np.repeat(np.arange(len(folder)), np.asarray(repeats)[folder])
 
 
-def turning_targets(samples: "SampleSet") -> np.ndarray:
+def turning_targets(samples: SampleSet) -> np.ndarray:
     """[n] whether each sample's target turns by the horizon, as `macformer eval --by-motion` groups them
     (moving at the latest observed step, heading change over metrics.TURN_DEG to the last future step)."""
     first = samples.agent_offsets[:-1]  # the target is each sample's first agent slot
@@ -104,11 +106,23 @@ def data_fingerprint(paths: list[Path]) -> str:
     return digest.hexdigest()
 
 
-def build_cache(data: list[str | Path], cache: Path, protocol: str, targets: str = "focal", workers: int = 1,
-                limit: int | None = None, exclude_split: str | None = None) -> dict:
+def build_cache(
+    data: list[str | Path],
+    cache: Path,
+    protocol: str,
+    targets: str = "focal",
+    workers: int = 1,
+    limit: int | None = None,
+    exclude_split: str | None = None,
+) -> dict:
     """Preprocess every scenario under `data` (less `exclude_split`'s recordings) once; returns the cache's manifest."""
-    settings = {"version": CACHE_VERSION, "data": [str(Path(d).resolve()) for d in data], "protocol": protocol,
-                "targets": targets, "limit": limit}
+    settings = {
+        "version": CACHE_VERSION,
+        "data": [str(Path(d).resolve()) for d in data],
+        "protocol": protocol,
+        "targets": targets,
+        "limit": limit,
+    }
     if exclude_split:  # absent otherwise, so caches built before the option still match
         settings["exclude_split"] = exclude_split
     if limit:  # caches built before limited all folders together: they no longer match
@@ -120,10 +134,14 @@ def build_cache(data: list[str | Path], cache: Path, protocol: str, targets: str
     if manifest_path.exists():
         manifest = json.loads(manifest_path.read_text())
         if manifest["settings"] != settings:
-            raise ValueError(f"{cache} holds a cache built with other settings ({manifest['settings']}); use another --cache folder")
+            raise ValueError(
+                f"{cache} holds a cache built with other settings ({manifest['settings']}); use another --cache folder"
+            )
         if manifest.get("data_fingerprint") != files:
-            raise ValueError(f"{cache} was built from other files under {settings['data']} (they were regenerated or "
-                             "changed since); delete the cache folder or use another --cache folder")
+            raise ValueError(
+                f"{cache} was built from other files under {settings['data']} (they were regenerated or "
+                "changed since); delete the cache folder or use another --cache folder"
+            )
         return manifest
     cache.mkdir(parents=True, exist_ok=True)
     folder_of_path = [i for i, folder_paths in enumerate(per_folder) for _ in folder_paths]
@@ -143,8 +161,14 @@ def build_cache(data: list[str | Path], cache: Path, protocol: str, targets: str
         shards.append(f"shard-{len(shards):04d}.npz")
         _write_shard(cache / shards[-1], buffer)
         count += len(buffer)
-    manifest = {"settings": settings, "data_fingerprint": files, "scenarios": len(paths), "samples": count,
-                "samples_per_folder": samples_per_folder, "shards": shards}
+    manifest = {
+        "settings": settings,
+        "data_fingerprint": files,
+        "scenarios": len(paths),
+        "samples": count,
+        "samples_per_folder": samples_per_folder,
+        "shards": shards,
+    }
     manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
 
@@ -168,7 +192,7 @@ class SampleSet:
         return len(self.agent_offsets) - 1
 
     @classmethod
-    def load(cls, cache: Path) -> "SampleSet":
+    def load(cls, cache: Path) -> SampleSet:
         """Every shard of a cache, copied one at a time into arrays of the full size.
 
         Peak memory is the samples plus one shard (concatenating loaded shards took twice the samples).
@@ -187,7 +211,7 @@ class SampleSet:
                 arrays[name][starts[j] : starts[j + 1]] = part
         return cls(arrays, agent_offsets, lane_offsets)
 
-    def head(self, n: int) -> "SampleSet":
+    def head(self, n: int) -> SampleSet:
         """The first n samples."""
         n = min(n, len(self))
         a, c = self.agent_offsets[n], self.lane_offsets[n]
@@ -200,8 +224,7 @@ class SampleSet:
         return {name: self.arrays[name][a:b] if name in AGENT_ARRAYS else self.arrays[name][c:d] for name in ARRAYS}
 
 
-def bow_junction_lanes(lane_points: np.ndarray, lane_valid: np.ndarray, max_bow_m: float,
-                       rng: np.random.Generator) -> np.ndarray:
+def bow_junction_lanes(lane_points: np.ndarray, lane_valid: np.ndarray, max_bow_m: float, rng: np.random.Generator) -> np.ndarray:
     """Each junction segment bent sideways by its own offset, drawn uniformly in [-max_bow_m, max_bow_m] and at most a
     tenth of its length (so its ends turn by 17 degrees at most): the full offset at its middle, none at its ends (a
     half sine along its length), so it still meets the lanes before and after it; the tangent attributes follow the
@@ -242,8 +265,10 @@ class Augmentation:
 
     def apply(self, sample: dict, rng: np.random.Generator) -> dict:
         if self.junction_bow_m:
-            sample = {**sample, "lane_points": bow_junction_lanes(sample["lane_points"], sample["lane_valid"],
-                                                                  self.junction_bow_m, rng)}
+            sample = {
+                **sample,
+                "lane_points": bow_junction_lanes(sample["lane_points"], sample["lane_valid"], self.junction_bow_m, rng),
+            }
         if not (self.drop_frames or self.position_noise_m):
             return sample
         history, valid = sample["agent_history"].copy(), sample["agent_valid"].copy()

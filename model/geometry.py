@@ -1,6 +1,6 @@
 """The agent-centric geometry in torch, inside the model (and so inside the ONNX graph).
 
-A port of `macformer.runtime.geometry` (the numpy reference; tests compare the two) with
+A port of `macformer.runtime.reference_geometry` (the numpy reference; tests compare the two) with
 one more leading axis G for a batch of scenes: the numpy reference's [B, ...] is
 [G, B, ...] here (G = 1 in the exported graph). Only ops that export to ONNX and run in
 onnxruntime: TopK, Gather, ArgMin, arithmetic.
@@ -15,6 +15,7 @@ from torch import Tensor
 from macformer.data.scenario import TIMESTEP_S
 from macformer.evaluation.baselines import KINEMATIC_MODES
 from macformer.runtime.contract import FRAME_DEPENDENT_ATTRIBUTES, MAP_RADIUS_M, POINT_ATTRIBUTE_INDEX
+from macformer.thresholds import STANDING_SPEED_MPS
 
 
 def _lead(values: Tensor, ndim: int) -> Tensor:
@@ -121,14 +122,18 @@ def map_features(
     return local.masked_fill(~valid[..., None], 0.0), valid, xy
 
 
-def relative_motions(positions: Tensor, valid: Tensor, segment_xy: Tensor, segment_valid: Tensor, heading: Tensor) -> tuple[Tensor, Tensor]:
+def relative_motions(
+    positions: Tensor, valid: Tensor, segment_xy: Tensor, segment_valid: Tensor, heading: Tensor
+) -> tuple[Tensor, Tensor]:
     """The paper's phi: [G, B, k, T, 3] = [dist, cos beta, sin beta] and its mask [G, B, k, T].
 
     positions [G, B, T, 2], segment_xy [G, B, k, P, 2] in the packing frame; the vector from
     each segment's closest point to the agent is expressed in the agent's frame.
     """
     diff = positions[:, :, None, :, None, :] - segment_xy[:, :, :, None, :, :]  # [G, B, k, T, P, 2]
-    distance = torch.linalg.vector_norm(diff, dim=-1).masked_fill(~segment_valid[:, :, :, None, :], float("inf"))  # [G, B, k, T, P]
+    distance = torch.linalg.vector_norm(diff, dim=-1).masked_fill(
+        ~segment_valid[:, :, :, None, :], float("inf")
+    )  # [G, B, k, T, P]
     closest = distance.argmin(dim=-1)  # [G, B, k, T]
     vector = torch.gather(diff, 4, closest[..., None, None].expand(-1, -1, -1, -1, 1, 2))[..., 0, :]  # [G, B, k, T, 2]
     vector = rotate_into(vector, heading)
@@ -140,28 +145,6 @@ def relative_motions(positions: Tensor, valid: Tensor, segment_xy: Tensor, segme
     return out.masked_fill(~mask[..., None], 0.0), mask
 
 
-
-LEAD_HALF_WIDTH_M = 1.8  # half a lane: an agent this close to a target's heading line counts as in its lane
-LEAD_RANGE_M = 50.0  # the gap reported when nothing is ahead (the map radius)
-
-
-def lead_vehicle(motion_now: Tensor, valid_now: Tensor) -> Tensor:
-    """[G, B, 3] = [gap (m), speed (m/s), 1] of the nearest agent ahead of each target in its lane, now;
-    [LEAD_RANGE_M, 0, 0] when there is none.
-
-    motion_now [G, B, A, 5]: every agent's [x, y, cos a, sin a, v] in each target's frame at the
-    current step; valid_now [G, A]: observed then. "Ahead in its lane": more than half a metre
-    in front (the target itself sits at x = 0) and within half a lane of its heading line.
-    """
-    x, y, speed = motion_now[..., 0], motion_now[..., 1], motion_now[..., 4]  # [G, B, A]
-    ahead = valid_now[:, None, :] & (x > 0.5) & (y.abs() < LEAD_HALF_WIDTH_M) & (x < LEAD_RANGE_M)
-    gap, nearest = x.masked_fill(~ahead, LEAD_RANGE_M).min(dim=-1, keepdim=True)  # [G, B, 1] each
-    found = ahead.any(dim=-1)  # [G, B]
-    lead_speed = torch.gather(speed, 2, nearest)[..., 0].masked_fill(~found, 0.0)
-    return torch.stack([gap[..., 0], lead_speed, found.to(gap.dtype)], dim=-1)
-
-
-MOVING_SPEED_MPS = 0.5  # below this, a measured velocity's direction is noise: use the heading (as baseline:cv does)
 # Yaw rate as baseline:cv6 measures it: the heading change over the last second of observed
 # frames, zero below 1 m/s, clipped to 0.5 rad/s.
 YAW_RATE_WINDOW_STEPS, YAW_RATE_MIN_SPEED_MPS, MAX_YAW_RATE = 10, 1.0, 0.5
@@ -184,7 +167,7 @@ def kinematic_rollouts(
     last, state = latest_state(target_history, target_valid)  # [G, B], [G, B, 5]
     velocity = rotate_into(state[..., 3:5], heading)  # [G, B, 2] in the target's frame
     speed = torch.linalg.vector_norm(velocity, dim=-1)  # [G, B]
-    direction = torch.where(speed > MOVING_SPEED_MPS, torch.atan2(velocity[..., 1], velocity[..., 0]), torch.zeros_like(speed))
+    direction = torch.where(speed > STANDING_SPEED_MPS, torch.atan2(velocity[..., 1], velocity[..., 0]), torch.zeros_like(speed))
     # Observed yaw rate: from the oldest observed frame within the last second.
     recent = target_valid & (steps >= (last - YAW_RATE_WINDOW_STEPS)[..., None])  # [G, B, h]
     first = torch.argmax(recent.to(torch.int32), dim=-1)  # [G, B]
@@ -193,8 +176,9 @@ def kinematic_rollouts(
     elapsed = (last - first).to(speed.dtype) * timestep_s
     yaw_rate = torch.where(elapsed > 0, turned / elapsed.clamp(min=1e-9), torch.zeros_like(speed))
     yaw_rate = torch.where(speed > YAW_RATE_MIN_SPEED_MPS, yaw_rate.clamp(-MAX_YAW_RATE, MAX_YAW_RATE), torch.zeros_like(speed))
-    acceleration, yaw_offset, observed_yaw = (torch.tensor([m[i] for m in modes], dtype=speed.dtype, device=speed.device)
-                                              for i in range(3))  # [M] each
+    acceleration, yaw_offset, observed_yaw = (
+        torch.tensor([m[i] for m in modes], dtype=speed.dtype, device=speed.device) for i in range(3)
+    )  # [M] each
     mode_yaw = yaw_rate[..., None] * observed_yaw + yaw_offset  # [G, B, M]
     # Integrated on one grid of timesteps from the earliest possible last observation (step 0)
     # to the horizon, then read at each target's own future steps: exact over any gap.
@@ -256,8 +240,7 @@ def turning_sides(yaw_rate: Tensor) -> tuple[Tensor, Tensor]:
     """How far a rollout turning at yaw_rate (rad/s, left > 0) counts as turning left and as turning right, each in
     [0, 1] along TURNING_YAW_RATE_RAMP (both 0 for one going straight on); the same shape as yaw_rate each."""
     low, high = TURNING_YAW_RATE_RAMP
-    return (torch.clamp((yaw_rate - low) / (high - low), 0.0, 1.0),
-            torch.clamp((-yaw_rate - low) / (high - low), 0.0, 1.0))
+    return (torch.clamp((yaw_rate - low) / (high - low), 0.0, 1.0), torch.clamp((-yaw_rate - low) / (high - low), 0.0, 1.0))
 
 
 def _junction_kind_weights(points: Tensor, kinds: tuple[str, ...], yaw_rate: Tensor) -> Tensor:
@@ -273,12 +256,17 @@ def _junction_kind_weights(points: Tensor, kinds: tuple[str, ...], yaw_rate: Ten
             columns.append(fixed[kind])
             continue
         toward_left, toward_right = turning_sides(yaw_rate[:, :, r : r + 1, None])  # [G, B, 1, 1] each
-        columns.append(toward_left * fixed["turns_left"] + toward_right * fixed["turns_right"]
-                       + (1 - toward_left - toward_right) * fixed["straight"])
+        columns.append(
+            toward_left * fixed["turns_left"]
+            + toward_right * fixed["turns_right"]
+            + (1 - toward_left - toward_right) * fixed["straight"]
+        )
     return torch.cat(columns, dim=2)
 
 
-def lane_snapped(anchors: Tensor, map_points: Tensor, map_valid: Tensor, junction_lanes: tuple[str, ...]) -> tuple[Tensor, Tensor]:
+def lane_snapped(
+    anchors: Tensor, map_points: Tensor, map_valid: Tensor, junction_lanes: tuple[str, ...]
+) -> tuple[Tensor, Tensor]:
     """R kinematic rollouts per target [G, B, R, f, 2] made to follow the target's lanes (the same shape), and how far
     each took a junction lane [G, B, R] (0 never near one, -> 1 on one).
 
@@ -334,53 +322,18 @@ LEFT_MODE = next(i for i, (_, yaw_offset, _) in enumerate(KINEMATIC_MODES) if ya
 RIGHT_MODE = next(i for i, (_, yaw_offset, _) in enumerate(KINEMATIC_MODES) if yaw_offset < 0)
 
 
-# Lane changes (MacFormerConfig.lane_changes): where the target's own lane, outside a junction, has a same-direction
-# neighbour on the left (right), the turn-left (turn-right) mode changes into it: its lane-following path moved sideways
-# by the lane's width along a half cosine over LANE_CHANGE_S (freeway lane changes last about 4-5 s), so it ends about
-# three quarters of the way across at a 3 s horizon. A target that covers less than LANE_CHANGE_MIN_TRAVEL_M over the
-# horizon does not change lanes (the shift scales down with the distance travelled). The own lane is read from the
-# points within about LANE_CHANGE_SIGMA_M of the target: a neighbour's centreline a lane width away weighs ~1e-5.
-LANE_CHANGE_S, LANE_CHANGE_MIN_TRAVEL_M, LANE_CHANGE_SIGMA_M = 4.5, 10.0, 1.0
-
-
-def lane_changed(paths: Tensor, map_points: Tensor, map_valid: Tensor, neighbours: tuple[str, ...], timestep_s: float) -> Tensor:
-    """Lane-following paths [G, B, R, f, 2] (target's frame) moved one lane width towards path r's
-    `neighbours[r]` ("has_left_neighbor": left, "has_right_neighbor": right) where the target's lane has
-    that neighbour and is outside a junction; elsewhere the path itself. The same shape.
-
-    The target's lane is read from the lane points near the origin (map_points [G, B, M, P, 15],
-    map_valid [G, B, M, P]) that run within SNAP_MAX_ANGLE_RAD of the target's heading (+x), with
-    continuous weights as in lane_snapped, so the shift fades in (between two lanes, half of it) rather than switching.
-    """
-    g, b, r, f = paths.shape[:4]
-    points = map_points.reshape(g, b, -1, map_points.shape[-1])  # [G, B, MP, 15]
-    closeness = _gaussian(torch.sum(points[..., :2] ** 2, dim=-1) / LANE_CHANGE_SIGMA_M**2)  # [G, B, MP]
-    alignment = _alignment_weight(points[..., POINT_ATTRIBUTE_INDEX["dir_cos"]])  # the target's heading is +x
-    outside = 1.0 - points[..., POINT_ATTRIBUTE_INDEX["is_intersection"]]
-    weight = map_valid.reshape(g, b, -1).to(paths.dtype) * closeness * alignment * outside  # [G, B, MP]: the own lane
-    total = torch.sum(weight, dim=-1)  # [G, B]
-    width = torch.sum(weight * points[..., POINT_ATTRIBUTE_INDEX["width"]], dim=-1) / torch.clamp(total, min=1e-6)  # [G, B]
-    has = torch.stack([points[..., POINT_ATTRIBUTE_INDEX[name]] for name in neighbours], dim=2)  # [G, B, R, MP]
-    share = torch.sum(weight[:, :, None] * has, dim=-1) / (total + SNAP_HALF_WEIGHT)[..., None]  # [G, B, R]: 0 without one
-    travel = torch.linalg.vector_norm(paths[..., -1, :], dim=-1)  # [G, B, R]
-    moving = torch.clamp(travel / LANE_CHANGE_MIN_TRAVEL_M, max=1.0)
-    side = paths.new_tensor([1.0 if name == "has_left_neighbor" else -1.0 for name in neighbours])  # [R]: left is +
-    seconds = timestep_s * torch.arange(1, f + 1, device=paths.device, dtype=paths.dtype)  # [f]
-    progress = (1 - torch.cos(np.pi * torch.clamp(seconds / LANE_CHANGE_S, max=1.0))) / 2  # [f]: 0 -> 1
-    shift = (side * share * moving * width[..., None])[..., None] * progress  # [G, B, R, f] metres to the left
-    _, heading = _steps(paths)  # [G, B, R, f]
-    left = torch.stack([-torch.sin(heading), torch.cos(heading)], dim=-1)  # [G, B, R, f, 2]: the path's left normal
-    return paths + shift[..., None] * left
-
-
 JUNCTION_TAKEN_SHARE = 0.5  # junction_turns: a rollout steered at least this much by a junction's lanes at a step took it
 
 
-def with_lane_turns(anchors: Tensor, map_points: Tensor, map_valid: Tensor, lane_changes: bool = False,
-                    junction_turns: bool = False, keep_turn_lanes: bool = False,
-                    distinct_turn_modes: bool = False, junction_keep: bool = False) -> Tensor:
-    """The kinematic anchors [G, B, K, f, 2] with the turn-left and turn-right modes snapped onto the lanes
-    (and, with `lane_changes`, changing into the neighbouring lane where there is one).
+def with_lane_turns(
+    anchors: Tensor,
+    map_points: Tensor,
+    map_valid: Tensor,
+    junction_turns: bool = False,
+    keep_turn_lanes: bool = False,
+    distinct_turn_modes: bool = False,
+) -> Tensor:
+    """The kinematic anchors [G, B, K, f, 2] with the turn-left and turn-right modes snapped onto the lanes.
 
     With `junction_turns` a turn mode follows the lanes only as far as it takes a junction's turn lane: where its
     lane-following path never reaches one it is the kinematic turn (blended by lane_snapped's junction share), and
@@ -389,8 +342,7 @@ def with_lane_turns(anchors: Tensor, map_points: Tensor, map_valid: Tensor, lane
     mode keeps to the junction's lanes of the way it already turns (kind "turning") rather than straight on, so a
     target in the middle of a turn keeps turning; with `distinct_turn_modes` as well, the turn mode on the side the
     keep mode turns stays the kinematic turn (blended along TURNING_YAW_RATE_RAMP), not a second copy of the keep
-    mode on the same turn lanes (as far as the keep mode takes them). With `junction_keep` the keep mode, too, follows
-    the lanes only as far as it takes a junction's lanes, so away from junctions every anchor is the kinematic one.
+    mode on the same turn lanes.
     """
     turns = (LEFT_MODE, RIGHT_MODE)
     kinematic_turns = anchors[:, :, list(turns)]  # [G, B, 2, f, 2]
@@ -401,19 +353,12 @@ def with_lane_turns(anchors: Tensor, map_points: Tensor, map_valid: Tensor, lane
     paths, took_junction = lane_snapped(anchors[:, :, snapped_modes], map_points, map_valid, kinds)  # [G, B, 2 or 3, ...]
     taken = torch.clamp(took_junction / JUNCTION_TAKEN_SHARE, max=1.0)  # [G, B, 2 or 3]: how far each took a junction
     snapped = paths[:, :, :2]  # [G, B, 2, f, 2]: the turn modes, left and right
-    if lane_changes:
-        snapped = lane_changed(snapped, map_points, map_valid, ("has_left_neighbor", "has_right_neighbor"), TIMESTEP_S)
     replaced = {}
     if junction_turns:
-        kept = paths[:, :, 2]  # [G, B, f, 2]
-        keep_taken = torch.ones_like(taken[:, :, 2:])  # [G, B, 1]: how far the keep mode follows the lanes
-        if junction_keep:
-            keep_taken = taken[:, :, 2:]
-            kept = keep_taken[..., None] * kept + (1 - keep_taken[..., None]) * anchors[:, :, KEEP_MODE]
-        replaced[KEEP_MODE] = kept
+        replaced[KEEP_MODE] = paths[:, :, 2]  # [G, B, f, 2]
         share = taken[:, :, :2]  # [G, B, 2]: left, right
         if distinct_turn_modes:  # the keep mode already takes the turn lanes of the side it turns
-            share = share * (1 - keep_taken * torch.stack(turning_sides(rollout_yaw_rate(anchors[:, :, KEEP_MODE])), dim=-1))
+            share = share * (1 - torch.stack(turning_sides(rollout_yaw_rate(anchors[:, :, KEEP_MODE])), dim=-1))
         share = share[..., None, None]  # [G, B, 2, 1, 1]
         snapped = share * snapped + (1 - share) * kinematic_turns
     replaced.update({k: snapped[:, :, turns.index(k)] for k in turns})
@@ -421,19 +366,10 @@ def with_lane_turns(anchors: Tensor, map_points: Tensor, map_valid: Tensor, lane
 
 
 def stay_gate(speed: Tensor, num_modes: int) -> Tensor:
-    """[G, B, K, 1, 1]: 0 for the braking mode of a standing target (speed [G, B] <= MOVING_SPEED_MPS), 1 elsewhere.
+    """[G, B, K, 1, 1]: 0 for the braking mode of a standing target (speed [G, B] <= STANDING_SPEED_MPS), 1 elsewhere.
 
     Multiplied into the offsets from the kinematic anchors, it makes that mode the braking rollout itself: standing still.
     """
     braking = torch.arange(num_modes, device=speed.device) == BRAKING_MODE  # [K]
-    standing = speed <= MOVING_SPEED_MPS  # [G, B]
+    standing = speed <= STANDING_SPEED_MPS  # [G, B]
     return (~(standing[..., None] & braking)).to(speed.dtype)[..., None, None]
-
-
-def deadzone(offsets: Tensor, radius: float) -> Tensor:
-    """Offsets [..., 2] each shortened by `radius` metres along itself, zero where shorter (a vector soft threshold).
-
-    The length has a tiny floor inside the square root, so an offset of exactly zero has a zero gradient, not NaN.
-    """
-    length = torch.sqrt(torch.sum(offsets * offsets, dim=-1, keepdim=True) + 1e-12)  # [..., 1]
-    return offsets * (torch.clamp(length - radius, min=0.0) / length)

@@ -143,15 +143,23 @@ def _onnxruntime_attention(query: Tensor, key: Tensor, value: Tensor, heads: int
         return _multi_head_attention(query, key, value, heads)
     keep = key_mask.to(query.dtype)[..., None]  # [N, Lk, 1]
     hv = value.shape[-1] // heads
-    flagged = torch.cat([(value * keep).reshape(n, lk, heads, hv), keep[..., None].expand(n, lk, heads, 1)], dim=-1)  # [N, Lk, H, hv + 1]
+    flagged = torch.cat(
+        [(value * keep).reshape(n, lk, heads, hv), keep[..., None].expand(n, lk, heads, 1)], dim=-1
+    )  # [N, Lk, H, hv + 1]
     out = _multi_head_attention(query, key * keep, flagged.reshape(n, lk, heads * (hv + 1)), heads).reshape(n, lq, heads, hv + 1)
     return (out[..., :hv] / out[..., hv:]).reshape(n, lq, heads * hv)
 
 
 def _multi_head_attention(query: Tensor, key: Tensor, value: Tensor, heads: int) -> Tensor:
     """com.microsoft.MultiHeadAttention (export only): [N, Lq, E] over [N, Lk, E], values [N, Lk, Ev] -> [N, Lq, Ev]."""
-    return torch.onnx.ops.symbolic("com.microsoft::MultiHeadAttention", (query, key, value), {"num_heads": heads},
-                                   dtype=query.dtype, shape=(*query.shape[:2], value.shape[-1]), version=1)
+    return torch.onnx.ops.symbolic(
+        "com.microsoft::MultiHeadAttention",
+        (query, key, value),
+        {"num_heads": heads},
+        dtype=query.dtype,
+        shape=(*query.shape[:2], value.shape[-1]),
+        version=1,
+    )
 
 
 class Attention(nn.Module):
@@ -273,7 +281,9 @@ class MultiScaleNode(nn.Module):
         faster than Conv1d on [N, D, L] with a transpose on each side.
         """
         widest = max(conv.kernel_size[0] for conv in self.convs)
-        weight = torch.cat([F.pad(conv.weight, ((widest - conv.kernel_size[0]) // 2,) * 2) for conv in self.convs])  # [3D, D, widest]
+        weight = torch.cat(
+            [F.pad(conv.weight, ((widest - conv.kernel_size[0]) // 2,) * 2) for conv in self.convs]
+        )  # [3D, D, widest]
         bias = torch.cat([conv.bias for conv in self.convs])
         image = x[:, None].permute(0, 3, 1, 2)  # [N, D, 1, L], a view of channels-last memory
         out = F.relu(F.conv2d(image, weight[:, :, None, :], bias, padding=(0, widest // 2)))  # [N, 3D, 1, L]
@@ -293,8 +303,8 @@ class BilateralQuery(nn.Module):
     z_agent = W_bq F_A, z_map = W_bq F_C (one projection), M_aff = z_agent z_map^T per
     head: one affinity. Each direction reads it inside a fused attention kernel, which is
     cheaper than writing [N, H, A, M] to memory once and reading it twice. The paper's
-    "scaled element-product with the mean query" is read as an input-dependent scale per head (see DESIGN.md section 2): the mean agent query
-    (one value per head) scales M_aff before the softmax over segments (agents gather map
+    "scaled element-product with the mean query" is read as an input-dependent scale per head (docs/design.md): the
+    mean agent query (one value per head) scales M_aff before the softmax over segments (agents gather map
     values); the mean map query scales M_aff^T before the softmax over agents (segments
     gather agent values). Then residual + LayerNorm + MLP on each side.
     """

@@ -10,12 +10,11 @@ L = L_primary + L_couple + L_capture, with
   L_capture = smooth-L1(J - Y_gt[x, y])                  (motion capture task)
 The "balanced" losses of the deployment recipe (`MacFormerConfig.losses`) keep the three
 tasks but put every term in comparable units, so that no term drowns the others in the
-shared layers (measured by `python -m macformer.benchmarks.loss_balance`):
+shared layers:
   L_regression = smooth-L1 of the best mode's positions (winner takes all, by ADE), metres per step, or
                  (`regression_loss="distance"`) the best mode's Euclidean error per step, its ADE
   L_attributes = smooth-L1 of the best mode's cos a, sin a, v, per step
-  L_ranking    = cross-entropy of the probabilities on the mode with the smallest endpoint error, or
-                 (`ranking_temperature` T > 0) on the soft target softmax(-endpoint error / T)
+  L_ranking    = cross-entropy of the probabilities on the mode with the smallest endpoint error
   L_couple     = the coupled-motion L2 with distances in units of COUPLE_DISTANCE_SCALE_M
   L_capture    = as in the paper (already metres per step)
 Each term is first averaged within a target (over its observed future steps and
@@ -105,38 +104,34 @@ def endpoint_errors(local_states: Tensor, target: Tensor, valid: Tensor) -> Tens
     return _final_error(_displacement(local_states, target), valid).detach()
 
 
-def ranking_cross_entropy(probabilities: Tensor, final_error: Tensor, temperature: float = 0.0) -> Tensor:
+def ranking_cross_entropy(probabilities: Tensor, final_error: Tensor) -> Tensor:
     """Per-target L_ranking [...]: cross-entropy of probabilities [..., K] on the mode with the smallest endpoint error
-    final_error [..., K] (metres), or (temperature T > 0, metres) on the soft target softmax(-final_error / T)."""
-    if temperature > 0:  # the errors are a target here, not something to shrink: ranking must not bend the trajectories
-        ranking_target = torch.softmax(-final_error.detach() / temperature, dim=-1)  # [..., K]
-    else:
-        ranking_target = F.one_hot(final_error.argmin(dim=-1), probabilities.shape[-1]).to(probabilities.dtype)  # [..., K]
+    final_error [..., K] (metres)."""
+    ranking_target = F.one_hot(final_error.argmin(dim=-1), probabilities.shape[-1]).to(probabilities.dtype)  # [..., K]
     return -(ranking_target * torch.log(probabilities.clamp(min=1e-12))).sum(-1)
 
 
-def winner_takes_all(local_states: Tensor, probabilities: Tensor, target: Tensor, valid: Tensor,
-                     temperature: float = 0.0, regression: str = "smooth_l1") -> dict:
+def winner_takes_all(
+    local_states: Tensor, probabilities: Tensor, target: Tensor, valid: Tensor, regression: str = "smooth_l1"
+) -> dict:
     """Per-target balanced primary terms [...] and the mode each is trained towards.
 
     local_states [..., K, f, 5], probabilities [..., K], target [..., f, 5], valid [..., f];
-    temperature (m): 0 ranks towards the closest endpoint only, T > 0 towards softmax(-endpoint error / T);
     regression: "smooth_l1" per coordinate (beta 1 m) or "distance" (Euclidean, metres per step).
-    "top1" is the regression term of the most probable mode instead of the best one (the mode minADE1 scores).
     """
     step_mask = valid[..., None, :].expand(local_states.shape[:-1])  # [..., K, f]
     displacement = _displacement(local_states, target)  # [..., K, f]
     best = _masked_mean(displacement, step_mask, dims=(-1,)).argmin(dim=-1)  # [...] by ADE: the whole path counts
     final_error = _final_error(displacement, valid)  # [..., K]
     closest = final_error.argmin(dim=-1)
-    smooth = F.smooth_l1_loss(local_states, target[..., None, :, :].expand_as(local_states), reduction="none", beta=1.0)  # [..., K, f, 5]
+    smooth = F.smooth_l1_loss(
+        local_states, target[..., None, :, :].expand_as(local_states), reduction="none", beta=1.0
+    )  # [..., K, f, 5]
     position_error = displacement if regression == "distance" else smooth[..., :2].sum(-1)  # [..., K, f]
-    top = probabilities.detach().argmax(dim=-1)  # [...]
     return {
         "regression": _masked_mean(_at_mode(position_error, best), valid, dims=(-1,)),
-        "top1": _masked_mean(_at_mode(position_error, top), valid, dims=(-1,)),
         "attributes": _masked_mean(_at_mode(smooth[..., 2:].sum(-1), best), valid, dims=(-1,)),
-        "ranking": ranking_cross_entropy(probabilities, final_error, temperature),
+        "ranking": ranking_cross_entropy(probabilities, final_error),
         "best": best,
         "closest": closest,
     }
@@ -147,10 +142,9 @@ def mtos_loss(outputs: dict, agent_future: Tensor, future_valid: Tensor, loss_ma
     target, valid, future_xy = local_future(agent_future, future_valid, outputs)
     counts = loss_mask & valid.any(dim=-1)  # [G, Bt]
     if config.losses == "balanced":
-        primary = winner_takes_all(outputs["local_states"], outputs["probabilities"], target, valid, config.ranking_temperature,
-                                   config.regression_loss)
-        terms = {name: _masked_mean(primary[name], counts) for name in ("regression", "top1", "attributes", "ranking")}
-        terms["primary"] = terms["regression"] + config.top1_weight * terms["top1"] + terms["attributes"] + terms["ranking"]
+        primary = winner_takes_all(outputs["local_states"], outputs["probabilities"], target, valid, config.regression_loss)
+        terms = {name: _masked_mean(primary[name], counts) for name in ("regression", "attributes", "ranking")}
+        terms["primary"] = terms["regression"] + terms["attributes"] + terms["ranking"]
     else:
         gmm, margin, _ = gmm_and_margin(outputs["local_states"], outputs["probabilities"], target, valid)
         terms = {"gmm": _masked_mean(gmm, counts), "margin": _masked_mean(margin, counts)}
@@ -165,7 +159,9 @@ def mtos_loss(outputs: dict, agent_future: Tensor, future_valid: Tensor, loss_ma
 
     geo = outputs["geometry"]
     with torch.no_grad():
-        coupled_target, coupled_valid = geometry.relative_motions(future_xy, step_mask, geo["segment_xy"], geo["map_valid"], geo["heading"])
+        coupled_target, coupled_valid = geometry.relative_motions(
+            future_xy, step_mask, geo["segment_xy"], geo["map_valid"], geo["heading"]
+        )
     couple_error = outputs["coupled_motion"] - coupled_target  # [G, Bt, M, f, 3] = [dist, cos b, sin b]
     if config.losses == "balanced":
         couple_error = couple_error / couple_error.new_tensor([COUPLE_DISTANCE_SCALE_M, 1.0, 1.0])

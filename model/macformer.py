@@ -25,17 +25,46 @@ from macformer.model import geometry
 from macformer.model.config import MacFormerConfig
 from macformer.model.layers import MLP, BilateralQuery, Linear, MultiScaleNode, StackAttention, TransformerLayer, linear_of_concat
 
-
 POSITION_SCALE_M = 10.0  # metres per unit of the ranking head's path inputs
-LEAD_SCALE = (10.0, 10.0, 1.0)  # units of the ranking head's lead-vehicle inputs: gap (m), speed (m/s), found
-RANKING_HEAD_MODULES = ("probability_head.", "mode_path_embed.", "lead_embed.", "mode_compare")  # parameter name prefixes
+RANKING_HEAD_MODULES = ("probability_head.", "mode_path_embed.", "mode_compare")  # parameter name prefixes
 # What MacFormer.encode computes with and depends on: two networks equal in these decode one encoding (shares_encoder).
-ENCODER_MODULES = ("time_embedding", "agent_embed", "point_embed", "topo_gate", "relative_embed", "motion_gate", "map_fuse",
-                   "agent_temporal", "agent_social", "map_social", "fusion", "mode_tokens", "mode_embedding", "token_fuse",
-                   "reference_cross", "reference_self", "direct_modes", "couple_attention", "couple_head")
-ENCODER_FIELDS = ("dim", "heads", "attention_dim", "ffn_multiplier", "num_modes", "protocol", "num_segments",
-                  "points_per_segment", "point_attributes", "msn_kernels", "dropout", "context_fusion", "relative_motions",
-                  "reference_extractor", "lead_vehicle")
+ENCODER_MODULES = (
+    "time_embedding",
+    "agent_embed",
+    "point_embed",
+    "topo_gate",
+    "relative_embed",
+    "motion_gate",
+    "map_fuse",
+    "agent_temporal",
+    "agent_social",
+    "map_social",
+    "fusion",
+    "mode_tokens",
+    "mode_embedding",
+    "token_fuse",
+    "reference_cross",
+    "reference_self",
+    "direct_modes",
+    "couple_attention",
+    "couple_head",
+)
+ENCODER_FIELDS = (
+    "dim",
+    "heads",
+    "attention_dim",
+    "ffn_multiplier",
+    "num_modes",
+    "protocol",
+    "num_segments",
+    "points_per_segment",
+    "point_attributes",
+    "msn_kernels",
+    "dropout",
+    "context_fusion",
+    "relative_motions",
+    "reference_extractor",
+)
 
 
 def masked_max(x: Tensor, mask: Tensor, dim: int) -> Tensor:
@@ -112,10 +141,6 @@ class MacFormer(nn.Module):
             # next to the target's own encoded state at the current step.
             self.mode_path_embed = MLP(6, d, d)
             self.probability_head = MLP(4 * d, d, 1)
-            if config.lead_vehicle:  # added to the target's feature, zero at first: a fine-tuned head starts as its source
-                self.lead_embed = MLP(3, d, d)
-                nn.init.zeros_(self.lead_embed[-1].weight)
-                nn.init.zeros_(self.lead_embed[-1].bias)
             if config.mode_comparison:  # a correction from the other modes, zero at first: a fine-tuned head starts as its source
                 self.mode_compare_in = Linear(4 * d, d)
                 self.mode_compare = TransformerLayer(d, *attention, config.dropout)
@@ -134,7 +159,7 @@ class MacFormer(nn.Module):
     def coupled_inputs(
         self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor, target_slots: Tensor
     ) -> dict:
-        """Agent-centric inputs (see runtime/geometry.py) of the Bt targets of each of G scenes.
+        """Agent-centric inputs (see runtime/reference_geometry.py) of the Bt targets of each of G scenes.
 
         target_slots [G, Bt]: which agent slots to predict (all 32 for joint prediction).
         """
@@ -152,12 +177,8 @@ class MacFormer(nn.Module):
         map_points, map_valid, segment_xy = geometry.map_features(lane_points, lane_valid, index, selected, origin, heading)
         relative, relative_valid = geometry.relative_motions(target_xy, target_valid, segment_xy, map_valid, heading)
         motion = geometry.agent_motion(agent_history, agent_valid, origin, heading, target_present)  # [G, Bt, A, h, 5]
-        extra = {}
-        if self.config.lead_vehicle:
-            extra["lead"] = geometry.lead_vehicle(motion[..., h - 1, :], agent_valid[..., h - 1])  # [G, Bt, 3]
         return {
             **self.anchor_inputs(target_state, target_valid, heading, map_points, map_valid),
-            **extra,
             "target_state": target_state,  # [G, Bt, h, 5] packing frame
             "target_valid": target_valid,  # [G, Bt, h]
             "origin": origin,  # [G, Bt, 2]
@@ -172,19 +193,22 @@ class MacFormer(nn.Module):
             "relative_valid": relative_valid,  # [G, Bt, M, h]
         }
 
-    def anchor_inputs(self, target_state: Tensor, target_valid: Tensor, heading: Tensor, map_points: Tensor,
-                      map_valid: Tensor) -> dict:
+    def anchor_inputs(
+        self, target_state: Tensor, target_valid: Tensor, heading: Tensor, map_points: Tensor, map_valid: Tensor
+    ) -> dict:
         """Each target's own rollouts, in its frame: anchors [G, Bt, 1 or K, f, 2] (the first keeps the speed) and
         velocity [G, Bt, 2]; none for the paper's decoder and head. The only inputs that depend on the decoder's
         config (anchor and lane switches), so a network with other anchors can decode another's encoding."""
         cfg = self.config
         if cfg.anchor == "none" and cfg.ranking_head != "mode_state":
             return {}
-        anchors, velocity = geometry.kinematic_rollouts(target_state, target_valid, heading, cfg.anchor_modes or ((0.0, 0.0, False),),
-                                                        cfg.future, TIMESTEP_S)
+        anchors, velocity = geometry.kinematic_rollouts(
+            target_state, target_valid, heading, cfg.anchor_modes or ((0.0, 0.0, False),), cfg.future, TIMESTEP_S
+        )
         if cfg.lane_turns:
-            anchors = geometry.with_lane_turns(anchors, map_points, map_valid, cfg.lane_changes, cfg.junction_turns,
-                                               cfg.keep_turn_lanes, cfg.distinct_turn_modes, cfg.junction_keep)
+            anchors = geometry.with_lane_turns(
+                anchors, map_points, map_valid, cfg.junction_turns, cfg.keep_turn_lanes, cfg.distinct_turn_modes
+            )
         return {"anchors": anchors, "velocity": velocity}
 
     # --- network (time-major after the temporal layers: [N, T, L, D]) ----------------
@@ -206,7 +230,9 @@ class MacFormer(nn.Module):
         mask = agent_mask[:, None, :].expand(n, t, a).reshape(n * t, a)
         return self.agent_social(x.reshape(n * t, a, d), key_mask=mask).reshape(n, t, a, d)
 
-    def encode_map(self, map_points: Tensor, map_valid: Tensor, relative: Tensor, relative_valid: Tensor) -> tuple[Tensor, Tensor]:
+    def encode_map(
+        self, map_points: Tensor, map_valid: Tensor, relative: Tensor, relative_valid: Tensor
+    ) -> tuple[Tensor, Tensor]:
         """-> F_C [N, T, M, D] and the segment mask [N, M]."""
         n, m, p = map_valid.shape
         t, d = self.config.num_timesteps, self.config.dim
@@ -264,30 +290,30 @@ class MacFormer(nn.Module):
         end = positions[..., -1, :]  # [G, Bt, K, 2]
         path = torch.cat([positions[..., f // 2 - 1, :], end, end - geo["anchors"][..., -1, :]], dim=-1)  # [G, Bt, K, 6]
         # The path and the decoder state are inputs, not targets: ranking must not bend the trajectories.
-        inputs = {"refs": refs.mean(dim=1), "final_state": final_state.detach(), "target_now": target_now,
-                  "path": path.detach().reshape(n, k, 6)}
-        if self.config.lead_vehicle:
-            inputs["lead"] = geo["lead"].reshape(n, 3)
+        inputs = {
+            "refs": refs.mean(dim=1),
+            "final_state": final_state.detach(),
+            "target_now": target_now,
+            "path": path.detach().reshape(n, k, 6),
+        }
         return inputs
 
-    def mode_features(self, refs: Tensor, final_state: Tensor, target_now: Tensor, path: Tensor,
-                      lead: Tensor | None = None) -> Tensor:
+    def mode_features(self, refs: Tensor, final_state: Tensor, target_now: Tensor, path: Tensor) -> Tensor:
         """The mode_state head's feature of each mode [N, K, 4D] from ranking_inputs' tensors: refs [N, K, D] (the
         mean F_psi), final_state [N, K, D], target_now [N, D], path [N, K, 6] (mid point, end point and end
-        against its anchor, metres) and lead [N, 3]."""
+        against its anchor, metres)."""
         k = refs.shape[1]
         path = self.mode_path_embed(path / POSITION_SCALE_M)  # [N, K, D]
-        if lead is not None:
-            target_now = target_now + self.lead_embed(lead / lead.new_tensor(LEAD_SCALE))
         return torch.cat([refs, final_state, target_now[:, None].expand(-1, k, -1), path], dim=-1)  # [N, K, 4D]
 
-    def score_modes(self, refs: Tensor, final_state: Tensor | None = None, target_now: Tensor | None = None,
-                    path: Tensor | None = None, lead: Tensor | None = None) -> Tensor:
+    def score_modes(
+        self, refs: Tensor, final_state: Tensor | None = None, target_now: Tensor | None = None, path: Tensor | None = None
+    ) -> Tensor:
         """Unnormalised log-probabilities [N, K] of the modes from ranking_inputs' tensors (see mode_features);
         the paper's head reads refs only."""
         if self.config.ranking_head == "paper":
             return self.probability_head(refs)[..., 0]
-        features = self.mode_features(refs, final_state, target_now, path, lead)  # [N, K, 4D]
+        features = self.mode_features(refs, final_state, target_now, path)  # [N, K, 4D]
         scores = self.probability_head(features)[..., 0]  # [N, K]
         if self.config.mode_comparison:
             compared = self.mode_compare(self.mode_compare_in(features))  # [N, K, D]: each mode against the others
@@ -295,7 +321,12 @@ class MacFormer(nn.Module):
         return scores
 
     def encode(
-        self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor, target_slots: Tensor | None = None
+        self,
+        agent_history: Tensor,
+        agent_valid: Tensor,
+        lane_points: Tensor,
+        lane_valid: Tensor,
+        target_slots: Tensor | None = None,
     ) -> dict:
         """The inputs of forward -> everything the decoder reads that does not depend on the anchors: the targets'
         geometry, their encoded features, the coupled motion R and the references F_psi. A network whose encoder
@@ -337,7 +368,12 @@ class MacFormer(nn.Module):
     def decode(self, encoded: dict) -> dict:
         """encode's output (its geometry's anchors this network's own) -> forward's outputs."""
         cfg = self.config
-        geo, target_slots, target, future_mask = encoded["geometry"], encoded["target_slots"], encoded["target"], encoded["future_mask"]
+        geo, target_slots, target, future_mask = (
+            encoded["geometry"],
+            encoded["target_slots"],
+            encoded["target"],
+            encoded["future_mask"],
+        )
         coupled_motion, refs = encoded["coupled_motion"], encoded["refs"]
         g, bt = target_slots.shape
         n, f, k, m = g * bt, cfg.future, cfg.num_modes, future_mask.shape[-1]
@@ -358,8 +394,6 @@ class MacFormer(nn.Module):
         attributes = steps[..., 2:]  # [G, Bt, K, f, 3] = cos a, sin a, v
         if cfg.anchor != "none":  # the outputs are corrections to the anchors: zero = keep going, or stand still
             speed = torch.linalg.vector_norm(geo["velocity"], dim=-1)  # [G, Bt]
-            if cfg.offset_deadzone:
-                positions = geometry.deadzone(positions, cfg.offset_deadzone)
             if cfg.stay_mode:  # a standing target's braking mode stands still exactly, whatever the other modes do
                 positions = positions * geometry.stay_gate(speed, k)
             positions = positions + geo["anchors"]  # [G, Bt, 1 or K, f, 2] broadcast over the K modes
@@ -384,17 +418,24 @@ class MacFormer(nn.Module):
     def reanchored(self, encoded: dict) -> dict:
         """Another network's encoding (shares_encoder) with this network's anchors in its geometry, ready to decode."""
         geo = encoded["geometry"]
-        anchors = self.anchor_inputs(geo["target_state"], geo["target_valid"], geo["heading"], geo["map_points"], geo["map_valid"])
+        anchors = self.anchor_inputs(
+            geo["target_state"], geo["target_valid"], geo["heading"], geo["map_points"], geo["map_valid"]
+        )
         return {**encoded, "geometry": {**geo, **anchors}}
 
-    def shares_encoder(self, other: "MacFormer") -> bool:
+    def shares_encoder(self, other: MacFormer) -> bool:
         """Whether this network's encoding is other's: the same encoder config and the very same encoder layers
         (as checkpoint.share_equal_weights makes them where the weights are equal)."""
         same_config = all(getattr(self.config, name) == getattr(other.config, name) for name in ENCODER_FIELDS)
         return same_config and all(getattr(self, name, None) is getattr(other, name, None) for name in ENCODER_MODULES)
 
     def forward(
-        self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor, target_slots: Tensor | None = None
+        self,
+        agent_history: Tensor,
+        agent_valid: Tensor,
+        lane_points: Tensor,
+        lane_valid: Tensor,
+        target_slots: Tensor | None = None,
     ) -> dict:
         """agent_history [G, A, h, 5], agent_valid [G, A, h], lane_points [G, S, P, 15], lane_valid [G, S, P].
 

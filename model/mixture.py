@@ -15,11 +15,12 @@ from torch import Tensor, nn
 
 from macformer.model.layers import MLP, Linear, TransformerLayer
 from macformer.model.macformer import POSITION_SCALE_M, MacFormer
+from macformer.thresholds import MISS_THRESHOLD_M
 
-MERGE_RADIUS_M = 2.0  # AV1's miss threshold: endpoints closer than this are the same hit, so one mode
 
-
-def reduce_modes(trajectories: Tensor, weights: Tensor, num_modes: int, radius_m: float = MERGE_RADIUS_M) -> tuple[Tensor, Tensor]:
+def reduce_modes(
+    trajectories: Tensor, weights: Tensor, num_modes: int, radius_m: float = MISS_THRESHOLD_M
+) -> tuple[Tensor, Tensor]:
     """M weighted modes per row reduced to K, heaviest first (greedy, as endpoint NMS).
 
     trajectories [N, M, f, 2], weights [N, M] -> trajectories [N, K, f, 2], probabilities [N, K] by weight.
@@ -54,7 +55,9 @@ def reduce_modes(trajectories: Tensor, weights: Tensor, num_modes: int, radius_m
     absorbed_weight = torch.zeros_like(weights).scatter_add(1, owner.clamp(min=0), weights * (owner >= 0))  # [N, M]
     mass = (weights + absorbed_weight).masked_fill(~kept, float("-inf"))  # [N, M]
     mass, top = torch.topk(mass, num_modes, dim=-1)  # [N, K] the kept modes by weight
-    return trajectories.gather(1, top[:, :, None, None].expand(-1, -1, *trajectories.shape[2:])), mass / mass.sum(-1, keepdim=True)
+    return trajectories.gather(1, top[:, :, None, None].expand(-1, -1, *trajectories.shape[2:])), mass / mass.sum(
+        -1, keepdim=True
+    )
 
 
 class PooledRanking(nn.Module):
@@ -78,8 +81,13 @@ class PooledRanking(nn.Module):
 
     def forward(self, features: list[Tensor], paths: Tensor, log_weights: Tensor) -> Tensor:
         """features[c] [N, K, F_c], paths [N, C K, 4] (metres), log_weights [N, C K] -> log-weights [N, C K]."""
-        tokens = torch.cat([project(feature) + embedding for project, feature, embedding
-                            in zip(self.feature_in, features, self.component_embedding)], dim=1)  # [N, C K, D]
+        tokens = torch.cat(
+            [
+                project(feature) + embedding
+                for project, feature, embedding in zip(self.feature_in, features, self.component_embedding)
+            ],
+            dim=1,
+        )  # [N, C K, D]
         tokens = tokens + self.mode_embed(torch.cat([paths / POSITION_SCALE_M, log_weights[..., None]], dim=-1))
         return log_weights + self.correction(self.compare(tokens))[..., 0]
 
@@ -88,7 +96,7 @@ class ModeMixture(nn.Module):
     """components[c] = [network, more ranking heads of it ...]: each component's modes with the mean probability of
     its heads, weighted 1/C, optionally re-weighted by a pooled ranking, reduced to K modes."""
 
-    def __init__(self, components: list[list[MacFormer]], merge_radius_m: float = MERGE_RADIUS_M):
+    def __init__(self, components: list[list[MacFormer]], merge_radius_m: float = MISS_THRESHOLD_M):
         super().__init__()
         if len(components) < 2:
             raise ValueError(f"a mixture needs at least two components, got {len(components)}")
@@ -102,18 +110,21 @@ class ModeMixture(nn.Module):
                 raise ValueError("mixture components must predict the same number of modes on the same protocol")
         # The component whose encoding each decodes: the first with the same encoder (often all of them, e.g. networks
         # that differ only in their anchors and heads), so a shared encoder runs once.
-        self.encoder_sources = tuple(next(j for j in range(c + 1) if network.shares_encoder(networks[j]))
-                                     for c, network in enumerate(networks))
+        self.encoder_sources = tuple(
+            next(j for j in range(c + 1) if network.shares_encoder(networks[j])) for c, network in enumerate(networks)
+        )
 
     def add_pooled_ranking(self) -> PooledRanking:
         """A fresh pooled ranking (the plain mixture until trained); the components' heads must read mode features."""
         networks = [network for network, *_ in self.components]
         if any(network.config.ranking_head != "mode_state" for network in networks):
-            raise ValueError("a pooled ranking reads the components' mode features: every component needs the "
-                             "mode_state ranking head")
+            raise ValueError(
+                "a pooled ranking reads the components' mode features: every component needs the mode_state ranking head"
+            )
         c = self.config
-        self.pooled_ranking = PooledRanking([4 * network.config.dim for network in networks], c.dim, c.heads,
-                                            c.attention_dim, c.ffn_hidden)
+        self.pooled_ranking = PooledRanking(
+            [4 * network.config.dim for network in networks], c.dim, c.heads, c.attention_dim, c.ffn_hidden
+        )
         return self.pooled_ranking
 
     def ranking_head_parameters(self) -> list[nn.Parameter]:
@@ -124,8 +135,14 @@ class ModeMixture(nn.Module):
         """The pooled ranking's log-weights [N, C K] from ranking_inputs' tensors (features_c [N, K, F_c])."""
         return self.pooled_ranking([features[f"features_{c}"] for c in range(len(features))], paths, log_weights)
 
-    def forward(self, agent_history: Tensor, agent_valid: Tensor, lane_points: Tensor, lane_valid: Tensor,
-                target_slots: Tensor | None = None) -> dict:
+    def forward(
+        self,
+        agent_history: Tensor,
+        agent_valid: Tensor,
+        lane_points: Tensor,
+        lane_valid: Tensor,
+        target_slots: Tensor | None = None,
+    ) -> dict:
         """MacFormer's inputs; returns trajectories [G, Bt, K, f, 2] (packing frame) and probabilities [G, Bt, K];
         with a pooled ranking also what training it needs: the pooled modes' local_states [G, Bt, C K, f, 5], the
         ranking_inputs, target_slots and the (first component's, the same for all) target frames."""
@@ -154,11 +171,17 @@ class ModeMixture(nn.Module):
             ranking_inputs = {
                 "log_weights": torch.log(pooled_weights.clamp(min=1e-12)),
                 "paths": torch.cat([out["ranking_inputs"]["path"][..., :4] for out in outputs], dim=1),  # [N, C K, 4] mid, end
-                **{f"features_{c}": network.mode_features(**out["ranking_inputs"])
-                   for c, ((network, *_), out) in enumerate(zip(self.components, outputs))},
+                **{
+                    f"features_{c}": network.mode_features(**out["ranking_inputs"])
+                    for c, ((network, *_), out) in enumerate(zip(self.components, outputs))
+                },
             }
             pooled_weights = torch.softmax(self.score_modes(**ranking_inputs).float(), dim=-1)
-            extra = {"local_states": local, "ranking_inputs": ranking_inputs, "target_slots": outputs[0]["target_slots"],
-                     "geometry": outputs[0]["geometry"]}
+            extra = {
+                "local_states": local,
+                "ranking_inputs": ranking_inputs,
+                "target_slots": outputs[0]["target_slots"],
+                "geometry": outputs[0]["geometry"],
+            }
         reduced, probabilities = reduce_modes(pooled.flatten(0, 1), pooled_weights, k, self.merge_radius_m)
         return {"trajectories": reduced.reshape(g, bt, k, f, 2), "probabilities": probabilities.reshape(g, bt, k), **extra}

@@ -39,7 +39,7 @@ class RankingCache:
         self._errors.append(errors.reshape(counts.shape[0], -1)[counts])  # [n, K]
         self.step_starts.append(self.step_starts[-1] + int(counts.sum()))
 
-    def finish(self) -> "RankingCache":
+    def finish(self) -> RankingCache:
         """Join the kept batches into one tensor per input."""
         self.inputs = {name: torch.cat([batch[name] for batch in self._inputs]) for name in self._inputs[0]}
         self.final_error = torch.cat(self._errors)
@@ -59,9 +59,9 @@ class RankingCache:
         order = np.random.default_rng([seed, 2_000_003, repetition]).permutation(len(self))
         return torch.from_numpy(np.array_split(order, steps_per_pass)[position])
 
-    def loss(self, model, index: Tensor, temperature: float) -> Tensor:
+    def loss(self, model, index: Tensor) -> Tensor:
         """The ranking term of the balanced losses (losses.mtos_loss) on the kept targets `index`, from the head alone:
         the same value, and the same gradient on the head, as the whole model's loss on those targets."""
         inputs = {name: value[index] for name, value in self.inputs.items()}
         probabilities = torch.softmax(model.score_modes(**inputs).float(), dim=-1)  # [n, K]
-        return ranking_cross_entropy(probabilities, self.final_error[index], temperature).mean()
+        return ranking_cross_entropy(probabilities, self.final_error[index]).mean()

@@ -1,7 +1,7 @@
 """Graph arrays as raw little-endian files plus a manifest, for services in other languages.
 
-    <dir>/manifest.json   {"arrays": [{"name", "file", "dtype", "shape"}, ...]}
-    <dir>/<name>.bin      C-order bytes: float32 as IEEE 754 little-endian, bool as one byte (0/1)
+<dir>/manifest.json   {"arrays": [{"name", "file", "dtype", "shape"}, ...]}
+<dir>/<name>.bin      C-order bytes: float32 as IEEE 754 little-endian, bool as one byte (0/1)
 """
 
 from __future__ import annotations

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from macformer.runtime.batching import PackedBatch
 from macformer.runtime.contract import MAP_RADIUS_M, NUM_AGENTS, NUM_LANE_SLOTS
+from macformer.runtime.packing import PackedBatch
 
 GAP_M = 2 * MAP_RADIUS_M  # free space between neighbouring scenes' extents (more than the radius)
 

@@ -88,8 +88,12 @@ def input_specs(protocol: Protocol) -> tuple[TensorSpec, ...]:
             "lane-segment pool, POINT_ATTRIBUTES per point, packing frame",
         ),
         TensorSpec("lane_valid", (NUM_LANE_SLOTS, POINTS_PER_SEGMENT), "bool", "point exists; an all-False row is an empty slot"),
-        TensorSpec("target_mask", (NUM_AGENTS,), "bool",
-                   "predict this slot; other occupied slots are context only (their output rows are zeros, and cost nothing)"),
+        TensorSpec(
+            "target_mask",
+            (NUM_AGENTS,),
+            "bool",
+            "predict this slot; other occupied slots are context only (their output rows are zeros, and cost nothing)",
+        ),
     )
 
 

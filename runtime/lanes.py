@@ -84,7 +84,11 @@ def segment_lanes(lane_map: LaneMap) -> LaneSegments:
     p_m = POINTS_PER_SEGMENT
     if not lanes:
         return LaneSegments(
-            np.zeros((0, p_m, NUM_POINT_ATTRIBUTES)), np.zeros((0, p_m), bool), np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0)
+            np.zeros((0, p_m, NUM_POINT_ATTRIBUTES)),
+            np.zeros((0, p_m), bool),
+            np.zeros(0, np.int64),
+            np.zeros((0, 2)),
+            np.zeros(0),
         )
     centerlines = [lane.centerline[:, :2] for lane in lanes]
     counts = np.maximum(2, np.ceil(_polyline_lengths(centerlines) / LANE_RESAMPLE_STEP_M).astype(np.int64) + 1)  # [L]

@@ -22,12 +22,13 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from macformer import __version__
 from macformer.data.prediction import Prediction
 from macformer.data.protocol import cut_window, get_protocol
 from macformer.data.scenario import TIMESTEP_S, Scenario
-from macformer.runtime.batching import PackedBatch, pack_batches
 from macformer.runtime.contract import FORMAT, input_specs, output_specs
 from macformer.runtime.lanes import LaneSegments
+from macformer.runtime.packing import PackedBatch, pack_batches
 
 PROVIDERS = {
     "cpu": ["CPUExecutionProvider"],
@@ -85,9 +86,16 @@ class PreparedScene:
 
 
 class Predictor:
-    def __init__(self, model: str | Path | None = None, provider: str = "cpu", threads: int | None = None,
-                 warmup: int = 1, verify: bool = True, disabled_optimizers: tuple[str, ...] | None = None,
-                 profile_prefix: str | None = None):
+    def __init__(
+        self,
+        model: str | Path | None = None,
+        provider: str = "cpu",
+        threads: int | None = None,
+        warmup: int = 1,
+        verify: bool = True,
+        disabled_optimizers: tuple[str, ...] | None = None,
+        profile_prefix: str | None = None,
+    ):
         path = Path(model) if model else bundled_model()
         if path is None:
             raise ModelError("no model given and no trained model is bundled with this installation")
@@ -100,8 +108,10 @@ class Predictor:
         wanted = [p for p in PROVIDERS[provider] if p in available]
         self.fallback = None
         if wanted[0] != PROVIDERS[provider][0]:
-            self.fallback = (f"{PROVIDERS[provider][0]} is not available in this onnxruntime build "
-                             f"(available: {', '.join(available)}); running on {wanted[0]}")
+            self.fallback = (
+                f"{PROVIDERS[provider][0]} is not available in this onnxruntime build "
+                f"(available: {', '.join(available)}); running on {wanted[0]}"
+            )
             warnings.warn(self.fallback, RuntimeWarning, stacklevel=2)
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -114,7 +124,9 @@ class Predictor:
         try:
             if disabled_optimizers is None:  # the default: what is fastest for the provider
                 disabled_optimizers = CPU_DISABLED_OPTIMIZERS if wanted[0] == "CPUExecutionProvider" else ()
-            self.session = ort.InferenceSession(str(path), options, providers=wanted, disabled_optimizers=list(disabled_optimizers))
+            self.session = ort.InferenceSession(
+                str(path), options, providers=wanted, disabled_optimizers=list(disabled_optimizers)
+            )
         except Exception as error:  # onnxruntime raises its own exception types for unreadable files
             raise ModelError(f"{path}: onnxruntime cannot load it ({type(error).__name__}: {error})") from None
         self.providers = self.session.get_providers()
@@ -123,12 +135,16 @@ class Predictor:
         if missing:
             raise ModelError(f"{path}: not a MacFormer export (metadata {missing} missing)")
         if self.metadata["macformer.format"] != FORMAT:
-            raise ModelError(f"{path}: exported for contract {self.metadata['macformer.format']}, this runtime speaks {FORMAT} "
-                             "(its target_mask input computes only the agents asked for); re-export the checkpoint: "
-                             f"macformer export --checkpoint CHECKPOINT --out {path.name}")
+            raise ModelError(
+                f"{path}: exported for contract {self.metadata['macformer.format']}, this runtime speaks {FORMAT} "
+                "(its target_mask input computes only the agents asked for); re-export the checkpoint: "
+                f"macformer export --checkpoint CHECKPOINT --out {path.name}"
+            )
         self.protocol = get_protocol(self.metadata["macformer.protocol"])
         self.num_modes = int(self.metadata["macformer.num_modes"])
-        self.name = f"onnx:{path.name}"
+        self.name = path.stem  # the model's name everywhere: eval tables, predictions, the service's routes
+        # Files exported by 0.1.0 recorded "NAME@VERSION"; later ones the version alone.
+        self.version = self.metadata.get("macformer.model_version", __version__).rpartition("@")[2]
         if verify and weights_sha256(path) != self.metadata["macformer.weights_sha256"]:
             raise ModelError(f"{path}: the weights do not match the sha256 recorded at export (corrupted or altered file)")
         self._check_contract()
@@ -142,7 +158,10 @@ class Predictor:
         for specs, found in ((input_specs(self.protocol), graph), (output_specs(self.protocol, self.num_modes), graph_out)):
             for spec in specs:
                 if found.get(spec.name) != (spec.shape, spec.dtype):
-                    raise ModelError(f"{self.path}: tensor {spec.name!r} is {found.get(spec.name)}, the contract says {(spec.shape, spec.dtype)}")
+                    raise ModelError(
+                        f"{self.path}: tensor {spec.name!r} is {found.get(spec.name)}, "
+                        f"the contract says {(spec.shape, spec.dtype)}"
+                    )
 
     def _empty_inputs(self) -> dict[str, np.ndarray]:
         return {spec.name: np.zeros(spec.shape, spec.dtype) for spec in input_specs(self.protocol)}
@@ -156,8 +175,13 @@ class Predictor:
         """One raw graph call: the contract's inputs -> [trajectories, probabilities] (packing frame)."""
         return self.session.run(None, inputs)
 
-    def prepare(self, scenario: Scenario, targets: list[str] | None = None, current_step: int | None = None,
-                segments: LaneSegments | None = None) -> PreparedScene:
+    def prepare(
+        self,
+        scenario: Scenario,
+        targets: list[str] | None = None,
+        current_step: int | None = None,
+        segments: LaneSegments | None = None,
+    ) -> PreparedScene:
         """Cut the model's window at `current_step` and pack it (see `predict`)."""
         start = time.perf_counter()
         window = cut_window(scenario, self.protocol, current_step)
@@ -170,15 +194,22 @@ class Predictor:
         for batch, output in zip(scene.batches, outputs):
             trajectories, probabilities = self._to_world(batch, output)  # [32, K, f, 2], [32, K]
             for slot in np.flatnonzero(batch.is_target):
-                predictions[scene.window.tracks.ids[batch.track_index[slot]]] = Prediction(trajectories[slot], probabilities[slot])
+                predictions[scene.window.tracks.ids[batch.track_index[slot]]] = Prediction(
+                    trajectories[slot], probabilities[slot]
+                )
         return predictions
 
     @property
     def future_times_s(self) -> np.ndarray:
         return np.arange(1, self.protocol.future + 1) * TIMESTEP_S
 
-    def predict(self, scenario: Scenario, targets: list[str] | None = None, current_step: int | None = None,
-                segments: LaneSegments | None = None) -> PredictionResult:
+    def predict(
+        self,
+        scenario: Scenario,
+        targets: list[str] | None = None,
+        current_step: int | None = None,
+        segments: LaneSegments | None = None,
+    ) -> PredictionResult:
         """Predict `targets` (default: focal + scored, or every observed agent) at `current_step`.
 
         A window is cut with the model's protocol; more than 32 targets run as several
@@ -192,10 +223,24 @@ class Predictor:
         inferred = time.perf_counter()
         predictions = self.collect(scene, outputs)
         done = time.perf_counter()
-        timings = {"preprocess": packed - start, "inference": inferred - packed, "postprocess": done - inferred, "total": done - start}
+        timings = {
+            "preprocess": packed - start,
+            "inference": inferred - packed,
+            "postprocess": done - inferred,
+            "total": done - start,
+        }
         return PredictionResult(predictions, self.future_times_s, {k: v * 1e3 for k, v in timings.items()}, len(scene.batches))
 
+    def model_ref(self) -> dict:
+        """What every answer says of the model that made it: {"name", "version", "protocol"}."""
+        return {"name": self.name, "version": self.version, "protocol": self.protocol.name}
+
     def describe(self) -> dict:
-        return {"path": str(self.path), "providers": self.providers, "fallback": self.fallback,
-                "protocol": self.protocol.name, "num_modes": self.num_modes,
-                "metadata": {k: (json.loads(v) if k in JSON_METADATA else v) for k, v in self.metadata.items()}}
+        return {
+            "path": str(self.path),
+            "providers": self.providers,
+            "fallback": self.fallback,
+            "protocol": self.protocol.name,
+            "num_modes": self.num_modes,
+            "metadata": {k: (json.loads(v) if k in JSON_METADATA else v) for k, v in self.metadata.items()},
+        }

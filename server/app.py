@@ -1,6 +1,6 @@
 """The FastAPI app: lifespan (load and warm the model), routers, auth, limits, errors, metrics.
 
-    uvicorn --factory macformer.server.app:create_app      # or: macformer serve
+uvicorn --factory macformer.server.app:create_app      # or: macformer serve
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from starlette.routing import Match
 from macformer import __version__
 from macformer.runtime.predictor import Predictor
 from macformer.server import oip, routes
-from macformer.server.batching import Batcher
+from macformer.server.batcher import Batcher
 from macformer.server.maps import MapCache
 from macformer.server.metrics import Metrics
 from macformer.server.schemas import ErrorResponse
@@ -91,8 +91,11 @@ class BodyLimit:
             await self._refuse(scope, receive, send)
 
     async def _refuse(self, scope, receive, send):
-        response = _error(413, f"the request body is larger than {self.max_bytes} bytes (MACFORMER_MAX_BODY_BYTES)",
-                          [{"loc": "body", "msg": "too large"}])
+        response = _error(
+            413,
+            f"the request body is larger than {self.max_bytes} bytes (MACFORMER_MAX_BODY_BYTES)",
+            [{"loc": "body", "msg": "too large"}],
+        )
         await response(scope, receive, send)
 
 
@@ -114,6 +117,7 @@ def _route_label(request: Request) -> str:
 def _allowed_methods(request: Request) -> list[str]:
     """Every method some route answers on this path, OPTIONS included (asked of the router method by
     method: included routers do not expose their routes' paths)."""
+
     def answered(method: str) -> bool:
         return any(route.matches({**request.scope, "method": method})[0] == Match.FULL for route in request.app.router.routes)
 
@@ -128,8 +132,9 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         loaded = predictor or Predictor(settings.model, provider=settings.provider, threads=settings.threads, warmup=2)
-        batcher = Batcher(loaded, metrics, settings.batching, settings.max_batch_wait_ms, settings.max_queue,
-                          settings.request_timeout_s)
+        batcher = Batcher(
+            loaded, metrics, settings.batching, settings.max_batch_wait_ms, settings.max_queue, settings.request_timeout_s
+        )
         await batcher.start()
         app.state.service = Service(settings, loaded, batcher, MapCache(settings.max_maps, settings.max_map_cache_bytes), metrics)
         try:
@@ -142,9 +147,14 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
         scheme, _, token = request.headers.get("authorization", "").partition(" ")
         return scheme.lower() == "bearer" and hmac.compare_digest(token.encode(), settings.token.encode())
 
-    app = FastAPI(title="MacFormer trajectory prediction", version=__version__, lifespan=lifespan, responses=ERRORS,
-                  description="MacFormer (map-agent coupled transformer) on onnxruntime: scenario JSON in, "
-                              "K trajectories with probabilities per agent out.")
+    app = FastAPI(
+        title="MacFormer trajectory prediction",
+        version=__version__,
+        lifespan=lifespan,
+        responses=ERRORS,
+        description="MacFormer (map-agent coupled transformer) on onnxruntime: scenario JSON in, "
+        "K trajectories with probabilities per agent out.",
+    )
     app.state.service = None
     app.include_router(routes.router)
     app.include_router(oip.router)
@@ -158,8 +168,7 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
 
     app.openapi = openapi
 
-    @app.get("/metrics", tags=["monitoring"], response_class=Response,
-             responses={200: {"content": {CONTENT_TYPE_LATEST: {}}}})
+    @app.get("/metrics", tags=["monitoring"], response_class=Response, responses={200: {"content": {CONTENT_TYPE_LATEST: {}}}})
     async def prometheus_metrics() -> Response:
         return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
@@ -198,8 +207,12 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
         open_paths = OPEN_PATHS + DOC_PATHS if settings.public_docs else OPEN_PATHS
         if settings.token is None or request.url.path.startswith(open_paths) or authorised(request):
             return await call_next(request)
-        return _error(401, "a valid bearer token is required (Authorization: Bearer <token>)",
-                      [{"loc": "header.authorization", "msg": "missing or wrong token"}], {"WWW-Authenticate": "Bearer"})
+        return _error(
+            401,
+            "a valid bearer token is required (Authorization: Bearer <token>)",
+            [{"loc": "header.authorization", "msg": "missing or wrong token"}],
+            {"WWW-Authenticate": "Bearer"},
+        )
 
     @app.middleware("http")
     async def count_requests(request: Request, call_next):
@@ -210,7 +223,11 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
         return response
 
     if settings.cors_origins:
-        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"],
-                           allow_headers=["Authorization", "Content-Type"])
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["*"],
+            allow_headers=["Authorization", "Content-Type"],
+        )
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     return app

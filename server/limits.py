@@ -9,7 +9,6 @@ from macformer.runtime.predictor import PreparedScene
 from macformer.server.service import ApiError
 from macformer.server.settings import Settings
 
-
 MAX_COORDINATE_M = 1e7  # beyond any map frame in use (UTM northings are < 1e7)
 MAX_SPEED_M_S = 1e3  # far beyond any road user; larger values only overflow float32 features
 
@@ -25,7 +24,9 @@ def _check_range(values: list[float], limit: float, loc: str, what: str) -> None
 
 
 def _too_many(loc: str, count: int, limit: int, what: str) -> ApiError:
-    return ApiError(422, f"{loc}: {count} {what}, more than the limit of {limit}", [{"loc": loc, "msg": f"at most {limit} {what}"}])
+    return ApiError(
+        422, f"{loc}: {count} {what}, more than the limit of {limit}", [{"loc": loc, "msg": f"at most {limit} {what}"}]
+    )
 
 
 def check_lanes(doc: LaneMapJSON | ScenarioJSON, settings: Settings, prefix: str) -> None:
@@ -43,9 +44,12 @@ def check_lanes(doc: LaneMapJSON | ScenarioJSON, settings: Settings, prefix: str
         xy = np.array([point[:2] for point in lane.centerline])  # [P, 2]
         total_m += float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum())
         if total_m > settings.max_lane_km * 1e3:
-            raise ApiError(422, f"{prefix}lanes.{i}: the lanes up to this one are {total_m / 1e3:.1f} km long in all, "
-                           f"more than the limit of {settings.max_lane_km:g} km",
-                           [{"loc": f"{prefix}lanes.{i}.centerline", "msg": f"total lane length over {settings.max_lane_km:g} km"}])
+            raise ApiError(
+                422,
+                f"{prefix}lanes.{i}: the lanes up to this one are {total_m / 1e3:.1f} km long in all, "
+                f"more than the limit of {settings.max_lane_km:g} km",
+                [{"loc": f"{prefix}lanes.{i}.centerline", "msg": f"total lane length over {settings.max_lane_km:g} km"}],
+            )
     for field in ("drivable_areas", "pedestrian_crossings"):
         shapes = getattr(doc, field)
         if len(shapes) > settings.max_lanes:
@@ -55,8 +59,9 @@ def check_lanes(doc: LaneMapJSON | ScenarioJSON, settings: Settings, prefix: str
                 points = getattr(shape, name)
                 if len(points) > settings.max_lane_points:
                     raise _too_many(f"{prefix}{field}.{i}.{name}", len(points), settings.max_lane_points, "points")
-                _check_range([max(map(abs, point)) for point in points], MAX_COORDINATE_M, f"{prefix}{field}.{i}.{name}",
-                             "coordinates (m)")
+                _check_range(
+                    [max(map(abs, point)) for point in points], MAX_COORDINATE_M, f"{prefix}{field}.{i}.{name}", "coordinates (m)"
+                )
 
 
 def check_scenario(doc: ScenarioJSON, targets: list[str] | None, settings: Settings) -> None:
@@ -67,9 +72,13 @@ def check_scenario(doc: ScenarioJSON, targets: list[str] | None, settings: Setti
     if targets is not None and len(targets) > settings.max_targets:
         raise _too_many("targets", len(targets), settings.max_targets, "targets")
     for i, track in enumerate(doc.tracks):
-        for name, limit, what in (("x", MAX_COORDINATE_M, "coordinates (m)"), ("y", MAX_COORDINATE_M, "coordinates (m)"),
-                                  ("vx", MAX_SPEED_M_S, "velocities (m/s)"), ("vy", MAX_SPEED_M_S, "velocities (m/s)"),
-                                  ("heading", MAX_COORDINATE_M, "headings (rad)")):
+        for name, limit, what in (
+            ("x", MAX_COORDINATE_M, "coordinates (m)"),
+            ("y", MAX_COORDINATE_M, "coordinates (m)"),
+            ("vx", MAX_SPEED_M_S, "velocities (m/s)"),
+            ("vy", MAX_SPEED_M_S, "velocities (m/s)"),
+            ("heading", MAX_COORDINATE_M, "headings (rad)"),
+        ):
             _check_range(getattr(track, name), limit, f"scenario.tracks.{i}.{name}", what)
     check_lanes(doc, settings, "scenario.")
 
@@ -80,7 +89,12 @@ def check_cost(scene: PreparedScene, defaulted: bool, settings: Settings) -> Non
     every observed one) is predicted, so the limit is checked again once the scene is packed."""
     predicted = sum(int(batch.is_target.sum()) for batch in scene.batches)
     if predicted > settings.max_targets:
-        why = "no targets were given, so every focal and scored agent (or every observed agent) is predicted: " if defaulted else ""
-        raise ApiError(422, f"targets: this request predicts {predicted} agents, more than MACFORMER_MAX_TARGETS={settings.max_targets}; "
-                       f"{why}name the agents to predict in targets",
-                       [{"loc": "targets", "msg": f"at most {settings.max_targets} agents predicted per request"}])
+        why = (
+            "no targets were given, so every focal and scored agent (or every observed agent) is predicted: " if defaulted else ""
+        )
+        raise ApiError(
+            422,
+            f"targets: this request predicts {predicted} agents, more than MACFORMER_MAX_TARGETS={settings.max_targets}; "
+            f"{why}name the agents to predict in targets",
+            [{"loc": "targets", "msg": f"at most {settings.max_targets} agents predicted per request"}],
+        )

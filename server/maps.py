@@ -23,7 +23,9 @@ class CachedMap:
 
 
 def _footprint(lane_map: LaneMap, segments: LaneSegments) -> int:
-    lanes = sum(lane.centerline.nbytes + lane.left_boundary.nbytes + lane.right_boundary.nbytes for lane in lane_map.lanes.values())
+    lanes = sum(
+        lane.centerline.nbytes + lane.left_boundary.nbytes + lane.right_boundary.nbytes for lane in lane_map.lanes.values()
+    )
     arrays = (segments.points, segments.valid, segments.lane_ids, segments.center, segments.radius)
     return lanes + sum(array.nbytes for array in arrays)
 

@@ -45,8 +45,11 @@ async def server_metadata() -> ServerMetadata:
 
 def _model(name: str, service: Service) -> Service:
     if name != service.model_name:
-        raise ApiError(404, f"model {name!r} is not served here (this server serves {service.model_name!r})",
-                       [{"loc": "model_name", "msg": "unknown model"}])
+        raise ApiError(
+            404,
+            f"model {name!r} is not served here (this server serves {service.model_name!r})",
+            [{"loc": "model_name", "msg": "unknown model"}],
+        )
     return service
 
 
@@ -63,8 +66,13 @@ def _tensor_metadata(spec) -> dict:
 async def model_metadata(model_name: str, service: ServiceDep) -> ModelMetadata:
     _model(model_name, service)
     inputs, outputs = _specs(service)
-    return ModelMetadata(name=model_name, versions=[service.model_version], platform="onnxruntime_onnx",
-                         inputs=[_tensor_metadata(s) for s in inputs], outputs=[_tensor_metadata(s) for s in outputs])
+    return ModelMetadata(
+        name=model_name,
+        versions=[service.model_version],
+        platform="onnxruntime_onnx",
+        inputs=[_tensor_metadata(s) for s in inputs],
+        outputs=[_tensor_metadata(s) for s in outputs],
+    )
 
 
 @router.get("/models/{model_name}/ready")
@@ -82,9 +90,12 @@ def _split_body(body: bytes, header_length: str | None) -> tuple[bytes, bytes]:
     if header_length is None:
         return body, b""
     if not header_length.isdigit() or int(header_length) > len(body):
-        raise ApiError(400, f"{HEADER_LENGTH} must be a byte count within the body ({len(body)} bytes), got {header_length!r}",
-                       [{"loc": f"header.{HEADER_LENGTH.lower()}", "msg": "not a byte count within the body"}])
-    return body[: int(header_length)], body[int(header_length):]
+        raise ApiError(
+            400,
+            f"{HEADER_LENGTH} must be a byte count within the body ({len(body)} bytes), got {header_length!r}",
+            [{"loc": f"header.{HEADER_LENGTH.lower()}", "msg": "not a byte count within the body"}],
+        )
+    return body[: int(header_length)], body[int(header_length) :]
 
 
 def _parse(json_header: bytes) -> InferRequest:
@@ -101,14 +112,22 @@ def _tensor_values(spec, tensor, loc: str, binary: bytes, offset: int) -> tuple[
     size = (tensor.parameters or {}).get("binary_data_size")
     if size is not None:
         if tensor.data is not None:
-            raise ApiError(400, f"{spec.name}: give data or parameters.binary_data_size, not both", [{"loc": loc, "msg": "data twice"}])
+            raise ApiError(
+                400, f"{spec.name}: give data or parameters.binary_data_size, not both", [{"loc": loc, "msg": "data twice"}]
+            )
         itemsize = np.dtype(spec.dtype).itemsize
         if not isinstance(size, int) or size != count * itemsize:
-            raise ApiError(400, f"{spec.name}: binary_data_size must be {count * itemsize} bytes ({count} x {itemsize}), got {size}",
-                           [{"loc": f"{loc}.parameters.binary_data_size", "msg": "wrong byte count"}])
+            raise ApiError(
+                400,
+                f"{spec.name}: binary_data_size must be {count * itemsize} bytes ({count} x {itemsize}), got {size}",
+                [{"loc": f"{loc}.parameters.binary_data_size", "msg": "wrong byte count"}],
+            )
         if offset + size > len(binary):
-            raise ApiError(400, f"{spec.name}: the binary data ends {offset + size - len(binary)} bytes short",
-                           [{"loc": f"{loc}.parameters.binary_data_size", "msg": "past the end of the body"}])
+            raise ApiError(
+                400,
+                f"{spec.name}: the binary data ends {offset + size - len(binary)} bytes short",
+                [{"loc": f"{loc}.parameters.binary_data_size", "msg": "past the end of the body"}],
+            )
         raw = binary[offset : offset + size]
         if spec.dtype == "bool":
             values = np.frombuffer(raw, np.uint8)
@@ -117,11 +136,17 @@ def _tensor_values(spec, tensor, loc: str, binary: bytes, offset: int) -> tuple[
             return values.astype(bool), offset + size
         return np.frombuffer(raw, np.dtype(spec.dtype).newbyteorder("<")).astype(np.float64), offset + size
     if tensor.data is None:
-        raise ApiError(400, f"{spec.name}: no data (give data, or parameters.binary_data_size with the bytes after the JSON)",
-                       [{"loc": f"{loc}.data", "msg": "missing"}])
+        raise ApiError(
+            400,
+            f"{spec.name}: no data (give data, or parameters.binary_data_size with the bytes after the JSON)",
+            [{"loc": f"{loc}.data", "msg": "missing"}],
+        )
     if len(tensor.data) != count:
-        raise ApiError(400, f"{spec.name}: {len(tensor.data)} values for shape {list(spec.shape)}",
-                       [{"loc": f"{loc}.data", "msg": f"needs {count} values"}])
+        raise ApiError(
+            400,
+            f"{spec.name}: {len(tensor.data)} values for shape {list(spec.shape)}",
+            [{"loc": f"{loc}.data", "msg": f"needs {count} values"}],
+        )
     return np.asarray(tensor.data, dtype=np.float64 if spec.dtype == "float32" else None), offset
 
 
@@ -141,21 +166,34 @@ def _decode(request: InferRequest, binary: bytes, service: Service) -> dict[str,
     for i, tensor in enumerate(request.inputs):  # binary data comes in the order of the inputs
         spec, loc = specs[tensor.name], f"inputs.{i}"
         if tensor.datatype != DATATYPES[spec.dtype]:
-            raise ApiError(400, f"{spec.name}: datatype must be {DATATYPES[spec.dtype]}", [{"loc": f"{loc}.datatype", "msg": "wrong datatype"}])
+            raise ApiError(
+                400,
+                f"{spec.name}: datatype must be {DATATYPES[spec.dtype]}",
+                [{"loc": f"{loc}.datatype", "msg": "wrong datatype"}],
+            )
         if tuple(tensor.shape) != spec.shape:
-            raise ApiError(400, f"{spec.name}: shape must be {list(spec.shape)}, got {tensor.shape}",
-                           [{"loc": f"{loc}.shape", "msg": "wrong shape"}])
+            raise ApiError(
+                400,
+                f"{spec.name}: shape must be {list(spec.shape)}, got {tensor.shape}",
+                [{"loc": f"{loc}.shape", "msg": "wrong shape"}],
+            )
         values, offset = _tensor_values(spec, tensor, loc, binary, offset)
         if spec.dtype == "float32":
             if not np.isfinite(values).all() or np.abs(values).max(initial=0) > 1e6:
-                raise ApiError(400, f"{spec.name}: values must be finite and within ±1e6 (a packing frame in metres)",
-                               [{"loc": f"{loc}.data", "msg": "non-finite or out-of-range value"}])
+                raise ApiError(
+                    400,
+                    f"{spec.name}: values must be finite and within ±1e6 (a packing frame in metres)",
+                    [{"loc": f"{loc}.data", "msg": "non-finite or out-of-range value"}],
+                )
         elif values.dtype != bool:
             raise ApiError(400, f"{spec.name}: BOOL data must be true/false", [{"loc": f"{loc}.data", "msg": "not booleans"}])
         arrays[spec.name] = values.astype(spec.dtype).reshape(spec.shape)
     if offset != len(binary):
-        raise ApiError(400, f"{len(binary) - offset} bytes of binary data are not claimed by any input's binary_data_size",
-                       [{"loc": f"header.{HEADER_LENGTH.lower()}", "msg": "binary data left over"}])
+        raise ApiError(
+            400,
+            f"{len(binary) - offset} bytes of binary data are not claimed by any input's binary_data_size",
+            [{"loc": f"header.{HEADER_LENGTH.lower()}", "msg": "binary data left over"}],
+        )
     return arrays
 
 
@@ -167,12 +205,19 @@ def _wants_binary(request: InferRequest, name: str) -> bool:
     return bool((request.parameters or {}).get("binary_data_output", False))
 
 
-INFER_BODY = {"requestBody": {"required": True, "content": {
-    "application/json": {"schema": {"$ref": "#/components/schemas/InferRequest"}},
-    BINARY: {"schema": {"type": "string", "format": "binary"},
-             "description": f"binary tensor data extension: the JSON InferRequest ({HEADER_LENGTH} bytes), then the raw "
-                            "bytes of each input that has parameters.binary_data_size, in input order"},
-}}}
+INFER_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {"schema": {"$ref": "#/components/schemas/InferRequest"}},
+            BINARY: {
+                "schema": {"type": "string", "format": "binary"},
+                "description": f"binary tensor data extension: the JSON InferRequest ({HEADER_LENGTH} bytes), then the raw "
+                "bytes of each input that has parameters.binary_data_size, in input order",
+            },
+        },
+    }
+}
 
 
 def request_schemas() -> dict:
@@ -181,16 +226,27 @@ def request_schemas() -> dict:
     return schema["$defs"]
 
 
-@router.post("/models/{model_name}/infer", response_model=InferResponse, openapi_extra=INFER_BODY,
-             responses={200: {"content": {BINARY: {}}, "description": f"JSON, or with binary outputs JSON ({HEADER_LENGTH} "
-                                                                        "bytes) followed by their raw bytes"}})
+@router.post(
+    "/models/{model_name}/infer",
+    response_model=InferResponse,
+    openapi_extra=INFER_BODY,
+    responses={
+        200: {
+            "content": {BINARY: {}},
+            "description": f"JSON, or with binary outputs JSON ({HEADER_LENGTH} bytes) followed by their raw bytes",
+        }
+    },
+)
 async def infer(model_name: str, raw: Request, service: ServiceDep) -> Response:
     _model(model_name, service)
     json_header, binary = _split_body(await raw.body(), raw.headers.get(HEADER_LENGTH))
     request = _parse(json_header)
     if request.model_name not in (None, model_name):
-        raise ApiError(400, f"the body names model {request.model_name!r}, the path {model_name!r}",
-                       [{"loc": "model_name", "msg": "differs from the model in the path"}])
+        raise ApiError(
+            400,
+            f"the body names model {request.model_name!r}, the path {model_name!r}",
+            [{"loc": "model_name", "msg": "differs from the model in the path"}],
+        )
     inputs = _decode(request, binary, service)
     output_specs_ = _specs(service)[1]
     wanted = [o.name for o in request.outputs] if request.outputs else [s.name for s in output_specs_]

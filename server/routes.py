@@ -36,12 +36,18 @@ def _prepare(request: PredictRequest, service: Service) -> PreparedScene:
         scenario = scenario_from_model(doc).validate("scenario")
         if request.map_id is not None:
             if doc.lanes:
-                raise ApiError(422, "scenario.lanes: must be empty when map_id is given",
-                               [{"loc": "scenario.lanes", "msg": "send either lanes or map_id, not both"}])
+                raise ApiError(
+                    422,
+                    "scenario.lanes: must be empty when map_id is given",
+                    [{"loc": "scenario.lanes", "msg": "send either lanes or map_id, not both"}],
+                )
             cached = service.maps.get(request.map_id)
             if cached is None:
-                raise ApiError(404, f"map_id {request.map_id!r} is not in the map cache (upload it with PUT /v1/maps/{{map_id}})",
-                               [{"loc": "map_id", "msg": "unknown map id"}])
+                raise ApiError(
+                    404,
+                    f"map_id {request.map_id!r} is not in the map cache (upload it with PUT /v1/maps/{{map_id}})",
+                    [{"loc": "map_id", "msg": "unknown map id"}],
+                )
             scenario = dataclasses.replace(scenario, lane_map=cached.lane_map)
             segments = cached.segments
         scene = service.predictor.prepare(scenario, request.targets, request.current_step, segments)
@@ -74,7 +80,7 @@ async def predict(request: PredictRequest, service: ServiceDep, connection: Requ
         service.metrics.stage_seconds.labels(stage).observe(ms / 1e3)
     window = scene.window
     return PredictResponse(
-        model={"name": service.model_name, "version": service.model_version, "protocol": service.predictor.protocol.name},
+        model=service.predictor.model_ref(),
         scenario_id=window.scenario_id,
         prediction_step=request.current_step if request.current_step is not None else request.scenario.num_observed - 1,
         future_times_s=service.predictor.future_times_s.round(3).tolist(),
@@ -101,9 +107,14 @@ def _put_map(map_id: str, body: MapRequest, service: Service):
         raise ApiError(413, str(error)) from None
 
 
-@router.put("/maps/{map_id}", response_model=MapInfo, status_code=201, tags=["maps"],
-            responses={200: {"model": MapInfo, "description": "an existing map was replaced"}},
-            summary="Upload (201) or replace (200) a lane map that predict requests can name by map_id")
+@router.put(
+    "/maps/{map_id}",
+    response_model=MapInfo,
+    status_code=201,
+    tags=["maps"],
+    responses={200: {"model": MapInfo, "description": "an existing map was replaced"}},
+    summary="Upload (201) or replace (200) a lane map that predict requests can name by map_id",
+)
 async def put_map(map_id: MapId, body: MapRequest, service: ServiceDep, response: Response) -> MapInfo:
     cached, replaced = await run_in_threadpool(_put_map, map_id, body, service)
     if replaced:
@@ -116,8 +127,9 @@ async def put_map(map_id: MapId, body: MapRequest, service: ServiceDep, response
 @router.get("/maps", response_model=MapList, tags=["maps"], summary="The cached maps, least recently used first")
 async def list_maps(service: ServiceDep) -> MapList:
     items = service.maps.items()
-    return MapList(maps=[_info(k, v) for k, v in items], bytes=sum(v.bytes for _, v in items),
-                   max_bytes=service.settings.max_map_cache_bytes)
+    return MapList(
+        maps=[_info(k, v) for k, v in items], bytes=sum(v.bytes for _, v in items), max_bytes=service.settings.max_map_cache_bytes
+    )
 
 
 @router.get("/maps/{map_id}", response_model=MapInfo, tags=["maps"])
@@ -152,7 +164,12 @@ async def model_info(service: ServiceDep) -> dict:
         "history_steps": protocol.history,
         "future_steps": protocol.future,
         "inputs": [{"name": s.name, "shape": list(s.shape), "dtype": s.dtype} for s in input_specs(protocol)],
-        "outputs": [{"name": s.name, "shape": list(s.shape), "dtype": s.dtype} for s in output_specs(protocol, predictor.num_modes)],
-        "batching": {"enabled": service.settings.batching, "max_wait_ms": service.settings.max_batch_wait_ms,
-                     "max_queue": service.settings.max_queue},
+        "outputs": [
+            {"name": s.name, "shape": list(s.shape), "dtype": s.dtype} for s in output_specs(protocol, predictor.num_modes)
+        ],
+        "batching": {
+            "enabled": service.settings.batching,
+            "max_wait_ms": service.settings.max_batch_wait_ms,
+            "max_queue": service.settings.max_queue,
+        },
     }

@@ -17,11 +17,15 @@ class _Strict(BaseModel):
 
 class PredictRequest(_Strict):
     scenario: ScenarioJSON = Field(description="agents with their history (and the lane map, unless map_id is given)")
-    map_id: MapId | None = Field(None, description="use the map uploaded with PUT /v1/maps/{map_id}; scenario.lanes must then be empty")
+    map_id: MapId | None = Field(
+        None, description="use the map uploaded with PUT /v1/maps/{map_id}; scenario.lanes must then be empty"
+    )
     targets: list[Annotated[str, Field(min_length=1)]] | None = Field(
-        None, description="track ids to predict (default: focal and scored tracks, else every observed track)")
+        None, description="track ids to predict (default: focal and scored tracks, else every observed track)"
+    )
     current_step: Annotated[int, Field(ge=0)] | None = Field(
-        None, description="prediction time as a step of the scenario (default: its last observed step)")
+        None, description="prediction time as a step of the scenario (default: its last observed step)"
+    )
 
 
 class AgentPrediction(BaseModel):
@@ -84,7 +88,9 @@ class ErrorResponse(BaseModel):
 
 # --- Open Inference Protocol v2 ----------------------------------------------------------
 
-Datatype = Literal["BOOL", "UINT8", "UINT16", "UINT32", "UINT64", "INT8", "INT16", "INT32", "INT64", "FP16", "FP32", "FP64", "BYTES"]
+Datatype = Literal[
+    "BOOL", "UINT8", "UINT16", "UINT32", "UINT64", "INT8", "INT16", "INT32", "INT64", "FP16", "FP32", "FP64", "BYTES"
+]
 
 
 class TensorMetadata(BaseModel):
@@ -112,7 +118,8 @@ class InferTensor(_Strict):
     shape: list[Annotated[int, Field(ge=0)]]
     datatype: Datatype
     data: list[float | int | bool] | None = Field(
-        None, description="row-major, flattened; absent when parameters.binary_data_size says the bytes follow the JSON")
+        None, description="row-major, flattened; absent when parameters.binary_data_size says the bytes follow the JSON"
+    )
     parameters: dict | None = None
 
 

@@ -4,18 +4,18 @@ from __future__ import annotations
 
 import asyncio
 import math
+from collections.abc import Awaitable
 from dataclasses import dataclass
-from typing import Annotated, Awaitable
+from typing import Annotated
 
 import numpy as np
 from fastapi import Depends, Request
 
-from macformer.runtime.predictor import PreparedScene, Predictor
-from macformer.server.batching import Batcher, Job, QueueFull
+from macformer.runtime.predictor import Predictor, PreparedScene
+from macformer.server.batcher import Batcher, Job, QueueFull
 from macformer.server.maps import MapCache
 from macformer.server.metrics import Metrics
 from macformer.server.settings import Settings
-
 
 CLIENT_CLOSED = 499  # nginx's status for "client closed request": logged and counted, never seen by the client
 
@@ -38,14 +38,18 @@ class Service:
 
     @property
     def model_name(self) -> str:
-        return self.predictor.path.stem
+        return self.predictor.name
 
     @property
     def model_version(self) -> str:
-        return self.predictor.metadata.get("macformer.model_version", "1")
+        return self.predictor.version
 
-    async def infer(self, scene: PreparedScene | None = None, raw: dict[str, np.ndarray] | None = None,
-                    client_gone: Awaitable[None] | None = None) -> Job:
+    async def infer(
+        self,
+        scene: PreparedScene | None = None,
+        raw: dict[str, np.ndarray] | None = None,
+        client_gone: Awaitable[None] | None = None,
+    ) -> Job:
         """The one admission path of every inference route: the bounded queue (503 when full), the
         request timeout (504), and the client: `client_gone` (see `disconnection`) completes when the
         connection closes. A request that timed out or whose client is gone is marked abandoned, so
@@ -56,11 +60,16 @@ class Service:
             if client_gone is not None:
                 client_gone.close()
             retry = str(max(1, math.ceil(error.retry_after_s)))
-            raise ApiError(503, f"the server is busy: {error}; retry in about {retry} s", headers={"Retry-After": retry}) from None
+            raise ApiError(
+                503, f"the server is busy: {error}; retry in about {retry} s", headers={"Retry-After": retry}
+            ) from None
         watcher = asyncio.ensure_future(client_gone) if client_gone is not None else None
         try:
-            done, _ = await asyncio.wait([job.future] + ([watcher] if watcher else []), timeout=self.settings.request_timeout_s,
-                                         return_when=asyncio.FIRST_COMPLETED)
+            done, _ = await asyncio.wait(
+                [job.future] + ([watcher] if watcher else []),
+                timeout=self.settings.request_timeout_s,
+                return_when=asyncio.FIRST_COMPLETED,
+            )
         finally:
             if watcher is not None:
                 watcher.cancel()

@@ -26,12 +26,20 @@ class Settings(BaseSettings):
     # Input limits (checked before any work is done).
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024)
     max_agents: int = Field(512, ge=1, description="tracks per scenario")
-    max_targets: int = Field(256, ge=1, description="agents predicted per request, named in targets or by default "
-                             "(each is one pass through the graph: this bounds a request's cost)")
+    max_targets: int = Field(
+        256,
+        ge=1,
+        description="agents predicted per request, named in targets or by default "
+        "(each is one pass through the graph: this bounds a request's cost)",
+    )
     max_lanes: int = Field(8192, ge=1, description="lanes per scenario or uploaded map")
     max_lane_points: int = Field(2000, ge=2, description="points per lane centerline or boundary")
-    max_lane_km: float = Field(500.0, gt=0, description="total centerline length of a scenario's or uploaded map's lanes "
-                               "(lanes are resampled every metre: this bounds the work and memory a map costs)")
+    max_lane_km: float = Field(
+        500.0,
+        gt=0,
+        description="total centerline length of a scenario's or uploaded map's lanes "
+        "(lanes are resampled every metre: this bounds the work and memory a map costs)",
+    )
     max_timesteps: int = Field(400, ge=1, description="length of a scenario's step grid (history + future)")
 
     # Map cache for `PUT /v1/maps/{map_id}`: least recently used maps are evicted beyond these.
@@ -39,6 +47,7 @@ class Settings(BaseSettings):
     max_map_cache_bytes: int = Field(512 * 1024 * 1024, ge=1)
 
     token: str | None = Field(None, description="if set, every route but health needs 'Authorization: Bearer <token>'")
-    public_docs: bool = Field(False, description="with a token, leave /openapi.json, /docs and /redoc open (the API's "
-                              "description, no model or data)")
+    public_docs: bool = Field(
+        False, description="with a token, leave /openapi.json, /docs and /redoc open (the API's description, no model or data)"
+    )
     cors_origins: list[str] = Field(default_factory=list, description="origins allowed by CORS (none: CORS off)")

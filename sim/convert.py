@@ -90,11 +90,19 @@ def lane_map_from_net(net_path) -> tuple[LaneMap, dict[str, int]]:
             marks = ("NONE", "NONE")
         else:
             opposite = any(e.getToNode() == edge.getFromNode() for e in edge.getToNode().getOutgoing())
-            marks = ("DASHED_WHITE" if left else ("DOUBLE_SOLID_YELLOW" if opposite else "SOLID_YELLOW"),
-                     "DASHED_WHITE" if right else "SOLID_WHITE")
+            marks = (
+                "DASHED_WHITE" if left else ("DOUBLE_SOLID_YELLOW" if opposite else "SOLID_YELLOW"),
+                "DASHED_WHITE" if right else "SOLID_WHITE",
+            )
         junction = edge.getToNode() if internal else None  # internal edges start and end at their junction
-        at_junction = internal and len({n.getID() for e in (*junction.getIncoming(), *junction.getOutgoing())
-                                         for n in (e.getFromNode(), e.getToNode())} - {junction.getID()}) >= 3
+        at_junction = (
+            internal
+            and len(
+                {n.getID() for e in (*junction.getIncoming(), *junction.getOutgoing()) for n in (e.getFromNode(), e.getToNode())}
+                - {junction.getID()}
+            )
+            >= 3
+        )
         zeros = np.zeros((len(centerline), 1))
         segments[ids[sumo_id]] = LaneSegment(
             id=ids[sumo_id],

@@ -24,7 +24,7 @@ from macformer.sim.convert import lane_map_from_net, tracks_from_fcd
 from macformer.sim.network import FREEWAY_SHARE, NETWORK_KINDS, WINDOWS_PER_SIMULATION, build_network, random_spec
 from macformer.sim.tools import SimulatorCrash
 from macformer.sim.traffic import random_traffic, simulate
-from macformer.sim.windows import FREEWAY_WARMUP_S, WARMUP_S, lane_boxes, choose_windows, window_scenario
+from macformer.sim.windows import FREEWAY_WARMUP_S, WARMUP_S, choose_windows, lane_boxes, window_scenario
 
 
 @dataclass
@@ -49,8 +49,9 @@ def _children_cpu_seconds() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def run_simulation(index: int, seed: int, quota: int, protocol: Protocol, out: Path,
-                   freeway_share: float = FREEWAY_SHARE) -> SimulationResult:
+def run_simulation(
+    index: int, seed: int, quota: int, protocol: Protocol, out: Path, freeway_share: float = FREEWAY_SHARE
+) -> SimulationResult:
     start, children_start = time.process_time(), _children_cpu_seconds()
     rng = np.random.default_rng([seed, index])
     with tempfile.TemporaryDirectory(prefix=f"macformer-sim{index}-") as tmp:
@@ -92,8 +93,16 @@ def _simulate_retrying_once(net: Path, traffic, workdir: Path, index: int) -> tu
     return *simulate(net, traffic, workdir), True
 
 
-def generate(out: Path, scenarios: int, seed: int, protocol: Protocol, workers: int = 1, progress: bool = True,
-             freeway_share: float = FREEWAY_SHARE, windows_per_simulation: int = WINDOWS_PER_SIMULATION) -> dict:
+def generate(
+    out: Path,
+    scenarios: int,
+    seed: int,
+    protocol: Protocol,
+    workers: int = 1,
+    progress: bool = True,
+    freeway_share: float = FREEWAY_SHARE,
+    windows_per_simulation: int = WINDOWS_PER_SIMULATION,
+) -> dict:
     if windows_per_simulation < 1:
         raise ValueError(f"windows_per_simulation must be at least 1, got {windows_per_simulation}")
     out.mkdir(parents=True, exist_ok=True)
@@ -105,8 +114,9 @@ def generate(out: Path, scenarios: int, seed: int, protocol: Protocol, workers: 
         while remaining > 0:
             count = math.ceil(remaining / windows_per_simulation)
             quotas = [min(windows_per_simulation, remaining - i * windows_per_simulation) for i in range(count)]
-            futures = [pool.submit(run_simulation, next_index + i, seed, q, protocol, out, freeway_share)
-                       for i, q in enumerate(quotas)]
+            futures = [
+                pool.submit(run_simulation, next_index + i, seed, q, protocol, out, freeway_share) for i, q in enumerate(quotas)
+            ]
             for future in as_completed(futures):
                 bar.update(future.result().written)
             round_results = [f.result() for f in futures]  # in simulation order

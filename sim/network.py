@@ -43,13 +43,13 @@ CURVE_POINTS = 12
 GREEN_STRETCH = (1.0, 2.0)  # range of the per-network factor on netgenerate's green phase durations
 # Range of the per-network speed limit, m/s (30-60 km/h: urban limits in Europe and the US). With one
 # limit everywhere (netgenerate's 13.89 m/s) every car cruised near it and was only ever at 5-11 m/s
-# while speeding up or braking (benchmarks/README.md, training-data realism: cruising share by speed).
+# while speeding up or braking (`python -m macformer.sim.statistics`: cruising share by speed).
 SPEED_LIMIT_MPS = (8.3, 16.7)
 # Distances between junctions, m (ranges drawn per network). Blocks of 60-300 m made SUMO's cars
 # at >= 8 m/s brake for the next junction so often that they lost 1.0-2.6 m/s over 3 s on average,
 # where real cars at 8-14 m/s gain 0.5-0.9 m/s (US-101 train); at 2.5 times those lengths, as
-# far apart as the signals of US arterials, they lose 0.3-1.4 m/s (benchmarks/README.md,
-# training-data realism: the speed profile).
+# far apart as the signals of US arterials, they lose 0.3-1.4 m/s (`python -m macformer.sim.statistics`:
+# the speed profile).
 RAND_MIN_DISTANCE_M = 150  # rand: the shortest edge
 RAND_MAX_DISTANCE_M = (375, 750)  # rand: the longest edge
 GRID_BLOCK_M = (200, 500)  # grid: block length along x and along y
@@ -68,25 +68,61 @@ class NetworkSpec:
 
 def random_spec(rng: np.random.Generator, freeway_share: float = FREEWAY_SHARE) -> NetworkSpec:
     if rng.random() < freeway_share:
-        return NetworkSpec("freeway", int(rng.integers(1 << 30)), int(rng.integers(3, 6)), 0,
-                           round(float(rng.uniform(*FREEWAY_SPEED_LIMIT_MPS)), 2), ())
+        return NetworkSpec(
+            "freeway",
+            int(rng.integers(1 << 30)),
+            int(rng.integers(3, 6)),
+            0,
+            round(float(rng.uniform(*FREEWAY_SPEED_LIMIT_MPS)), 2),
+            (),
+        )
     kind = URBAN_KINDS[int(rng.integers(len(URBAN_KINDS)))]
     if kind == "rand":
-        options = ("--rand", "--rand.iterations", str(int(rng.integers(40, 120))),
-                   "--rand.min-distance", str(RAND_MIN_DISTANCE_M),
-                   "--rand.max-distance", str(int(rng.integers(*RAND_MAX_DISTANCE_M))), "--rand.min-angle", "35")
+        options = (
+            "--rand",
+            "--rand.iterations",
+            str(int(rng.integers(40, 120))),
+            "--rand.min-distance",
+            str(RAND_MIN_DISTANCE_M),
+            "--rand.max-distance",
+            str(int(rng.integers(*RAND_MAX_DISTANCE_M))),
+            "--rand.min-angle",
+            "35",
+        )
     elif kind == "grid":
-        options = ("--grid", "--grid.x-number", str(int(rng.integers(3, 7))), "--grid.y-number", str(int(rng.integers(3, 7))),
-                   "--grid.x-length", str(int(rng.integers(*GRID_BLOCK_M))),
-                   "--grid.y-length", str(int(rng.integers(*GRID_BLOCK_M))),
-                   "--grid.attach-length", "100")
+        options = (
+            "--grid",
+            "--grid.x-number",
+            str(int(rng.integers(3, 7))),
+            "--grid.y-number",
+            str(int(rng.integers(3, 7))),
+            "--grid.x-length",
+            str(int(rng.integers(*GRID_BLOCK_M))),
+            "--grid.y-length",
+            str(int(rng.integers(*GRID_BLOCK_M))),
+            "--grid.attach-length",
+            "100",
+        )
     else:
         arms = int(rng.integers(4, 8))
-        options = ("--spider", "--spider.arm-number", str(arms), "--spider.circle-number", str(int(rng.integers(2, 5))),
-                   "--spider.space-radius", str(int(rng.integers(*SPIDER_RING_SPACING_M))),
-                   *(("--spider.omit-center",) if arms >= 6 else ()))
-    return NetworkSpec(kind, int(rng.integers(1 << 30)), int(rng.integers(1, 4)), int(rng.integers(0, 2)),
-                       round(float(rng.uniform(*SPEED_LIMIT_MPS)), 2), options)
+        options = (
+            "--spider",
+            "--spider.arm-number",
+            str(arms),
+            "--spider.circle-number",
+            str(int(rng.integers(2, 5))),
+            "--spider.space-radius",
+            str(int(rng.integers(*SPIDER_RING_SPACING_M))),
+            *(("--spider.omit-center",) if arms >= 6 else ()),
+        )
+    return NetworkSpec(
+        kind,
+        int(rng.integers(1 << 30)),
+        int(rng.integers(1, 4)),
+        int(rng.integers(0, 2)),
+        round(float(rng.uniform(*SPEED_LIMIT_MPS)), 2),
+        options,
+    )
 
 
 def build_network(spec: NetworkSpec, rng: np.random.Generator, workdir: Path) -> Path:
@@ -96,10 +132,31 @@ def build_network(spec: NetworkSpec, rng: np.random.Generator, workdir: Path) ->
         _write_freeway(spec, rng, workdir / "plain.nod.xml", workdir / "plain.edg.xml")
     else:
         raw = workdir / "raw.net.xml"
-        run([binary("netgenerate"), *spec.options, "--seed", str(spec.seed), "--tls.guess", "--turn-lanes", str(spec.turn_lanes),
-             "--default.lanenumber", str(spec.lanes), "--default.speed", str(spec.speed_limit_mps), "--sidewalks.guess",
-             "--sidewalks.guess.max-speed", str(SPEED_LIMIT_MPS[1] + 1.0),  # its default (13.89 m/s) left faster networks bare
-             "--junctions.internal-link-detail", "8", "--no-turnarounds", "true", "-o", str(raw)], workdir)
+        run(
+            [
+                binary("netgenerate"),
+                *spec.options,
+                "--seed",
+                str(spec.seed),
+                "--tls.guess",
+                "--turn-lanes",
+                str(spec.turn_lanes),
+                "--default.lanenumber",
+                str(spec.lanes),
+                "--default.speed",
+                str(spec.speed_limit_mps),
+                "--sidewalks.guess",
+                "--sidewalks.guess.max-speed",
+                str(SPEED_LIMIT_MPS[1] + 1.0),  # its default (13.89 m/s) left faster networks bare
+                "--junctions.internal-link-detail",
+                "8",
+                "--no-turnarounds",
+                "true",
+                "-o",
+                str(raw),
+            ],
+            workdir,
+        )
         run([binary("netconvert"), "--sumo-net-file", str(raw), "--plain-output-prefix", str(workdir / "plain")], workdir)
     _curve_edges(workdir / "plain.edg.xml", workdir / "plain.nod.xml", rng)
     _randomise_tls_plans(workdir / "plain.tll.xml", rng)
@@ -109,8 +166,21 @@ def build_network(spec: NetworkSpec, rng: np.random.Generator, workdir: Path) ->
         if (workdir / f"plain.{name}.xml").exists():
             inputs += [option, f"plain.{name}.xml"]
     ramps = ["--ramps.guess"] if spec.kind == "freeway" else []
-    run([binary("netconvert"), *inputs, *ramps, "--junctions.internal-link-detail", "8", "--crossings.guess", "--no-turnarounds",
-         "true", "-o", str(net)], workdir)
+    run(
+        [
+            binary("netconvert"),
+            *inputs,
+            *ramps,
+            "--junctions.internal-link-detail",
+            "8",
+            "--crossings.guess",
+            "--no-turnarounds",
+            "true",
+            "-o",
+            str(net),
+        ],
+        workdir,
+    )
     return net
 
 
@@ -119,10 +189,17 @@ def _write_freeway(spec: NetworkSpec, rng: np.random.Generator, node_file: Path,
     length = float(rng.uniform(1500.0, 3000.0))
     merge, diverge = length * rng.uniform(0.25, 0.4), length * rng.uniform(0.6, 0.8)
     ramp = float(rng.uniform(250.0, 400.0))  # ramp length; ramps lie 40 m to the right of the main line
-    nodes = {"start": (0.0, 0.0), "merge": (merge, 0.0), "diverge": (diverge, 0.0), "end": (length, 0.0),
-             "ramp_start": (merge - ramp, -40.0), "ramp_end": (diverge + ramp, -40.0)}
-    node_file.write_text("<nodes>\n" + "".join(f'  <node id="{name}" x="{x:.2f}" y="{y:.2f}"/>\n'
-                                                for name, (x, y) in nodes.items()) + "</nodes>\n")
+    nodes = {
+        "start": (0.0, 0.0),
+        "merge": (merge, 0.0),
+        "diverge": (diverge, 0.0),
+        "end": (length, 0.0),
+        "ramp_start": (merge - ramp, -40.0),
+        "ramp_end": (diverge + ramp, -40.0),
+    }
+    node_file.write_text(
+        "<nodes>\n" + "".join(f'  <node id="{name}" x="{x:.2f}" y="{y:.2f}"/>\n' for name, (x, y) in nodes.items()) + "</nodes>\n"
+    )
     main = spec.speed_limit_mps
     edges = [  # id, from, to, lanes, speed
         ("main0", "start", "merge", spec.lanes, main),
@@ -132,10 +209,15 @@ def _write_freeway(spec: NetworkSpec, rng: np.random.Generator, node_file: Path,
         ("off_ramp", "diverge", "ramp_end", 1, RAMP_SPEED_MPS),
     ]
     # A straight shape of its own keeps each edge out of _curve_edges: a bulge of 12 % would swing a ramp across the main line.
-    edge_file.write_text("<edges>\n" + "".join(
-        f'  <edge id="{name}" from="{a}" to="{b}" numLanes="{lanes}" speed="{speed}" priority="{3 if lanes > 1 else 1}" '
-        f'shape="{nodes[a][0]:.2f},{nodes[a][1]:.2f} {nodes[b][0]:.2f},{nodes[b][1]:.2f}" disallow="pedestrian bicycle"/>\n'
-        for name, a, b, lanes, speed in edges) + "</edges>\n")
+    edge_file.write_text(
+        "<edges>\n"
+        + "".join(
+            f'  <edge id="{name}" from="{a}" to="{b}" numLanes="{lanes}" speed="{speed}" priority="{3 if lanes > 1 else 1}" '
+            f'shape="{nodes[a][0]:.2f},{nodes[a][1]:.2f} {nodes[b][0]:.2f},{nodes[b][1]:.2f}" disallow="pedestrian bicycle"/>\n'
+            for name, a, b, lanes, speed in edges
+        )
+        + "</edges>\n"
+    )
 
 
 def _curve_edges(edge_file: Path, node_file: Path, rng: np.random.Generator) -> None:

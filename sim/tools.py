@@ -12,7 +12,7 @@ def sumo_home() -> Path:
     try:
         import sumo  # the eclipse-sumo wheel; importing it sets SUMO_HOME
     except ImportError:
-        raise SystemExit("scenario generation needs SUMO: pip install 'macformer[sim]'") from None
+        raise SystemExit("scenario generation needs SUMO: pip install -e '.[sim]'") from None
     return Path(sumo.SUMO_HOME)
 
 

@@ -18,11 +18,12 @@ import numpy as np
 from macformer.data.protocol import Protocol
 from macformer.data.scenario import FOCAL_CATEGORY, SCORED_CATEGORY, LaneMap, Scenario, Tracks
 from macformer.sim.convert import SimTracks
+from macformer.thresholds import TURN_DEG
 
 WARMUP_S = 30.0  # let traffic fill the network first
 FREEWAY_WARMUP_S = 300.0  # a freeway's queues form at its bottleneck only after minutes of dense inflow
 MIN_FOCAL_DISPLACEMENT_M = 2.0
-TURN_THRESHOLD_RAD = np.pi / 6
+TURN_THRESHOLD_RAD = np.radians(TURN_DEG)
 AGENT_RADIUS_M = 100.0  # agents ever this close to the focal's current position are kept
 MAP_RADIUS_M = 150.0  # lanes within this distance of the focal track are kept
 FOCAL_TYPES = ("vehicle", "bus")
@@ -35,8 +36,9 @@ class Window:
     turning: bool
 
 
-def choose_windows(tracks: SimTracks, protocol: Protocol, quota: int, rng: np.random.Generator,
-                   warmup_s: float = WARMUP_S) -> list[Window]:
+def choose_windows(
+    tracks: SimTracks, protocol: Protocol, quota: int, rng: np.random.Generator, warmup_s: float = WARMUP_S
+) -> list[Window]:
     t = protocol.num_timesteps
     n, steps = tracks.valid.shape
     if steps < t:
@@ -84,8 +86,9 @@ def crop_map(lane_map: LaneMap, boxes: tuple[np.ndarray, np.ndarray], focal_xy: 
     return LaneMap(lanes)
 
 
-def window_scenario(tracks: SimTracks, lane_map: LaneMap, boxes, window: Window, protocol: Protocol, scenario_id: str,
-                    city: str, map_id: int) -> Scenario:
+def window_scenario(
+    tracks: SimTracks, lane_map: LaneMap, boxes, window: Window, protocol: Protocol, scenario_id: str, city: str, map_id: int
+) -> Scenario:
     t, h = protocol.num_timesteps, protocol.history
     steps = slice(window.start, window.start + t)
     valid = tracks.valid[:, steps]  # [N, T]

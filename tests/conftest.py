@@ -40,11 +40,9 @@ def tiny_deploy_model(**changes):
     from macformer.model.macformer import MacFormer
 
     torch.manual_seed(0)
-    model = MacFormer(MacFormerConfig(dim=16, attention_dim=16, ffn_multiplier=2, lead_vehicle=True,
-                                      **{**RECIPES["deploy"], **changes}))
+    model = MacFormer(MacFormerConfig(dim=16, attention_dim=16, ffn_multiplier=2, **{**RECIPES["deploy"], **changes}))
     torch.nn.init.normal_(model.decoder_out.weight, std=0.3)
-    torch.nn.init.normal_(model.lead_embed[-1].weight)
-    if model.config.mode_comparison:  # zero at first, like the lead input: made to change the ranking
+    if model.config.mode_comparison:  # zero at first: made to change the ranking
         torch.nn.init.normal_(model.mode_compare_out.weight)
     return model
 
@@ -60,8 +58,9 @@ def tiny_export(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("export")
     save_checkpoint(root / "tiny.pt", tiny_deploy_model(num_segments=16))  # 16 of 128 segments: quicker service tests
-    report = export(root / "tiny.pt", root / "repo", validate_on=[AV2_FIXTURE, sorted(NGSIM_VAL.iterdir())[0]], fmt="triton",
-                    name="macformer")
+    report = export(
+        root / "tiny.pt", root / "repo", validate_on=[AV2_FIXTURE, sorted(NGSIM_VAL.iterdir())[0]], fmt="triton", name="macformer"
+    )
     return root, report
 
 

@@ -15,8 +15,16 @@ def assert_scenarios_equal(a, b):
         other = b.lane_map.lanes[lane_id]
         for name in ("centerline", "left_boundary", "right_boundary"):
             np.testing.assert_array_equal(getattr(lane, name), getattr(other, name), err_msg=f"lane {lane_id} {name}")
-        for name in ("lane_type", "is_intersection", "predecessors", "successors", "left_neighbor_id", "right_neighbor_id",
-                     "left_mark_type", "right_mark_type"):
+        for name in (
+            "lane_type",
+            "is_intersection",
+            "predecessors",
+            "successors",
+            "left_neighbor_id",
+            "right_neighbor_id",
+            "left_mark_type",
+            "right_mark_type",
+        ):
             assert getattr(lane, name) == getattr(other, name), f"lane {lane_id} {name}"
     assert len(a.lane_map.drivable_areas) == len(b.lane_map.drivable_areas)
     for x, y in zip(a.lane_map.drivable_areas, b.lane_map.drivable_areas):

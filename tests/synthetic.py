@@ -50,7 +50,9 @@ def transformed(scenario, angle, shift):
     tracks = scenario.tracks
     valid = tracks.valid
     new_tracks = Tracks(
-        list(tracks.ids), list(tracks.object_types), tracks.categories.copy(),
+        list(tracks.ids),
+        list(tracks.object_types),
+        tracks.categories.copy(),
         np.where(valid[..., None], move(tracks.position), 0.0),
         np.where(valid, tracks.heading + angle, 0.0),
         np.where(valid[..., None], tracks.velocity @ rotation.T, 0.0),
@@ -59,17 +61,26 @@ def transformed(scenario, angle, shift):
     lanes = {}
     for lane_id, lane in scenario.lane_map.lanes.items():
         lanes[lane_id] = LaneSegment(
-            lane.id, move(lane.centerline), move(lane.left_boundary), move(lane.right_boundary), lane.lane_type,
-            lane.is_intersection, lane.predecessors, lane.successors, lane.left_neighbor_id, lane.right_neighbor_id,
-            lane.left_mark_type, lane.right_mark_type,
+            lane.id,
+            move(lane.centerline),
+            move(lane.left_boundary),
+            move(lane.right_boundary),
+            lane.lane_type,
+            lane.is_intersection,
+            lane.predecessors,
+            lane.successors,
+            lane.left_neighbor_id,
+            lane.right_neighbor_id,
+            lane.left_mark_type,
+            lane.right_mark_type,
         )
     return Scenario(scenario.scenario_id, new_tracks, scenario.num_observed, LaneMap(lanes), scenario.focal_track_id)
 
 
 def realism_statistics(num_agents, **values):
-    """Per-agent statistics as `benchmarks.realism.agent_statistics` returns them for `num_agents` vehicles: zero, and
+    """Per-agent statistics as `sim.statistics.agent_statistics` returns them for `num_agents` vehicles: zero, and
     none turning through a junction (NaN junction offsets), with the arrays in `values` in place of those."""
-    from macformer.benchmarks.realism import AGENT_STATISTICS
+    from macformer.sim.statistics import AGENT_STATISTICS
 
     stats = {key: np.full(num_agents, np.nan if key.startswith("junction_") else 0.0) for key in AGENT_STATISTICS}
     return stats | {key: np.asarray(value, float) for key, value in values.items()}

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
-from conftest import AV2_FIXTURE, NGSIM_TRAIN, NGSIM_VAL
 from macformer.data import iter_scenario_dirs, read_scenario, write_scenario
 from macformer.data.av2 import AV2_SCHEMA, scenario_files
+
+from conftest import AV2_FIXTURE, NGSIM_TRAIN, NGSIM_VAL
 from scenario_equality import assert_scenarios_equal
 
 
@@ -83,7 +84,9 @@ def test_missing_frames_survive_the_round_trip(tmp_path):
 
 
 def test_written_files_load_with_the_official_av2_devkit(av2_scenario, tmp_path):
-    serialization = pytest.importorskip("av2.datasets.motion_forecasting.scenario_serialization", reason="av2 devkit not installed")
+    serialization = pytest.importorskip(
+        "av2.datasets.motion_forecasting.scenario_serialization", reason="av2 devkit not installed"
+    )
     map_api = pytest.importorskip("av2.map.map_api", reason="av2 devkit map API not installed")
     folder = write_scenario(av2_scenario, tmp_path)
     parquet, map_json = scenario_files(folder)

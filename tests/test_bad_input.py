@@ -7,9 +7,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import AV2_FIXTURE
 from macformer.data import ScenarioError, parse_scenario, read_map, read_scenario
 from macformer.data.av2 import scenario_files
+
+from conftest import AV2_FIXTURE
 
 PARQUET, MAP_JSON = scenario_files(AV2_FIXTURE)
 
@@ -36,7 +37,11 @@ def _with_value(table, name, row, value):
     "edit, field, reason",
     [
         (lambda t: t.drop(["heading"]), "heading", "missing column"),
-        (lambda t: _replace(t, "position_x", pa.array([str(v) for v in t.column("position_x").to_pylist()])), "position_x", "expected number"),
+        (
+            lambda t: _replace(t, "position_x", pa.array([str(v) for v in t.column("position_x").to_pylist()])),
+            "position_x",
+            "expected number",
+        ),
         (lambda t: _replace(t, "track_id", pa.array(range(t.num_rows))), "track_id", "expected string"),
         (lambda t: _with_value(t, "position_x", 7, float("nan")), "position", "NaN or infinite"),
         (lambda t: _with_value(t, "velocity_y", 7, float("inf")), "velocity", "NaN or infinite"),
@@ -46,8 +51,18 @@ def _with_value(table, name, row, value):
         (lambda t: _with_value(t, "object_category", 0, 7), "object_category", ""),
         (lambda t: _with_value(t, "observed", 3, False), "observed", "exactly for timesteps"),
     ],
-    ids=["missing-column", "wrong-dtype-number", "wrong-dtype-string", "nan", "inf", "non-monotonic", "step-range",
-         "unknown-object-type", "bad-category", "observed-flags"],
+    ids=[
+        "missing-column",
+        "wrong-dtype-number",
+        "wrong-dtype-string",
+        "nan",
+        "inf",
+        "non-monotonic",
+        "step-range",
+        "unknown-object-type",
+        "bad-category",
+        "observed-flags",
+    ],
 )
 def test_bad_parquet(tmp_path, edit, field, reason):
     folder = _copy_with_table(tmp_path, edit)
@@ -97,11 +112,24 @@ def test_missing_lane_reference_is_an_error_when_not_dropping(tmp_path):
 
 def _document(**changes):
     document = {
-        "num_timesteps": 3, "num_observed": 2, "focal_track_id": "a",
-        "tracks": [{"id": "a", "timesteps": [0, 1], "x": [0.0, 1.0], "y": [0.0, 0.0], "heading": [0.0, 0.0],
-                    "vx": [10.0, 10.0], "vy": [0.0, 0.0]}],
-        "lanes": [{"id": 1, "centerline": [[0, 0], [10, 0]], "successors": [2]},
-                  {"id": 2, "centerline": [[10, 0], [20, 0]], "predecessors": [1]}],
+        "num_timesteps": 3,
+        "num_observed": 2,
+        "focal_track_id": "a",
+        "tracks": [
+            {
+                "id": "a",
+                "timesteps": [0, 1],
+                "x": [0.0, 1.0],
+                "y": [0.0, 0.0],
+                "heading": [0.0, 0.0],
+                "vx": [10.0, 10.0],
+                "vy": [0.0, 0.0],
+            }
+        ],
+        "lanes": [
+            {"id": 1, "centerline": [[0, 0], [10, 0]], "successors": [2]},
+            {"id": 2, "centerline": [[10, 0], [20, 0]], "predecessors": [1]},
+        ],
     }
     for path, value in changes.items():
         target = document

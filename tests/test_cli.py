@@ -6,8 +6,9 @@ import sys
 
 import numpy as np
 
-from conftest import AV2_FIXTURE, NGSIM_VAL
 from macformer.data import read_json, read_scenario, scenario_to_dict
+
+from conftest import AV2_FIXTURE, NGSIM_VAL
 from scenario_equality import assert_scenarios_equal
 
 
@@ -78,14 +79,19 @@ def test_output_folders_are_made_or_refused_before_the_work(tmp_path):
     assert result.returncode == 0 and (tmp_path / "pictures" / "x.png").stat().st_size > 10_000, result.stderr
     refused = macformer("convert", AV2_FIXTURE, "/proc/macformer-test.json")
     assert refused.returncode == 2 and "Traceback" not in refused.stderr
-    assert refused.stderr.startswith("error: destination:") and "/proc" in refused.stderr and len(refused.stderr.splitlines()) == 1
+    assert (
+        refused.stderr.startswith("error: destination:") and "/proc" in refused.stderr and len(refused.stderr.splitlines()) == 1
+    )
 
 
 def test_messages_name_the_real_place_and_the_reason(tmp_path):
     (tmp_path / "empty.parquet").write_bytes(b"")
-    empty = subprocess.run([sys.executable, "-m", "macformer", "predict", "empty.parquet"], cwd=tmp_path, capture_output=True,
-                           text=True, timeout=120)
-    assert empty.returncode == 2 and empty.stderr.startswith(f"error: {tmp_path}: expected one log_map_archive_*.json"), empty.stderr
+    empty = subprocess.run(
+        [sys.executable, "-m", "macformer", "predict", "empty.parquet"], cwd=tmp_path, capture_output=True, text=True, timeout=120
+    )
+    assert empty.returncode == 2 and empty.stderr.startswith(f"error: {tmp_path}: expected one log_map_archive_*.json"), (
+        empty.stderr
+    )
     missing = macformer("predict", tmp_path / "nowhere")
     assert missing.returncode == 2 and missing.stderr.strip() == f"error: {tmp_path / 'nowhere'}: does not exist"
     fallback = macformer("predict", AV2_FIXTURE, "--provider", "cuda", "--out", tmp_path / "p.json")

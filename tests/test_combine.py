@@ -4,10 +4,11 @@ import dataclasses
 
 import numpy as np
 
-from conftest import NGSIM_VAL
 from macformer.data import AV1, cut_window, read_scenario
-from macformer.runtime.batching import pack_batches
 from macformer.runtime.combine import GAP_M, combine, fits, slots_used, split
+from macformer.runtime.packing import pack_batches
+
+from conftest import NGSIM_VAL
 
 
 def _small_batches(count, targets_each=3):
@@ -40,7 +41,7 @@ def test_combined_call_equals_separate_calls(tiny_predictor):
     assert len(batches) >= 2 and fits(batches[:-1], batches[-1])
     inputs, placements = combine(batches)
     combined = split(tiny_predictor.run_inputs(inputs), placements)
-    for batch, placement, (trajectories, probabilities) in zip(batches, placements, combined):
+    for batch, _placement, (trajectories, probabilities) in zip(batches, placements, combined):
         alone_trajectories, alone_probabilities = tiny_predictor.run_inputs(batch.graph_inputs())
         real = batch.track_index >= 0
         np.testing.assert_allclose(trajectories[real], alone_trajectories[real], atol=2e-3)

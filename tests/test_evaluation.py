@@ -8,11 +8,12 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import NGSIM_VAL
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.evaluation.baselines import ConstantVelocity, Kinematic, LaneFollowing
 from macformer.evaluation.metrics import agent_metrics, by_motion, motion_groups, summarise
 from macformer.evaluation.runner import format_motion_table
+
+from conftest import NGSIM_VAL
 from synthetic import make_scenario, straight_lane
 
 
@@ -79,7 +80,7 @@ def _straight_track(speed=8.0, steps=50, heading=0.3):
 
 def _errors(predictor, window):
     prediction = predictor.predict(window, ["agent0"])["agent0"]
-    truth = window.tracks.position[0, window.num_observed:]
+    truth = window.tracks.position[0, window.num_observed :]
     return np.linalg.norm(prediction.trajectories - truth[None], axis=-1), prediction
 
 
@@ -152,9 +153,23 @@ def test_baselines_on_every_ngsim_val_scenario_are_finite():
 def test_eval_command_prints_a_table_and_writes_json_and_submission(tmp_path):
     out, submission = tmp_path / "eval.json", tmp_path / "submission.parquet"
     result = subprocess.run(
-        [sys.executable, "-m", "macformer", "eval", str(NGSIM_VAL), "--json", str(out), "--model", "baseline:lane",
-         "--submission", str(submission), "--by-motion"],
-        capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "macformer",
+            "eval",
+            str(NGSIM_VAL),
+            "--json",
+            str(out),
+            "--model",
+            "baseline:lane",
+            "--submission",
+            str(submission),
+            "--by-motion",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert result.returncode == 0, result.stderr
     assert "| baseline:lane |" in result.stdout and "| baseline:cv |" in result.stdout and "| baseline:cv6 |" in result.stdout

@@ -7,13 +7,14 @@ import sys
 
 import numpy as np
 import pytest
+from test_packaging import BLOCK_TORCH
 
-from conftest import AV2_FIXTURE, NGSIM_VAL
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.runtime.array_io import read_arrays, write_arrays
-from macformer.runtime.batching import pack_batches
 from macformer.runtime.contract import input_specs, output_specs
-from test_packaging import BLOCK_TORCH
+from macformer.runtime.packing import pack_batches
+
+from conftest import AV2_FIXTURE, NGSIM_VAL
 
 torch = pytest.importorskip("torch")
 
@@ -80,7 +81,10 @@ def test_triton_config_matches_the_graph(tiny_export):
     root, report = tiny_export
     config = (root / "repo" / "macformer" / "config.pbtxt").read_text()
     assert "max_batch_size: 0" in config and 'platform: "onnxruntime_onnx"' in config
-    declared = {name: [int(d) for d in dims.split(",")] for name, dims in re.findall(r'name: "(\w+)"\s+data_type: \w+\s+dims: \[ ([\d, ]+) \]', config)}
+    declared = {
+        name: [int(d) for d in dims.split(",")]
+        for name, dims in re.findall(r'name: "(\w+)"\s+data_type: \w+\s+dims: \[ ([\d, ]+) \]', config)
+    }
     session = ort.InferenceSession(str(report.path))
     graph = {t.name: list(t.shape) for t in (*session.get_inputs(), *session.get_outputs())}
     assert declared == graph
@@ -117,7 +121,9 @@ def test_predictor_matches_pytorch_in_world_frame(tiny_export):
     graph = GraphModule(load_checkpoint(root / "tiny.pt")[0])
     with torch.no_grad():
         trajectories, _ = graph(*(torch.from_numpy(x) for x in batch.graph_inputs().values()))
-    np.testing.assert_allclose(result.predictions["138951"].trajectories, trajectories[0].double().numpy() + batch.origin, atol=1e-3)
+    np.testing.assert_allclose(
+        result.predictions["138951"].trajectories, trajectories[0].double().numpy() + batch.origin, atol=1e-3
+    )
 
 
 @pytest.mark.parametrize("scene", ["av2-fixture", "ngsim-dense"])
@@ -215,16 +221,49 @@ def test_unavailable_provider_falls_back_with_a_message(tiny_export):
 def test_predict_and_bench_commands(tiny_export, tmp_path):
     _, report = tiny_export
     out, plot = tmp_path / "p.json", tmp_path / "p.png"
-    result = subprocess.run([sys.executable, "-m", "macformer", "predict", str(AV2_FIXTURE), "--model", str(report.path), "--out", str(out),
-                             "--plot", str(plot)], capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "macformer",
+            "predict",
+            str(AV2_FIXTURE),
+            "--model",
+            str(report.path),
+            "--out",
+            str(out),
+            "--plot",
+            str(plot),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr
     import json
 
     document = json.loads(out.read_text())
     assert document["future_times_s"][-1] == 3.0 and len(document["predictions"]) == 2
     assert np.array(document["predictions"][0]["trajectories"]).shape == (6, 30, 2) and plot.stat().st_size > 10_000
-    bench = subprocess.run([sys.executable, "-m", "macformer", "bench", "--model", str(report.path), "--runs", "3", "--threads", "1",
-                            "--json", str(tmp_path / "b.json")], capture_output=True, text=True, timeout=600)
+    bench = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "macformer",
+            "bench",
+            "--model",
+            str(report.path),
+            "--runs",
+            "3",
+            "--threads",
+            "1",
+            "--json",
+            str(tmp_path / "b.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert bench.returncode == 0, bench.stderr
     measured = json.loads((tmp_path / "b.json").read_text())["onnxruntime"]
     assert measured["inference"]["runs"] == 3 and measured["inference"]["p50_ms"] > 0
@@ -244,8 +283,9 @@ def test_node_example_runs_as_written_and_matches_python():
     of the bundled model equal onnxruntime-python's."""
     import onnxruntime as ort
 
-    from conftest import REPO
     from macformer.runtime.predictor import BUNDLED_MODEL
+
+    from conftest import REPO
 
     if not shutil.which("node") or not shutil.which("npm"):
         pytest.skip("Node.js or npm is not installed: the Node example cannot run here")

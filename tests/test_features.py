@@ -3,9 +3,7 @@
 import numpy as np
 import pytest
 
-from conftest import NGSIM_VAL
 from macformer.data import AV1, AV2, cut_window, read_scenario
-from macformer.runtime.batching import default_targets, last_observed_position, pack_batches
 from macformer.runtime.contract import (
     LANE_RESAMPLE_STEP_M,
     MAP_RADIUS_M,
@@ -16,10 +14,12 @@ from macformer.runtime.contract import (
     SEGMENTS_PER_AGENT,
     input_specs,
 )
-from macformer.runtime.geometry import agent_centric_features, from_frame, relative_motions, to_frame
 from macformer.runtime.lanes import resample_polylines, segment_lanes
-from synthetic import make_scenario, straight_lane, transformed
+from macformer.runtime.packing import default_targets, last_observed_position, pack_batches
+from macformer.runtime.reference_geometry import agent_centric_features, from_frame, relative_motions, to_frame
 
+from conftest import NGSIM_VAL
+from synthetic import make_scenario, straight_lane, transformed
 
 
 def _features(window, dtype=np.float64, targets=None):

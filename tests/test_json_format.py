@@ -1,4 +1,4 @@
-"""The JSON scenario format: round trips, schema, and the README example."""
+"""The JSON scenario format: round trips, schema, and the example in docs/scenarios.md."""
 
 import json
 import re
@@ -6,8 +6,9 @@ import re
 import jsonschema
 import numpy as np
 
-from conftest import REPO
 from macformer.data import json_schema, parse_scenario, read_json, read_scenario, scenario_to_dict, write_json
+
+from conftest import REPO
 from scenario_equality import assert_scenarios_equal
 
 
@@ -31,8 +32,11 @@ def test_schema_accepts_what_the_writer_produces(av2_scenario):
 def test_schema_rejects_unknown_fields_and_enum_values():
     schema = json_schema()
     validator = jsonschema.Draft202012Validator(schema)
-    base = {"num_timesteps": 2, "num_observed": 1, "tracks": [
-        {"id": "a", "timesteps": [0], "x": [0.0], "y": [0.0], "heading": [0.0], "vx": [0.0], "vy": [0.0]}]}
+    base = {
+        "num_timesteps": 2,
+        "num_observed": 1,
+        "tracks": [{"id": "a", "timesteps": [0], "x": [0.0], "y": [0.0], "heading": [0.0], "vx": [0.0], "vy": [0.0]}],
+    }
     assert validator.is_valid(base)
     assert not validator.is_valid({**base, "unexpected": 1})
     bad_type = json.loads(json.dumps(base))
@@ -41,9 +45,9 @@ def test_schema_rejects_unknown_fields_and_enum_values():
 
 
 def _readme_example() -> dict:
-    readme = (REPO / "README.md").read_text()
+    readme = (REPO / "docs" / "scenarios.md").read_text()
     block = re.search(r"<!-- scenario-example -->\s*```json\n(.*?)```", readme, re.S)
-    assert block, "README.md lost its scenario example block"
+    assert block, "docs/scenarios.md lost its scenario example block"
     return json.loads(block.group(1))
 
 
@@ -58,10 +62,18 @@ def test_readme_example_is_a_valid_scenario():
 
 def test_missing_frames_and_single_frame_tracks_are_valid():
     document = {
-        "num_timesteps": 20, "num_observed": 10,
+        "num_timesteps": 20,
+        "num_observed": 10,
         "tracks": [
-            {"id": "gappy", "timesteps": [0, 1, 5, 9], "x": [0, 1, 5, 9], "y": [0, 0, 0, 0], "heading": [0] * 4,
-             "vx": [10] * 4, "vy": [0] * 4},
+            {
+                "id": "gappy",
+                "timesteps": [0, 1, 5, 9],
+                "x": [0, 1, 5, 9],
+                "y": [0, 0, 0, 0],
+                "heading": [0] * 4,
+                "vx": [10] * 4,
+                "vy": [0] * 4,
+            },
             {"id": "new", "timesteps": [9], "x": [3.0], "y": [4.0], "heading": [1.0], "vx": [0.0], "vy": [0.0]},
         ],
     }

@@ -9,10 +9,11 @@ import sys
 
 import numpy as np
 
-from conftest import AV2_FIXTURE, REPO
 from macformer.benchmarks.serving import free_port, serve, stop
 from macformer.data import AV1, cut_window, read_scenario
-from macformer.runtime.batching import pack_batches
+from macformer.runtime.packing import pack_batches
+
+from conftest import AV2_FIXTURE, REPO
 
 
 def test_the_kserve_sdk_infers_with_json_and_binary_tensors(tmp_path, tiny_onnx, tiny_predictor):
@@ -21,15 +22,27 @@ def test_the_kserve_sdk_infers_with_json_and_binary_tensors(tmp_path, tiny_onnx,
     uv, venv = find_uv_bin(), tmp_path / "venv"
     subprocess.run([uv, "venv", "--quiet", "--python", sys.executable, str(venv)], check=True)
     python = str(venv / "bin" / "python")
-    subprocess.run([uv, "pip", "install", "--quiet", "--python", python, "-r",
-                    str(REPO / "requirements" / "kserve-client.txt")], check=True)
+    subprocess.run(
+        [uv, "pip", "install", "--quiet", "--python", python, "-r", str(REPO / "requirements" / "kserve-client.txt")], check=True
+    )
     inputs = pack_batches(cut_window(read_scenario(AV2_FIXTURE), AV1))[0].graph_inputs()
     np.savez(tmp_path / "inputs.npz", **inputs)
     port = free_port()
     server = serve(tiny_onnx, port, threads=1)
     try:
-        run = subprocess.run([python, str(REPO / "tests" / "kserve_client.py"), f"http://127.0.0.1:{port}", "macformer-tiny",
-                              str(tmp_path / "inputs.npz"), str(tmp_path)], capture_output=True, text=True, timeout=300)
+        run = subprocess.run(
+            [
+                python,
+                str(REPO / "tests" / "kserve_client.py"),
+                f"http://127.0.0.1:{port}",
+                "macformer-tiny",
+                str(tmp_path / "inputs.npz"),
+                str(tmp_path),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
     finally:
         stop(server)
     assert run.returncode == 0, run.stdout + run.stderr

@@ -115,44 +115,17 @@ def test_balanced_primary_terms_by_hand():
     assert terms["regression"].item() == pytest.approx(0.5 * 0.9**2 / 3)  # smooth-L1 (beta 1), per step
     assert terms["attributes"].item() == pytest.approx(0.0)
     assert terms["ranking"].item() == pytest.approx(-math.log(0.8))
-    # Soft ranking targets: softmax(-FDE / T) with FDE 0.5 and 0.9 m, T = 0.5 m.
-    soft = winner_takes_all(states, torch.tensor([0.8, 0.2]), target, valid, temperature=0.5)
-    q = torch.softmax(torch.tensor([-1.0, -1.8]), dim=0)
-    assert soft["ranking"].item() == pytest.approx(-(q[0] * math.log(0.8) + q[1] * math.log(0.2)).item())
-    assert soft["regression"].item() == terms["regression"].item()  # only the ranking target changes
     # Euclidean distance per step: the best mode's ADE, 0.3 m, where smooth-L1 charges its 0.9 m end 0.135.
     distance = winner_takes_all(states, torch.tensor([0.8, 0.2]), target, valid, regression="distance")
     assert distance["regression"].item() == pytest.approx(0.9 / 3)
     assert distance["best"].item() == 1 and distance["ranking"].item() == terms["ranking"].item()
-    # The most probable mode (0, p 0.8) is not the best one: top1 charges it, 0.5 m at every step.
-    assert distance["top1"].item() == pytest.approx(0.5)
-    assert terms["top1"].item() == pytest.approx(0.5 * 0.5**2)  # smooth-L1 (beta 1) of 0.5 m
-    with pytest.raises(ValueError, match="balanced losses"):
-        MacFormerConfig(top1_weight=0.5)
-    with pytest.raises(ValueError, match="top1_weight must be >= 0"):
-        MacFormerConfig(losses="balanced", top1_weight=-1.0)
     with pytest.raises(ValueError, match="balanced losses"):
         MacFormerConfig(regression_loss="distance")
     with pytest.raises(ValueError, match="regression_loss must be one of"):
         MacFormerConfig(losses="balanced", regression_loss="l2")
-    with pytest.raises(ValueError, match="balanced losses"):
-        MacFormerConfig(ranking_temperature=1.0)  # the paper's losses have no ranking target to soften
-    with pytest.raises(ValueError, match=">= 0 metres"):
-        MacFormerConfig(losses="balanced", ranking_temperature=-1.0)
     # The end point of a partly observed future is its last observed step.
     terms = winner_takes_all(states, torch.tensor([0.8, 0.2]), target, torch.tensor([True, True, False]))
     assert terms["closest"].item() == 1 and terms["regression"].item() == pytest.approx(0.0)
-
-
-def test_top1_weight_adds_the_most_probable_modes_regression_to_the_primary_loss():
-    outputs, truth_xy = _outputs(capture_error=0.0, couple_value=0.0)
-    future, valid, mask = _truth(truth_xy)
-    outputs["local_states"][..., 0] += 1.0  # the one mode 1 m ahead of the truth
-    plain = mtos_loss(outputs, future, valid, mask, MacFormerConfig(num_modes=1, losses="balanced"))
-    weighted = mtos_loss(outputs, future, valid, mask, MacFormerConfig(num_modes=1, losses="balanced", top1_weight=0.5))
-    assert plain["top1"].item() > 0  # one mode: the most probable one is the best one
-    assert plain["top1"].item() == pytest.approx(plain["regression"].item())
-    assert weighted["primary"].item() == pytest.approx(plain["primary"].item() + 0.5 * plain["top1"].item())
 
 
 def test_balanced_couple_distances_are_in_tens_of_metres():
@@ -164,4 +137,6 @@ def test_balanced_couple_distances_are_in_tens_of_metres():
     assert paper["couple"].item() == pytest.approx(2.0**2 + 1.0)
     assert balanced["couple"].item() == pytest.approx(0.2**2 + 1.0)
     assert set(balanced) >= {"regression", "attributes", "ranking"} and "gmm" not in balanced
-    assert balanced["total"].item() == pytest.approx(balanced["primary"].item() + balanced["capture"].item() + balanced["couple"].item())
+    assert balanced["total"].item() == pytest.approx(
+        balanced["primary"].item() + balanced["capture"].item() + balanced["couple"].item()
+    )

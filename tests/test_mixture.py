@@ -10,12 +10,13 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from conftest import AV2_FIXTURE, tiny_deploy_model  # noqa: E402
 from macformer.data import AV1, cut_window, read_scenario  # noqa: E402
 from macformer.evaluation.runner import evaluation_targets  # noqa: E402
 from macformer.model.checkpoint import load_checkpoint, load_model, save_checkpoint, save_mixture, save_pooled_mixture  # noqa: E402
 from macformer.model.mixture import ModeMixture, reduce_modes  # noqa: E402
-from macformer.runtime.batching import pack_batches  # noqa: E402
+from macformer.runtime.packing import pack_batches  # noqa: E402
+
+from conftest import AV2_FIXTURE, tiny_deploy_model  # noqa: E402
 
 STEPS = np.linspace(0.1, 1.0, 30)[:, None]
 
@@ -37,8 +38,9 @@ def test_modes_within_the_radius_merge_into_the_heaviest_and_k_stay():
 def test_when_fewer_than_k_stay_apart_the_farthest_absorbed_modes_come_back():
     """All three end within 2 m of the heaviest: it absorbs both, then the farthest ([11.5, 0]) and the next come
     back with their own weights."""
-    reduced, probabilities = reduce_modes(_paths([10.0, 0.0], [10.5, 0.0], [11.5, 0.0]),
-                                          torch.tensor([[0.5, 0.3, 0.2]], dtype=torch.float64), num_modes=3)
+    reduced, probabilities = reduce_modes(
+        _paths([10.0, 0.0], [10.5, 0.0], [11.5, 0.0]), torch.tensor([[0.5, 0.3, 0.2]], dtype=torch.float64), num_modes=3
+    )
     np.testing.assert_allclose(reduced[0, :, -1].numpy(), [[10.0, 0.0], [10.5, 0.0], [11.5, 0.0]])
     np.testing.assert_allclose(probabilities[0].numpy(), [0.5, 0.3, 0.2], rtol=1e-6)
 
@@ -118,15 +120,28 @@ def test_networks_with_one_encoder_run_it_once_and_answer_as_if_run_apart(mixtur
 
 def test_a_head_of_another_network_and_a_mixture_as_a_network_are_refused(mixture_file, tmp_path):
     with pytest.raises(ValueError, match="kinematic.pt: not a ranking head of .*lanes.pt"):
-        save_mixture([[mixture_file / "lanes.pt", mixture_file / "kinematic.pt"], [mixture_file / "kinematic.pt"]], tmp_path / "m.pt")
+        save_mixture(
+            [[mixture_file / "lanes.pt", mixture_file / "kinematic.pt"], [mixture_file / "kinematic.pt"]], tmp_path / "m.pt"
+        )
     with pytest.raises(ValueError, match="at least two components"):
         save_mixture([[mixture_file / "kinematic.pt"]], tmp_path / "m.pt")
     with pytest.raises(ValueError, match="a mixture of networks .* only a single network's checkpoint can be trained"):
         load_checkpoint(mixture_file / "mixture.pt")
-    refused = _mix(f"{mixture_file / 'lanes.pt'},{mixture_file / 'kinematic.pt'}", str(mixture_file / "kinematic.pt"),
-                   "--out", str(tmp_path / "bad.pt"))
+    refused = _mix(
+        f"{mixture_file / 'lanes.pt'},{mixture_file / 'kinematic.pt'}",
+        str(mixture_file / "kinematic.pt"),
+        "--out",
+        str(tmp_path / "bad.pt"),
+    )
     assert refused.returncode == 2 and "not a ranking head" in refused.stderr and not (tmp_path / "bad.pt").exists()
-    refused = _mix(str(mixture_file / "kinematic.pt"), str(mixture_file / "lanes.pt"), "--merge-radius", "0", "--out", str(tmp_path / "bad.pt"))
+    refused = _mix(
+        str(mixture_file / "kinematic.pt"),
+        str(mixture_file / "lanes.pt"),
+        "--merge-radius",
+        "0",
+        "--out",
+        str(tmp_path / "bad.pt"),
+    )
     assert refused.returncode == 2 and "--merge-radius" in refused.stderr
 
 
@@ -176,8 +191,9 @@ def test_a_mixture_with_a_pooled_ranking_exports_to_the_same_contract_and_matche
     assert [len(c["sources"]) for c in recorded["components"]] == [1, 2]
     window = cut_window(read_scenario(ngsim_val_dirs[0]), AV1)
     targets = evaluation_targets(window, "scored")
-    onnx_answer, torch_answer = (load_predictor(str(path)).predict(window, targets)
-                                 for path in (report.path, mixture_file / "pooled.pt"))
+    onnx_answer, torch_answer = (
+        load_predictor(str(path)).predict(window, targets) for path in (report.path, mixture_file / "pooled.pt")
+    )
     for track in targets:
         np.testing.assert_allclose(onnx_answer[track].trajectories, torch_answer[track].trajectories, atol=1e-3)
         np.testing.assert_allclose(onnx_answer[track].probabilities, torch_answer[track].probabilities, atol=1e-4)

@@ -4,13 +4,14 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import NGSIM_VAL
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.model.config import PAPER_PARAMETERS, MacFormerConfig, preset
 from macformer.model.layers import MLP, Attention, BilateralQuery, MultiScaleNode, StackAttention, attend
 from macformer.model.macformer import MacFormer, count_parameters
-from macformer.runtime.batching import pack_batches
-from macformer.runtime.geometry import agent_centric_features, latest_observed_step
+from macformer.runtime.packing import pack_batches
+from macformer.runtime.reference_geometry import agent_centric_features, latest_observed_step
+
+from conftest import NGSIM_VAL
 from synthetic import transformed
 
 torch.manual_seed(0)
@@ -92,7 +93,9 @@ def test_multi_scale_node_shapes_and_mask():
     # And the whole node equals the paper's form: Conv1d x3, concat, fuse, batch-first LSTM.
     lstm = torch.nn.LSTM(16, 16, batch_first=True)
     lstm.load_state_dict(node.lstm.state_dict())
-    reference, _ = lstm(node.fuse(torch.relu(torch.cat([conv((x * mask[..., None]).transpose(1, 2)) for conv in node.convs], 1)).transpose(1, 2)))
+    reference, _ = lstm(
+        node.fuse(torch.relu(torch.cat([conv((x * mask[..., None]).transpose(1, 2)) for conv in node.convs], 1)).transpose(1, 2))
+    )
     torch.testing.assert_close(out.transpose(0, 1), reference, atol=1e-5, rtol=1e-5)
 
 
@@ -139,11 +142,15 @@ def test_bilateral_query_equals_the_materialised_affinity():
     with torch.no_grad():
         new_agents, new_segments = bq(agents, agent_mask, segments, segment_mask)
         heads = lambda x: x.reshape(*x.shape[:2], 4, -1).transpose(1, 2)  # noqa: E731 - [N, L, E] -> [N, H, L, E/H]
-        affinity = heads(bq.w_bq(agents)) @ heads(bq.w_bq(segments)).transpose(-1, -2) / 8 ** 0.5  # [N, H, A, M], hz = 8
+        affinity = heads(bq.w_bq(agents)) @ heads(bq.w_bq(segments)).transpose(-1, -2) / 8**0.5  # [N, H, A, M], hz = 8
         scale_agent = torch.nn.functional.softplus(bq._mean(bq.q_agent(agents), agent_mask))[:, :, None, None]
         scale_map = torch.nn.functional.softplus(bq._mean(bq.q_map(segments), segment_mask))[:, :, None, None]
-        to_agents = (scale_agent * affinity).masked_fill(~segment_mask[:, None, None], -torch.inf).softmax(-1) @ heads(bq.v_map(segments))
-        to_map = (scale_map * affinity.transpose(-1, -2)).masked_fill(~agent_mask[:, None, None], -torch.inf).softmax(-1) @ heads(bq.v_agent(agents))
+        to_agents = (scale_agent * affinity).masked_fill(~segment_mask[:, None, None], -torch.inf).softmax(-1) @ heads(
+            bq.v_map(segments)
+        )
+        to_map = (scale_map * affinity.transpose(-1, -2)).masked_fill(~agent_mask[:, None, None], -torch.inf).softmax(-1) @ heads(
+            bq.v_agent(agents)
+        )
         h_agent = bq.norm_agent(to_agents.transpose(1, 2).reshape(2, 5, 16) + agents)
         h_map = bq.norm_map(to_map.transpose(1, 2).reshape(2, 9, 16) + segments)
     torch.testing.assert_close(new_agents, h_agent + bq.mlp_agent(h_agent), atol=1e-5, rtol=1e-5)
@@ -154,7 +161,9 @@ def test_stack_attention_has_two_cross_and_four_self_layers():
     stack = StackAttention(16, 4, 32, 64)
     layers = [stack.agent_from_map, stack.map_from_agents, *stack.agent_self, *stack.map_self]
     assert len(layers) == 6
-    a, s = stack(torch.randn(2, 5, 16), torch.ones(2, 5, dtype=torch.bool), torch.randn(2, 9, 16), torch.ones(2, 9, dtype=torch.bool))
+    a, s = stack(
+        torch.randn(2, 5, 16), torch.ones(2, 5, dtype=torch.bool), torch.randn(2, 9, 16), torch.ones(2, 9, dtype=torch.bool)
+    )
     assert a.shape == (2, 5, 16) and s.shape == (2, 9, 16)
 
 
@@ -310,8 +319,11 @@ def test_ablation_switches_change_the_architecture(av1_window):
     assert not hasattr(no_reference, "reference_cross") and hasattr(no_reference, "direct_modes")
     _, inputs = _inputs(av1_window)
     for variant in ("stack", "no_relative", "no_reference"):
-        config = {"stack": TINY.with_(context_fusion="stack"), "no_relative": TINY.with_(relative_motions=False),
-                  "no_reference": TINY.with_(reference_extractor=False)}[variant]
+        config = {
+            "stack": TINY.with_(context_fusion="stack"),
+            "no_relative": TINY.with_(relative_motions=False),
+            "no_reference": TINY.with_(reference_extractor=False),
+        }[variant]
         with torch.no_grad():
             out = MacFormer(config).eval()(*inputs, target_slots=torch.tensor([[0, 1]]))
         assert out["trajectories"].shape == (1, 2, 6, 30, 2) and torch.isfinite(out["trajectories"]).all(), variant
@@ -337,8 +349,11 @@ def test_encoder_stages_shapes(av1_window):
     with torch.no_grad():
         agents = model.encode_agents(geo["motion"].reshape(n, a, h, 5), inputs[1].expand(n, a, h), agent_mask)
         segments, segment_mask = model.encode_map(
-            geo["map_points"].reshape(n, m, 31, 15), geo["map_valid"].reshape(n, m, 31),
-            geo["relative_motion"].reshape(n, m, h, 3), geo["relative_valid"].reshape(n, m, h))
+            geo["map_points"].reshape(n, m, 31, 15),
+            geo["map_valid"].reshape(n, m, 31),
+            geo["relative_motion"].reshape(n, m, h, 3),
+            geo["relative_valid"].reshape(n, m, h),
+        )
         fused_agents, fused_segments = model.fuse(agents, agent_mask, segments, segment_mask)
         references = model.references(fused_segments, segment_mask, fused_agents[:, :, 0])
     assert agents.shape == (n, t, a, d) and segments.shape == (n, t, m, d) and segment_mask.shape == (n, m)
@@ -362,13 +377,19 @@ def test_checkpoint_round_trip_and_eval_with_a_checkpoint(tmp_path):
         torch.testing.assert_close(loaded.state_dict()[key], value)
     result = subprocess.run(
         [sys.executable, "-m", "macformer", "eval", str(NGSIM_VAL), "--model", str(path), "--limit", "2", "--no-baselines"],
-        capture_output=True, text=True, timeout=300,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert result.returncode == 0, result.stderr
-    assert "| macformer:tiny.pt |" in result.stdout and "| 2 |" in result.stdout
+    assert "| tiny |" in result.stdout and "| 2 |" in result.stdout
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    bad = subprocess.run([sys.executable, "-m", "macformer", "eval", str(NGSIM_VAL), "--model", str(tmp_path / "junk.pt")],
-                         capture_output=True, text=True, timeout=300)
+    bad = subprocess.run(
+        [sys.executable, "-m", "macformer", "eval", str(NGSIM_VAL), "--model", str(tmp_path / "junk.pt")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert bad.returncode == 2 and "junk.pt" in bad.stderr
 
 
@@ -385,12 +406,16 @@ def test_averaging_checkpoints_is_the_mean_of_their_weights_and_refuses_other_co
         # Runs may differ in what only their training loss reads (here the second's): the network is the same.
         config = TINY.with_(losses="balanced", regression_loss="distance") if seed == 1 else TINY
         save_checkpoint(paths[-1], MacFormer(config), step=10 * seed, training={"seed": seed})
-    older = torch.load(paths[2], weights_only=True)  # written before the config had ranking_temperature: the default holds
-    del older["config"]["ranking_temperature"]
+    older = torch.load(paths[2], weights_only=True)  # an older checkpoint: a retired field at its default is accepted
+    older["config"]["lead_vehicle"] = False
     torch.save(older, paths[2])
     out = tmp_path / "soup.pt"
-    result = subprocess.run([sys.executable, "-m", "macformer", "average", *map(str, paths), "--out", str(out)],
-                            capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [sys.executable, "-m", "macformer", "average", *map(str, paths), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr
     soup, record = load_checkpoint(out)
     states = [load_checkpoint(p)[0].state_dict() for p in paths]
@@ -401,8 +426,21 @@ def test_averaging_checkpoints_is_the_mean_of_their_weights_and_refuses_other_co
     assert soup.config == TINY  # the first's config
 
     save_checkpoint(tmp_path / "wide.pt", MacFormer(TINY.with_(dim=32)))
-    refused = subprocess.run([sys.executable, "-m", "macformer", "average", str(paths[0]), str(tmp_path / "wide.pt"),
-                              "--out", str(tmp_path / "bad.pt")], capture_output=True, text=True, timeout=300)
+    refused = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "macformer",
+            "average",
+            str(paths[0]),
+            str(tmp_path / "wide.pt"),
+            "--out",
+            str(tmp_path / "bad.pt"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert refused.returncode == 2 and "config differs" in refused.stderr and "dim" in refused.stderr
     assert not (tmp_path / "bad.pt").exists()
 
@@ -412,53 +450,24 @@ def test_averaging_checkpoints_is_the_mean_of_their_weights_and_refuses_other_co
 DEPLOY = TINY.with_(anchor="kinematic", ranking_head="mode_state", losses="balanced")
 
 
-@pytest.mark.parametrize("anchor", ["constant_velocity", "kinematic"])
-def test_anchored_decoder_with_zero_corrections_is_its_baseline(av1_window, anchor):
-    """Zero learned offsets give exactly baseline:cv (every mode) or baseline:cv6 (mode by mode), in world coordinates."""
-    from macformer.evaluation.baselines import ConstantVelocity, Kinematic
+def test_anchored_decoder_with_zero_corrections_is_its_baseline(av1_window):
+    """Zero learned offsets give exactly baseline:cv6, mode by mode, in world coordinates."""
+    from macformer.evaluation.baselines import Kinematic
 
-    model = MacFormer(DEPLOY.with_(anchor=anchor)).eval()
+    model = MacFormer(DEPLOY).eval()
     torch.nn.init.zeros_(model.decoder_out.weight)
     torch.nn.init.zeros_(model.decoder_out.bias)
     batch, inputs = _inputs(av1_window)
     with torch.no_grad():
         out = model(*inputs)
     targets = [av1_window.tracks.ids[i] for i in batch.track_index if i >= 0]
-    expected = (ConstantVelocity() if anchor == "constant_velocity" else Kinematic()).predict(av1_window, targets)
-    for slot, track in enumerate(targets):
-        trajectories = out["trajectories"][0, slot].double().numpy() + batch.origin  # packing frame -> world
-        baseline = expected[track].trajectories  # [1 or K, f, 2]
-        np.testing.assert_allclose(trajectories, np.broadcast_to(baseline, trajectories.shape), atol=2e-3, err_msg=track)
-    speed = out["local_states"][0, :len(targets), :, :, 4]  # held speed, as the anchor
-    assert (speed >= 0).all() and speed.std(dim=-1).max() < 1e-5
-
-
-def test_offset_deadzone_makes_the_anchor_an_exact_output(av1_window):
-    """Offsets shorter than the deadzone are zero (a random network inside a wide one gives baseline:cv6 exactly);
-    longer ones lose its length along themselves; an offset of zero has a finite gradient."""
-    from macformer.evaluation.baselines import Kinematic
-    from macformer.model.geometry import deadzone
-
-    offsets = torch.tensor([[0.3, 0.4], [0.03, 0.04], [0.0, 0.0]], requires_grad=True)
-    shrunk = deadzone(offsets, 0.1)
-    torch.testing.assert_close(shrunk, torch.tensor([[0.24, 0.32], [0.0, 0.0], [0.0, 0.0]]))
-    shrunk.sum().backward()
-    assert torch.isfinite(offsets.grad).all() and offsets.grad[1:].abs().max() == 0
-
-    batch, inputs = _inputs(av1_window)
-    wide = MacFormer(DEPLOY.with_(offset_deadzone=1e3)).eval()
-    with torch.no_grad():
-        out, free = wide(*inputs), MacFormer(DEPLOY).eval()(*inputs)
-    targets = [av1_window.tracks.ids[i] for i in batch.track_index if i >= 0]
     expected = Kinematic().predict(av1_window, targets)
     for slot, track in enumerate(targets):
         trajectories = out["trajectories"][0, slot].double().numpy() + batch.origin  # packing frame -> world
-        np.testing.assert_allclose(trajectories, expected[track].trajectories, atol=2e-3, err_msg=track)
-    assert (free["trajectories"] - out["trajectories"]).abs().max() > 0.01  # without it the random offsets show
-    with pytest.raises(ValueError, match="offset_deadzone must be >= 0"):
-        DEPLOY.with_(offset_deadzone=-0.1)
-    with pytest.raises(ValueError, match="anchor is 'none'"):
-        TINY.with_(offset_deadzone=0.1)
+        baseline = expected[track].trajectories  # [K, f, 2]
+        np.testing.assert_allclose(trajectories, np.broadcast_to(baseline, trajectories.shape), atol=2e-3, err_msg=track)
+    speed = out["local_states"][0, : len(targets), :, :, 4]  # held speed, as the anchor
+    assert (speed >= 0).all() and speed.std(dim=-1).max() < 1e-5
 
 
 def _same_weights_with_and_without(inputs, **change) -> tuple[dict, dict]:
@@ -474,7 +483,8 @@ def test_stay_mode_makes_a_standing_targets_braking_mode_stand_still(av1_window)
     """With stay_mode a standing target's braking mode is baseline:cv6's braking rollout exactly; every other mode,
     and every mode of a moving target, is what the same weights give without it."""
     from macformer.evaluation.baselines import Kinematic
-    from macformer.model.geometry import BRAKING_MODE, MOVING_SPEED_MPS
+    from macformer.model.geometry import BRAKING_MODE
+    from macformer.thresholds import STANDING_SPEED_MPS
 
     batch, inputs = _inputs(av1_window)
     out, free_out = _same_weights_with_and_without(inputs, stay_mode=True)
@@ -483,7 +493,7 @@ def test_stay_mode_makes_a_standing_targets_braking_mode_stand_still(av1_window)
     scene = batch.scene_inputs()
     last = latest_observed_step(scene["agent_valid"])  # [A]
     velocity = scene["agent_history"][np.arange(len(last)), last, 3:5]  # [A, 2]
-    standing = np.linalg.norm(velocity, axis=-1)[:len(targets)] <= MOVING_SPEED_MPS
+    standing = np.linalg.norm(velocity, axis=-1)[: len(targets)] <= STANDING_SPEED_MPS
     assert standing.any() and not standing.all()  # the window has both kinds
     for slot, track in enumerate(targets):
         trajectories = out["trajectories"][0, slot].double().numpy() + batch.origin  # packing frame -> world
@@ -494,7 +504,7 @@ def test_stay_mode_makes_a_standing_targets_braking_mode_stand_still(av1_window)
             moved = free_out["trajectories"][0, slot, BRAKING_MODE] - out["trajectories"][0, slot, BRAKING_MODE]
             assert moved.abs().max() > 0.01  # without it the random offsets show
     with pytest.raises(ValueError, match="stay_mode keeps the kinematic anchors' braking mode"):
-        DEPLOY.with_(anchor="constant_velocity", stay_mode=True)
+        DEPLOY.with_(anchor="none", stay_mode=True)
 
 
 def _lane_map(*lanes) -> tuple[torch.Tensor, torch.Tensor]:
@@ -508,8 +518,15 @@ def _lane_map(*lanes) -> tuple[torch.Tensor, torch.Tensor]:
     segments = {}
     for i, (line, inside, *neighbours) in enumerate(lanes):
         left, right = (*neighbours, None, None)[:2]
-        segments[i] = LaneSegment(i, np.c_[line, np.zeros(len(line))], no_boundary, no_boundary, is_intersection=inside,
-                                  left_neighbor_id=left, right_neighbor_id=right)
+        segments[i] = LaneSegment(
+            i,
+            np.c_[line, np.zeros(len(line))],
+            no_boundary,
+            no_boundary,
+            is_intersection=inside,
+            left_neighbor_id=left,
+            right_neighbor_id=right,
+        )
     lane_map = LaneMap(segments)
     segments = segment_lanes(lane_map)
     return torch.tensor(segments.points, dtype=torch.float32)[None, None], torch.tensor(segments.valid)[None, None]
@@ -525,8 +542,17 @@ def _rollout(step_m: float, yaw_per_step: float, steps: int = 30) -> torch.Tenso
 def _kinematic_modes(keep_yaw: float = 0.0, left_yaw: float = 0.015, right_yaw: float = -0.015) -> torch.Tensor:
     """Six rollouts [1, 1, 6, 30, 2] in the kinematic modes' order (keep, straight on, turn left, turn right, brake,
     speed up): 1 m per step (braking 0.5, speeding up 1.2), the keep and turn modes turning by their yaw per step."""
-    return torch.cat([_rollout(1.0, keep_yaw), _rollout(1.0, 0.0), _rollout(1.0, left_yaw), _rollout(1.0, right_yaw),
-                      _rollout(0.5, 0.0), _rollout(1.2, 0.0)], dim=2)
+    return torch.cat(
+        [
+            _rollout(1.0, keep_yaw),
+            _rollout(1.0, 0.0),
+            _rollout(1.0, left_yaw),
+            _rollout(1.0, right_yaw),
+            _rollout(0.5, 0.0),
+            _rollout(1.2, 0.0),
+        ],
+        dim=2,
+    )
 
 
 def _left_bend() -> tuple[torch.Tensor, torch.Tensor]:
@@ -606,8 +632,6 @@ def test_junction_turns_keep_the_lane_in_one_mode_and_turn_only_into_a_junctions
     assert abs(modes[KEEP_MODE, -1, 1].item()) < 0.2 and modes[KEEP_MODE, -1, 0] > 29  # straight on, not left
     with pytest.raises(ValueError, match="junction_turns keeps the lane-following turn modes"):
         DEPLOY.with_(junction_turns=True)
-    with pytest.raises(ValueError, match="junction_turns and lane_changes"):
-        DEPLOY.with_(lane_turns=True, lane_changes=True, junction_turns=True)
 
 
 def _left_turn_junction() -> tuple[torch.Tensor, torch.Tensor]:
@@ -651,8 +675,9 @@ def test_distinct_turn_modes_keep_a_turning_targets_turn_mode_off_its_keep_modes
     for keep_yaw_per_step in (0.03, 0.0):  # turning left, straight on
         anchors = _kinematic_modes(keep_yaw_per_step, keep_yaw_per_step + 0.015, keep_yaw_per_step - 0.015)
         same_lane = with_lane_turns(anchors, points, valid, junction_turns=True, keep_turn_lanes=True)[0, 0]  # [6, f, 2]
-        distinct = with_lane_turns(anchors, points, valid, junction_turns=True, keep_turn_lanes=True,
-                                   distinct_turn_modes=True)[0, 0]
+        distinct = with_lane_turns(anchors, points, valid, junction_turns=True, keep_turn_lanes=True, distinct_turn_modes=True)[
+            0, 0
+        ]
         if keep_yaw_per_step:
             assert (same_lane[KEEP_MODE, -1] - same_lane[LEFT_MODE, -1]).norm() < 1  # both up the exit lane
             torch.testing.assert_close(distinct[LEFT_MODE], anchors[0, 0, LEFT_MODE], atol=1e-3, rtol=0)
@@ -666,27 +691,6 @@ def test_distinct_turn_modes_keep_a_turning_targets_turn_mode_off_its_keep_modes
         DEPLOY.with_(lane_turns=True, junction_turns=True, distinct_turn_modes=True)
 
 
-def test_junction_keep_leaves_every_anchor_kinematic_away_from_a_junction_and_the_keep_mode_on_its_lanes_in_one():
-    """With junction_keep, on a bending road without a junction all six modes are the kinematic anchors (where
-    junction_turns alone puts the keep mode on the bend); a target turning left into a junction keeps to the left-turn
-    lane in its keep mode as without the switch (keep_turn_lanes, distinct_turn_modes)."""
-    from macformer.model.geometry import KEEP_MODE, with_lane_turns
-
-    anchors = _kinematic_modes()  # [1, 1, 6, 30, 2]
-    points, valid = _left_bend()
-    torch.testing.assert_close(with_lane_turns(anchors, points, valid, junction_turns=True, junction_keep=True), anchors,
-                               atol=1e-4, rtol=0)
-    assert with_lane_turns(anchors, points, valid, junction_turns=True)[0, 0, KEEP_MODE, -1, 1] > 4  # on the bend
-    points, valid = _left_turn_junction()
-    turning = _kinematic_modes(0.03, 0.045, 0.015)
-    switches = {"junction_turns": True, "keep_turn_lanes": True, "distinct_turn_modes": True}
-    kept = with_lane_turns(turning, points, valid, junction_keep=True, **switches)[0, 0]  # [6, f, 2]
-    torch.testing.assert_close(kept, with_lane_turns(turning, points, valid, **switches)[0, 0])
-    assert abs(kept[KEEP_MODE, -1, 0].item() - 15) < 0.5 and kept[KEEP_MODE, -1, 1] > 12  # up the exit lane
-    with pytest.raises(ValueError, match="junction_keep limits junction_turns' keep mode"):
-        DEPLOY.with_(lane_turns=True, junction_keep=True)
-
-
 def test_lane_turns_changes_only_the_turn_modes(av1_window):
     from macformer.model.geometry import LEFT_MODE, RIGHT_MODE
 
@@ -697,47 +701,7 @@ def test_lane_turns_changes_only_the_turn_modes(av1_window):
     turns = [LEFT_MODE, RIGHT_MODE]
     assert (out["trajectories"][:, :, turns] - free_out["trajectories"][:, :, turns]).abs().max() > 0.1
     with pytest.raises(ValueError, match="lane_turns snaps the kinematic anchors' turn modes"):
-        DEPLOY.with_(anchor="constant_velocity", lane_turns=True)
-
-
-def test_lane_change_moves_the_turn_mode_into_the_neighbouring_lane_only():
-    """On the right lane of a two-lane road the left mode changes lanes: 0.75 of the lane's width across at 3 s, the
-    half cosine of LANE_CHANGE_S; the right mode (no lane there) keeps its lane. Not inside a junction, not standing."""
-    from macformer.model.geometry import LANE_CHANGE_S, lane_changed, lane_snapped
-    from macformer.runtime.contract import DEFAULT_LANE_WIDTH_M
-
-    road = [(np.array([(-20, 0), (60, 0)]), False, 1, None), (np.array([(-20, 3.5), (60, 3.5)]), False, None, 0)]
-    points, valid = _lane_map(*road)
-    paths, _ = lane_snapped(_rollout(1.0, 0.0).expand(1, 1, 2, 30, 2), points, valid, ("turns_left", "turns_right"))
-    sides = ("has_left_neighbor", "has_right_neighbor")
-    changed = lane_changed(paths, points, valid, sides, 0.1)[0, 0].numpy()  # [2, f, 2]
-    across = (1 - np.cos(np.pi * 3.0 / LANE_CHANGE_S)) / 2 * DEFAULT_LANE_WIDTH_M
-    moved = changed[0, :, 1] - paths[0, 0, 0, :, 1].numpy()  # [f] sideways from the lane-following path
-    assert 0.9 * across < moved[-1] < across and np.all(np.diff(moved) > 0)  # moves over, never back
-    np.testing.assert_allclose(changed[0, :, 0], paths[0, 0, 0, :, 0].numpy(), atol=0.05)  # along the road as before
-    torch.testing.assert_close(torch.tensor(changed[1]), paths[0, 0, 1], atol=1e-3, rtol=0)  # no right lane: kept
-    # In a junction, or covering 3 m in 3 s, there is no lane change.
-    junction = _lane_map(*[(line, True, *neighbours) for line, _, *neighbours in road])
-    torch.testing.assert_close(lane_changed(paths, *junction, sides, 0.1), paths, atol=1e-3, rtol=0)
-    slow = paths * 0.1
-    assert lane_changed(slow, points, valid, sides, 0.1)[0, 0, 0, -1, 1] < 0.35 * across
-    with pytest.raises(ValueError, match="lane_changes moves the lane-following turn modes"):
-        DEPLOY.with_(lane_changes=True)
-
-
-def test_lane_changes_change_only_the_turn_modes_of_lane_turns(av1_window):
-    from macformer.model.geometry import LEFT_MODE, RIGHT_MODE
-
-    _, inputs = _inputs(av1_window)
-    lanes = MacFormer(DEPLOY.with_(lane_turns=True)).eval()
-    changes = MacFormer(DEPLOY.with_(lane_turns=True, lane_changes=True)).eval()
-    changes.load_state_dict(lanes.state_dict())
-    with torch.no_grad():
-        out, lane_out = changes(*inputs), lanes(*inputs)
-    others = [mode for mode in range(6) if mode not in (LEFT_MODE, RIGHT_MODE)]
-    torch.testing.assert_close(out["trajectories"][:, :, others], lane_out["trajectories"][:, :, others])
-    turns = [LEFT_MODE, RIGHT_MODE]
-    assert (out["trajectories"][:, :, turns] - lane_out["trajectories"][:, :, turns]).abs().max() > 0.5  # a real scene's lanes
+        DEPLOY.with_(anchor="none", lane_turns=True)
 
 
 def test_ranking_head_sees_each_mode_but_does_not_move_it(av1_window):
@@ -759,43 +723,6 @@ def test_fine_tuning_a_paper_checkpoint_into_the_anchored_recipe():
     assert all(name.startswith(("decoder_out.", "capture_head.", "probability_head.", "mode_path_embed.")) for name in fresh)
     torch.testing.assert_close(deploy.agent_embed[0].weight, paper.agent_embed[0].weight)
     assert load_compatible(MacFormer(TINY), paper) == []  # same recipe: everything carries over
-
-
-def test_lead_vehicle_is_the_nearest_agent_ahead_in_the_lane():
-    from macformer.model.geometry import LEAD_RANGE_M, lead_vehicle
-
-    # One scene, two targets' frames, four agents: [x, y, cos a, sin a, v] at the current step.
-    motion = torch.zeros(1, 2, 4, 5)
-    motion[0, 0, :, [0, 1, 4]] = torch.tensor([[0.0, 0.0, 2.0],  # the target itself, at its origin
-                                               [12.0, 0.6, 3.0],  # ahead in its lane
-                                               [7.0, 3.5, 9.0],  # nearer, but in the next lane
-                                               [20.0, -0.4, 0.0]])  # ahead in its lane, further
-    motion[0, 1, :, [0, 1, 4]] = torch.tensor([[-12.0, -0.6, 2.0], [0.0, 0.0, 3.0], [-5.0, 2.9, 9.0], [-3.0, 1.2, 0.0]])
-    valid_now = torch.tensor([[True, True, True, True]])
-    lead = lead_vehicle(motion, valid_now)
-    torch.testing.assert_close(lead[0, 0], torch.tensor([12.0, 3.0, 1.0]))
-    torch.testing.assert_close(lead[0, 1], torch.tensor([LEAD_RANGE_M, 0.0, 0.0]))  # everything is behind the second
-    valid_now[0, 1] = False  # not observed now: the one further on leads
-    torch.testing.assert_close(lead_vehicle(motion, valid_now)[0, 0], torch.tensor([20.0, 0.0, 1.0]))
-
-
-def test_lead_vehicle_input_starts_as_the_ranking_head_without_it(av1_window):
-    from macformer.model.checkpoint import load_compatible
-
-    with pytest.raises(ValueError, match="lead_vehicle"):
-        MacFormerConfig(lead_vehicle=True)  # the paper's ranking head has no target input to add it to
-    without, with_lead = MacFormer(DEPLOY).eval(), MacFormer(DEPLOY.with_(lead_vehicle=True)).eval()
-    fresh = load_compatible(with_lead, without)
-    assert fresh and all(name.startswith("lead_embed.") for name in fresh)
-    assert set(map(id, with_lead.ranking_head_parameters())) >= {id(p) for p in with_lead.lead_embed.parameters()}
-    _, inputs = _inputs(av1_window)
-    with torch.no_grad():
-        before, same = without(*inputs), with_lead(*inputs)
-        torch.testing.assert_close(same["probabilities"], before["probabilities"])  # zero-initialised: the same head
-        torch.nn.init.normal_(with_lead.lead_embed[-1].weight)
-        changed = with_lead(*inputs)
-    assert not torch.allclose(changed["probabilities"], before["probabilities"])
-    torch.testing.assert_close(changed["trajectories"], before["trajectories"])  # the lead only ranks
 
 
 def test_mode_comparison_starts_as_the_ranking_head_without_it_and_scores_a_mode_against_the_others(av1_window):
@@ -825,7 +752,9 @@ def test_mode_comparison_starts_as_the_ranking_head_without_it_and_scores_a_mode
     moved_state = state.clone()
     moved_state[:, 5] += 1.0
     with torch.no_grad():
-        scores = {name: [head.score_modes(**head.ranking_inputs(refs, s, target_now, positions, geo)) for s in (state, moved_state)]
-                  for name, head in (("without", without), ("compared", compared))}
+        scores = {
+            name: [head.score_modes(**head.ranking_inputs(refs, s, target_now, positions, geo)) for s in (state, moved_state)]
+            for name, head in (("without", without), ("compared", compared))
+        }
     torch.testing.assert_close(scores["without"][0][:, 0], scores["without"][1][:, 0])
     assert not torch.allclose(scores["compared"][0][:, 0], scores["compared"][1][:, 0])

@@ -9,11 +9,32 @@ from pathlib import Path
 import pytest
 import torch
 
-from conftest import NGSIM_TRAIN, NGSIM_VAL
 from macformer.model import oneshot
 
-TRAIN = ["--device", "cpu", "--precision", "fp32", "--dim", "16", "--batch-size", "4", "--targets", "scored", "--epochs", "1",
-         "--max-steps", "2", "--warmup-steps", "1", "--val-limit", "2", "--cache-workers", "1"]
+from conftest import NGSIM_TRAIN, NGSIM_VAL
+
+TRAIN = [
+    "--device",
+    "cpu",
+    "--precision",
+    "fp32",
+    "--dim",
+    "16",
+    "--batch-size",
+    "4",
+    "--targets",
+    "scored",
+    "--epochs",
+    "1",
+    "--max-steps",
+    "2",
+    "--warmup-steps",
+    "1",
+    "--val-limit",
+    "2",
+    "--cache-workers",
+    "1",
+]
 
 
 @pytest.fixture(scope="module")
@@ -55,8 +76,21 @@ def test_wheels_are_the_installed_versions_for_the_gpu_images_python(tmp_path, m
 
 def test_run_unpacks_caches_and_trains_within_the_minutes(bundle, tmp_path):
     out, _ = bundle
-    oneshot.main(["run", "--bundle", str(out), "--out", str(tmp_path / "out"), "--minutes", "5", "--work", str(tmp_path / "work"),
-                  "--", *TRAIN])
+    oneshot.main(
+        [
+            "run",
+            "--bundle",
+            str(out),
+            "--out",
+            str(tmp_path / "out"),
+            "--minutes",
+            "5",
+            "--work",
+            str(tmp_path / "work"),
+            "--",
+            *TRAIN,
+        ]
+    )
     run = tmp_path / "out" / "run"
     assert torch.load(run / "last.pt", weights_only=True)["step"] == 2
     args = json.loads((run / "config.json").read_text())["args"]
@@ -69,19 +103,32 @@ def test_run_unpacks_caches_and_trains_within_the_minutes(bundle, tmp_path):
     with pytest.raises(SystemExit, match="bundle version 0, this code reads 1: pack it again"):
         oneshot.main(["run", "--bundle", str(stale), "--out", str(tmp_path / "stale-out"), "--work", str(tmp_path / "w0")])
     with pytest.raises(SystemExit, match="took the whole --minutes"):
-        oneshot.main(["run", "--bundle", str(out), "--out", str(tmp_path / "late"), "--minutes", "0.5", "--work",
-                      str(tmp_path / "work2"), "--", *TRAIN])
+        oneshot.main(
+            [
+                "run",
+                "--bundle",
+                str(out),
+                "--out",
+                str(tmp_path / "late"),
+                "--minutes",
+                "0.5",
+                "--work",
+                str(tmp_path / "work2"),
+                "--",
+                *TRAIN,
+            ]
+        )
 
 
 def test_the_readme_commands_parse():
-    """The README's pack and run commands are accepted by the oneshot parser, and what follows -- by macformer train's."""
-    from macformer.model.train import build_parser as train_parser
+    """docs/training.md's pack and run commands are accepted by the oneshot parser, and what follows -- by train's."""
+    from macformer.model.train_options import build_parser as train_parser
 
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    readme = (Path(__file__).resolve().parents[1] / "docs" / "training.md").read_text()
     block = next(b for b in re.findall(r"```bash\n(.*?)\n```", readme, re.S) if "macformer.model.oneshot pack" in b)
     lines = [line.split("#")[0] for line in block.replace("\\\n", " ").splitlines()]
     words = [shlex.split(line) for line in lines if "macformer.model.oneshot" in line]
-    pack_words, run_words = (w[w.index("macformer.model.oneshot") + 1:] for w in words)
+    pack_words, run_words = (w[w.index("macformer.model.oneshot") + 1 :] for w in words)
     assert oneshot.build_parser().parse_args(pack_words).command == "pack"
     parsed = oneshot.build_parser().parse_args(run_words)
     assert parsed.command == "run" and parsed.train[0] == "--"

@@ -4,9 +4,10 @@ import re
 import subprocess
 import sys
 
-from conftest import REPO
 from macformer.data import AV1, AV2
 from macformer.runtime.contract import POINT_ATTRIBUTES, input_specs, output_specs
+
+from conftest import REPO
 
 BLOCK_TORCH = (
     "import sys\n"
@@ -21,7 +22,7 @@ BLOCK_TORCH = (
 def test_runtime_and_server_import_without_torch():
     code = BLOCK_TORCH + (
         "import macformer.data, macformer.runtime, macformer.server\n"
-        "import macformer.runtime.batching, macformer.runtime.geometry, macformer.runtime.lanes, macformer.cli\n"
+        "import macformer.runtime.packing, macformer.runtime.reference_geometry, macformer.runtime.lanes, macformer.cli\n"
         "try:\n    import torch\nexcept ImportError:\n    pass\nelse:\n    raise SystemExit('torch was not blocked')\n"
         "assert 'torch' not in sys.modules\n"
         "print('ok')\n"

@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 
-from conftest import AV2_FIXTURE
 from macformer.data import AV1, cut_window, read_scenario
 from macformer.data.prediction import Prediction
 from macformer.plot import MODE_COLOURS, _view, plot_scenario
+
+from conftest import AV2_FIXTURE
 
 pytest.importorskip("matplotlib")
 
@@ -43,7 +44,7 @@ def test_each_target_gets_a_panel_that_fits_it(window, tmp_path):
     assert image.shape[1] == pytest.approx(2 * image.shape[0], rel=0.05)  # two panels side by side
     # Every rank's colour is drawn (the modes are told apart), and the truth's red.
     rgb = (image[..., :3] * 255).round().astype(int).reshape(-1, 3)
-    colours = {tuple(int(MODE_COLOURS[r][i:i + 2], 16) for i in (1, 3, 5)) for r in range(6)}
+    colours = {tuple(int(MODE_COLOURS[r][i : i + 2], 16) for i in (1, 3, 5)) for r in range(6)}
     present = {tuple(c) for c in np.unique(rgb, axis=0)}
     assert colours <= present
     assert (255, 0, 0) in present

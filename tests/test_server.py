@@ -8,12 +8,12 @@ import pytest
 pytest.importorskip("fastapi")
 from fastapi.testclient import TestClient  # noqa: E402
 
-from conftest import AV2_FIXTURE  # noqa: E402
-from macformer.data import read_scenario, scenario_to_dict  # noqa: E402
-from macformer.runtime.batching import pack_batches  # noqa: E402
-from macformer.data import AV1, cut_window  # noqa: E402
+from macformer.data import AV1, cut_window, read_scenario, scenario_to_dict  # noqa: E402  # noqa: E402
+from macformer.runtime.packing import pack_batches  # noqa: E402
 from macformer.server.app import create_app  # noqa: E402
 from macformer.server.settings import Settings  # noqa: E402
+
+from conftest import AV2_FIXTURE  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +61,11 @@ def test_predict_matches_the_runtime(client, tiny_predictor, scenario_doc):
         np.testing.assert_allclose(entry["probabilities"], reference.probabilities, atol=2e-6)
         assert np.isclose(sum(entry["probabilities"]), 1.0, atol=1e-4)
     assert body["future_times_s"][0] == 0.1 and len(body["future_times_s"]) == 30
-    assert body["model"] == {"name": "macformer-tiny", "version": tiny_predictor.metadata["macformer.model_version"], "protocol": "av1"}
+    assert body["model"] == {
+        "name": "macformer-tiny",
+        "version": tiny_predictor.metadata["macformer.model_version"],
+        "protocol": "av1",
+    }
     assert body["prediction_step"] == scenario_doc["num_observed"] - 1
     assert set(body["timings_ms"]) == {"preprocess", "queue", "inference", "postprocess", "total"}
     assert body["timings_ms"]["total"] >= body["timings_ms"]["inference"] > 0
@@ -80,8 +84,11 @@ def test_more_than_32_targets_and_an_earlier_prediction_time(client, ngsim_val_d
 
 
 def test_poor_input_still_gets_a_prediction(client):
-    one_frame = {"num_timesteps": 1, "num_observed": 1,
-                 "tracks": [{"id": "a", "timesteps": [0], "x": [5.0], "y": [1.0], "heading": [0.3], "vx": [4.0], "vy": [1.0]}]}
+    one_frame = {
+        "num_timesteps": 1,
+        "num_observed": 1,
+        "tracks": [{"id": "a", "timesteps": [0], "x": [5.0], "y": [1.0], "heading": [0.3], "vx": [4.0], "vy": [1.0]}],
+    }
     response = client.post("/v1/predict", json={"scenario": one_frame})  # one frame of history, no map at all
     assert response.status_code == 200, response.text
     (prediction,) = response.json()["predictions"]
@@ -111,14 +118,18 @@ def test_map_cache_put_get_predict_delete(client, scenario_doc):
     _assert_error(client.post("/v1/predict", json={"scenario": agents_only, "map_id": "fixture-map"}), 404, "map_id")
     _assert_error(client.put("/v1/maps/bad id!", json={"lanes": []}), 422)
     for lane_id in (2**63, -(2**63) - 1, 10**30):  # past int64 (AV2 ids are int64): a 422 naming the field, never a 500
-        _assert_error(client.put("/v1/maps/m", json={"lanes": [{"id": lane_id, "centerline": [[0, 0], [5, 0]]}]}), 422, "lanes.0.id")
+        _assert_error(
+            client.put("/v1/maps/m", json={"lanes": [{"id": lane_id, "centerline": [[0, 0], [5, 0]]}]}), 422, "lanes.0.id"
+        )
         big = {**scenario_doc, "lanes": [{"id": lane_id, "centerline": [[0, 0], [5, 0]]}]}
         _assert_error(client.post("/v1/predict", json={"scenario": big}), 422, "scenario.lanes.0.id")
 
 
 def test_map_cache_evicts_the_least_recently_used(tiny_predictor, scenario_doc):
-    lanes = [dict(lane, predecessors=[], successors=[], left_neighbor_id=None, right_neighbor_id=None)
-             for lane in scenario_doc["lanes"][:5]]  # a few lanes, without references to the others
+    lanes = [
+        dict(lane, predecessors=[], successors=[], left_neighbor_id=None, right_neighbor_id=None)
+        for lane in scenario_doc["lanes"][:5]
+    ]  # a few lanes, without references to the others
     with _client(tiny_predictor, max_maps=2) as c:
         for name in ("a", "b"):
             assert c.put(f"/v1/maps/{name}", json={"lanes": lanes}).status_code == 201
@@ -147,18 +158,32 @@ def test_bearer_token(tiny_predictor, scenario_doc):
 
 
 def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):
-    few = {**scenario_doc, "lanes": [dict(lane, predecessors=[], successors=[], left_neighbor_id=None, right_neighbor_id=None)
-                                     for lane in scenario_doc["lanes"][:10]]}
+    few = {
+        **scenario_doc,
+        "lanes": [
+            dict(lane, predecessors=[], successors=[], left_neighbor_id=None, right_neighbor_id=None)
+            for lane in scenario_doc["lanes"][:10]
+        ],
+    }
     body_limit = len(json.dumps({"scenario": few})) + 1000
     assert len(json.dumps({"scenario": scenario_doc})) > body_limit
-    with _client(tiny_predictor, max_body_bytes=body_limit, max_agents=10, max_lanes=60, max_lane_points=50, max_targets=3,
-                 max_timesteps=150) as c:
+    with _client(
+        tiny_predictor,
+        max_body_bytes=body_limit,
+        max_agents=10,
+        max_lanes=60,
+        max_lane_points=50,
+        max_targets=3,
+        max_timesteps=150,
+    ) as c:
         _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc}), 413, "body")
         chunked = iter([json.dumps({"scenario": scenario_doc}).encode()[i : i + 4096] for i in range(0, body_limit * 2, 4096)])
         _assert_error(c.post("/v1/predict", content=chunked, headers={"Content-Type": "application/json"}), 413, "body")
         _assert_error(c.post("/v1/predict", json={"scenario": few}), 422, "scenario.tracks")
         few["tracks"] = scenario_doc["tracks"][:5]
-        _assert_error(c.post("/v1/predict", json={"scenario": few, "targets": [t["id"] for t in few["tracks"]][:4]}), 422, "targets")
+        _assert_error(
+            c.post("/v1/predict", json={"scenario": few, "targets": [t["id"] for t in few["tracks"]][:4]}), 422, "targets"
+        )
         now = [t for t in scenario_doc["tracks"] if few["num_observed"] - 1 in t["timesteps"]][:5]  # observed at the current step
         scored = {**few, "drivable_areas": [], "tracks": [dict(t, category=max(t["category"], 2)) for t in now]}  # 5 by default
         refused = _assert_error(c.post("/v1/predict", json={"scenario": scored}), 422, "targets")
@@ -167,7 +192,10 @@ def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):
         _assert_error(c.post("/v1/predict", json={"scenario": {**few, "num_timesteps": 151}}), 422, "scenario.num_timesteps")
         long_lane = {**few["lanes"][0], "centerline": [[float(i), 0.0] for i in range(60)]}
         _assert_error(c.post("/v1/predict", json={"scenario": {**few, "lanes": [long_lane]}}), 422, "scenario.lanes.0.centerline")
-        huge = {**few, "lanes": [dict(few["lanes"][0], centerline=[[0.0, 0.0], [0.0, 6e5]])]}  # 600 km: a million resampled points
+        huge = {
+            **few,
+            "lanes": [dict(few["lanes"][0], centerline=[[0.0, 0.0], [0.0, 6e5]])],
+        }  # 600 km: a million resampled points
         _assert_error(c.post("/v1/predict", json={"scenario": huge}), 422, "scenario.lanes.0.centerline")
         many = [dict(few["lanes"][0], id=i) for i in range(61)]
         _assert_error(c.put("/v1/maps/m", json={"lanes": many}), 422, "lanes")
@@ -181,23 +209,38 @@ def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):
         broken["tracks"][3]["x"][2] = 0.0
         broken["tracks"][1]["vy"][0] = -5e4
         _assert_error(c.post("/v1/predict", json={"scenario": broken}), 422, "scenario.tracks.1.vy.0")
-        unknown = _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "targets": ["no-such-track"]}), 422, "targets")
+        unknown = _assert_error(
+            c.post("/v1/predict", json={"scenario": scenario_doc, "targets": ["no-such-track"]}), 422, "targets"
+        )
         assert "'no-such-track' is not a track" in unknown["error"]
-        late = {"id": "late", "timesteps": [60, 61], "x": [0.0, 1.0], "y": [0.0, 0.0], "heading": [0.0, 0.0], "vx": [10.0, 10.0],
-                "vy": [0.0, 0.0]}  # seen only after the prediction time
+        late = {
+            "id": "late",
+            "timesteps": [60, 61],
+            "x": [0.0, 1.0],
+            "y": [0.0, 0.0],
+            "heading": [0.0, 0.0],
+            "vx": [10.0, 10.0],
+            "vy": [0.0, 0.0],
+        }  # seen only after the prediction time
         with_late = {**scenario_doc, "tracks": scenario_doc["tracks"] + [late]}
         future_only = _assert_error(c.post("/v1/predict", json={"scenario": with_late, "targets": ["late"]}), 422, "targets")
         assert "'late' has no observed step" in future_only["error"]
         _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "current_step": 10_000}), 422, "current_step")
         _assert_error(c.post("/v1/predict", content=b"{not json", headers={"Content-Type": "application/json"}), 422, "body")
-        truncated = _assert_error(c.post("/v1/predict", content=b'{"scenario": {"tracks": ', headers={"Content-Type": "application/json"}),
-                                  422, "body")  # the location is the body, the offset is in the message
+        truncated = _assert_error(
+            c.post("/v1/predict", content=b'{"scenario": {"tracks": ', headers={"Content-Type": "application/json"}), 422, "body"
+        )  # the location is the body, the offset is in the message
         assert truncated["error"] == "body: not valid JSON at character 24: Expecting value"
         _assert_error(c.post("/v2/models/macformer-tiny/infer", content=b'{"inputs": ['), 422, "body")
-        undecodable = {b'{"scenario": "\xff\xfe"}': "not valid UTF-8", b"[" * 5000 + b"]" * 5000: "nested too deeply",
-                       b'{"scenario": ' + b"9" * 5000 + b"}": "digits"}
+        undecodable = {
+            b'{"scenario": "\xff\xfe"}': "not valid UTF-8",
+            b"[" * 5000 + b"]" * 5000: "nested too deeply",
+            b'{"scenario": ' + b"9" * 5000 + b"}": "digits",
+        }
         for content, reason in undecodable.items():
-            body = _assert_error(c.post("/v1/predict", content=content, headers={"Content-Type": "application/json"}), 422, "body")
+            body = _assert_error(
+                c.post("/v1/predict", content=content, headers={"Content-Type": "application/json"}), 422, "body"
+            )
             assert reason in body["error"], body
         _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc, "surprise": 1}), 422, "surprise")
         far = {**scenario_doc, "drivable_areas": [{"id": 1, "points": [[0, 0], [1e308, 0], [0, 5]]}]}
@@ -213,8 +256,10 @@ def test_limits_and_bad_input_name_the_field(tiny_predictor, scenario_doc):
 
 
 def test_a_request_that_outlives_its_timeout_gets_504(tiny_predictor, scenario_doc, av2_scenario):
-    tensors = [{"name": k, "shape": list(v.shape), "datatype": "BOOL" if v.dtype == bool else "FP32", "data": v.ravel().tolist()}
-               for k, v in pack_batches(cut_window(av2_scenario, AV1))[0].graph_inputs().items()]
+    tensors = [
+        {"name": k, "shape": list(v.shape), "datatype": "BOOL" if v.dtype == bool else "FP32", "data": v.ravel().tolist()}
+        for k, v in pack_batches(cut_window(av2_scenario, AV1))[0].graph_inputs().items()
+    ]
     with _client(tiny_predictor, request_timeout_s=1e-4) as c:
         _assert_error(c.post("/v1/predict", json={"scenario": scenario_doc}), 504)
         _assert_error(c.post("/v2/models/macformer-tiny/infer", json={"inputs": tensors}), 504)  # one admission path
@@ -235,15 +280,21 @@ def test_open_inference_protocol_v2(client, tiny_predictor, av2_scenario):
     meta = client.get("/v2/models/macformer-tiny").json()
     assert meta["platform"] == "onnxruntime_onnx"
     assert {t["name"]: (t["datatype"], t["shape"]) for t in meta["inputs"]} == {
-        "agent_history": ("FP32", [32, 20, 5]), "agent_valid": ("BOOL", [32, 20]),
-        "lane_points": ("FP32", [512, 31, 15]), "lane_valid": ("BOOL", [512, 31]), "target_mask": ("BOOL", [32])}
+        "agent_history": ("FP32", [32, 20, 5]),
+        "agent_valid": ("BOOL", [32, 20]),
+        "lane_points": ("FP32", [512, 31, 15]),
+        "lane_valid": ("BOOL", [512, 31]),
+        "target_mask": ("BOOL", [32]),
+    }
     assert {t["name"]: t["shape"] for t in meta["outputs"]} == {"trajectories": [32, 6, 30, 2], "probabilities": [32, 6]}
     assert client.get("/v2/models/macformer-tiny/ready").json()["ready"] is True
     _assert_error(client.get("/v2/models/other"), 404, "model_name")
 
     batch = pack_batches(cut_window(av2_scenario, AV1))[0]
-    tensors = [{"name": k, "shape": list(v.shape), "datatype": "BOOL" if v.dtype == bool else "FP32", "data": v.ravel().tolist()}
-               for k, v in batch.graph_inputs().items()]
+    tensors = [
+        {"name": k, "shape": list(v.shape), "datatype": "BOOL" if v.dtype == bool else "FP32", "data": v.ravel().tolist()}
+        for k, v in batch.graph_inputs().items()
+    ]
     response = client.post("/v2/models/macformer-tiny/infer", json={"id": "r1", "inputs": tensors})
     assert response.status_code == 200, response.text
     body = response.json()
@@ -262,7 +313,9 @@ def test_open_inference_protocol_v2(client, tiny_predictor, av2_scenario):
     _assert_error(client.post("/v2/models/macformer-tiny/infer", json={"inputs": tensors, "outputs": [{"name": "x"}]}), 400)
     named = client.post("/v2/models/macformer-tiny/infer", json={"model_name": "macformer-tiny", "inputs": tensors})
     assert named.status_code == 200, named.text  # the KServe SDK names the model in the body too
-    _assert_error(client.post("/v2/models/macformer-tiny/infer", json={"model_name": "other", "inputs": tensors}), 400, "model_name")
+    _assert_error(
+        client.post("/v2/models/macformer-tiny/infer", json={"model_name": "other", "inputs": tensors}), 400, "model_name"
+    )
 
 
 def test_metrics_count_requests_and_batches(client, scenario_doc):
@@ -297,7 +350,7 @@ def test_admission_counts_work_and_retry_after_follows_the_backlog(av2_scenario)
     import asyncio
     import threading
 
-    from macformer.server.batching import Batcher, QueueFull
+    from macformer.server.batcher import Batcher, QueueFull
     from macformer.server.metrics import Metrics
 
     release = threading.Event()
@@ -339,7 +392,7 @@ def test_a_request_whose_client_is_gone_is_dropped_before_its_graph_call(av2_sce
     import asyncio
     import threading
 
-    from macformer.server.batching import Batcher
+    from macformer.server.batcher import Batcher
     from macformer.server.maps import MapCache
     from macformer.server.metrics import Metrics
     from macformer.server.service import ApiError, Service

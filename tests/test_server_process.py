@@ -22,11 +22,12 @@ import pytest
 httpx = pytest.importorskip("httpx")
 pytest.importorskip("uvicorn")
 
-from conftest import REPO  # noqa: E402
-from macformer.benchmarks.serving import burst, free_port, serve, small_scenes, start_server, stop  # noqa: E402
 from macformer.benchmarks.service_load import metric  # noqa: E402
+from macformer.benchmarks.serving import burst, free_port, serve, small_scenes, start_server, stop  # noqa: E402
 from macformer.data import scenario_to_dict  # noqa: E402
 from macformer.data.json_format import parse_scenario  # noqa: E402
+
+from conftest import REPO  # noqa: E402
 
 TEMPLATES = 8
 
@@ -50,7 +51,7 @@ def _burst(port: int, bodies: list[dict], concurrency: int, path: str = "/v1/pre
 def _packed(scene: dict) -> dict:
     """The graph inputs of a scene's first call, as an OIP v2 client would send them."""
     from macformer.data import AV1, cut_window
-    from macformer.runtime.batching import pack_batches
+    from macformer.runtime.packing import pack_batches
 
     return pack_batches(cut_window(parse_scenario(scene), AV1))[0].graph_inputs()
 
@@ -90,8 +91,10 @@ def test_overload_gets_503_with_retry_after_not_a_hang(tiny_onnx, templates):
         responses = _burst(port, [{"scenario": scenes[k % TEMPLATES]} for k in range(40)], concurrency=40)
         elapsed = time.time() - started
         # OIP v2 infer takes the same bounded queue (it used to run every request at once)
-        tensors = [{"name": k, "shape": list(v.shape), "datatype": "BOOL" if v.dtype == bool else "FP32", "data": v.ravel().tolist()}
-                   for k, v in _packed(scenes[0]).items()]
+        tensors = [
+            {"name": k, "shape": list(v.shape), "datatype": "BOOL" if v.dtype == bool else "FP32", "data": v.ravel().tolist()}
+            for k, v in _packed(scenes[0]).items()
+        ]
         raw = _burst(port, [{"inputs": tensors}] * 40, concurrency=40, path="/v2/models/macformer-tiny/infer")
         assert httpx.get(f"http://127.0.0.1:{port}/v2/health/ready").status_code == 200
     finally:
@@ -117,6 +120,7 @@ def test_a_client_that_hangs_up_costs_no_graph_call():
     port = free_port()
     server = _serve(bundled_model(), port)
     try:
+
         async def run():
             async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=120) as client:
                 busy = asyncio.create_task(client.post("/v1/predict", content=body, headers={"Content-Type": "application/json"}))
@@ -139,13 +143,17 @@ def test_the_load_and_fault_benchmark_loses_no_accepted_request(tiny_onnx):
     and SIGTERM, every request the server accepted got an answer, and the server exited cleanly."""
     from macformer.benchmarks import service_load
     from macformer.data import AV1, cut_window, read_scenario, scenario_to_dict
-    from macformer.runtime.batching import pack_batches
+    from macformer.runtime.packing import pack_batches
 
     scenario = read_scenario(service_load.DENSE)
     dense = {"scenario": scenario_to_dict(scenario)}
     inputs = pack_batches(cut_window(scenario, AV1))[0].graph_inputs()
     burst = asyncio.run(service_load.burst_phase(tiny_onnx, 1, dense, 1))
-    assert sum(burst["answers"].values()) == burst["requests"] and set(burst["answers"]) <= {"predict 200", "predict 503", "predict 504"}
+    assert sum(burst["answers"].values()) == burst["requests"] and set(burst["answers"]) <= {
+        "predict 200",
+        "predict 503",
+        "predict 504",
+    }
     disconnect = asyncio.run(service_load.disconnect_phase(tiny_onnx, 1, dense, 1))
     assert disconnect["after"]["answers"] == {"predict after 200": 1}
     assert disconnect["graph_calls_run_for_them"] <= disconnect["graph_calls_they_would_have_run"]
@@ -163,9 +171,14 @@ def test_the_dockerfile_install_serves_the_bundled_model_without_torch(tmp_path,
     """What the Dockerfile does, in a fresh virtualenv: the pinned dependency layer, then the code
     without dependencies, `pip check`, and `macformer serve` configured by MACFORMER_* variables only."""
     dockerfile = (REPO / "Dockerfile").read_text()
-    steps = ["RUN pip install --no-cache-dir -r requirements/serve.txt", "COPY macformer macformer",
-             "RUN pip install --no-cache-dir --no-deps . && pip check"]
-    assert [dockerfile.index(step) for step in steps] == sorted(dockerfile.index(step) for step in steps), "dependencies before code"
+    steps = [
+        "RUN pip install --no-cache-dir -r requirements/serve.txt",
+        "COPY macformer macformer",
+        "RUN pip install --no-cache-dir --no-deps . && pip check",
+    ]
+    assert [dockerfile.index(step) for step in steps] == sorted(dockerfile.index(step) for step in steps), (
+        "dependencies before code"
+    )
     assert "MACFORMER_HOST=0.0.0.0" in dockerfile and 'CMD ["macformer", "serve"]' in dockerfile  # the host stays a setting
     assert "${MACFORMER_PORT:-8000}" in dockerfile.split("HEALTHCHECK")[1]  # the health check follows the port
     venv = tmp_path / "venv"
@@ -176,13 +189,20 @@ def test_the_dockerfile_install_serves_the_bundled_model_without_torch(tmp_path,
     subprocess.run(pip + ["--no-deps", str(REPO)], check=True, cwd=tmp_path)
     check = subprocess.run([python, "-m", "pip", "check"], capture_output=True, text=True)
     assert check.returncode == 0, f"requirements/serve.txt misses a dependency: {check.stdout}"
-    assert subprocess.run([python, "-c", "import torch"], capture_output=True).returncode != 0, "the serve install must not bring torch"
+    assert subprocess.run([python, "-c", "import torch"], capture_output=True).returncode != 0, (
+        "the serve install must not bring torch"
+    )
     port = free_port()
-    server = start_server([str(venv / "bin" / "macformer"), "serve", "--log-level", "warning"],
-                          {"MACFORMER_HOST": "127.0.0.1", "MACFORMER_PORT": str(port)}, port)
+    server = start_server(
+        [str(venv / "bin" / "macformer"), "serve", "--log-level", "warning"],
+        {"MACFORMER_HOST": "127.0.0.1", "MACFORMER_PORT": str(port)},
+        port,
+    )
     try:
         model = httpx.get(f"http://127.0.0.1:{port}/v1/model").json()
-        response = httpx.post(f"http://127.0.0.1:{port}/v1/predict", json={"scenario": scenario_to_dict(av2_scenario)}, timeout=120)
+        response = httpx.post(
+            f"http://127.0.0.1:{port}/v1/predict", json={"scenario": scenario_to_dict(av2_scenario)}, timeout=120
+        )
     finally:
         stop(server)
     assert model["name"] == "macformer-s-av1"
@@ -202,15 +222,55 @@ def test_the_docker_image_builds_where_a_daemon_runs():
             pytest.skip(f"the base image {base} cannot be pulled here: {pulled.stderr.strip().splitlines()[-1][:200]}")
     build = subprocess.run([docker, "build", "-t", "macformer-test", str(REPO)], capture_output=True, text=True, timeout=1800)
     assert build.returncode == 0, build.stderr[-3000:]
-    container = subprocess.run([docker, "run", "-d", "--rm", "macformer-test"], capture_output=True, text=True, check=True).stdout.strip()
+    container = subprocess.run(
+        [docker, "run", "-d", "--rm", "macformer-test"], capture_output=True, text=True, check=True
+    ).stdout.strip()
     try:
         deadline = time.time() + 120
         while time.time() < deadline:
-            health = subprocess.run([docker, "inspect", "-f", "{{.State.Health.Status}}", container], capture_output=True,
-                                    text=True).stdout.strip()
+            health = subprocess.run(
+                [docker, "inspect", "-f", "{{.State.Health.Status}}", container], capture_output=True, text=True
+            ).stdout.strip()
             if health in ("healthy", "unhealthy"):
                 break
             time.sleep(2)
         assert health == "healthy", health
     finally:
         subprocess.run([docker, "rm", "-f", container], capture_output=True)
+
+
+def _docker_context(root) -> list[str]:
+    """The files Docker sends as the build context under `root`'s .dockerignore: its patterns in order, the last
+        that matches a path deciding (`!` lets a path back in), `*` within one folder, `**` across folders (Docker's
+    rules, as its documentation gives them)."""
+
+    def pattern(line: str) -> re.Pattern:
+        parts = re.split(r"(\*\*/|\*\*|\*|\?)", line.strip("/"))
+        wildcards = {"**/": "(.*/)?", "**": ".*", "*": "[^/]*", "?": "[^/]"}  # **/ is zero or more folders
+        text = "".join(wildcards.get(part, re.escape(part)) for part in parts)
+        return re.compile(text + "(/.*)?")  # a folder's pattern covers what is inside it
+
+    rules = [
+        (line.startswith("!"), pattern(line.lstrip("!")))
+        for line in (root / ".dockerignore").read_text().splitlines()
+        if line.strip() and not line.startswith("#")
+    ]
+    context = []
+    for path in sorted(p for p in root.rglob("*") if p.is_file() and ".git" not in p.parts and ".venv" not in p.parts):
+        name, kept = path.relative_to(root).as_posix(), True
+        for keep, rule in rules:
+            if rule.fullmatch(name):
+                kept = keep
+        if kept:
+            context.append(name)
+    return context
+
+
+def test_the_docker_build_context_holds_the_package_and_the_onnx_model_only():
+    context = _docker_context(REPO)
+    assert "runtime/models/macformer-s-av1.onnx" in context and "server/app.py" in context
+    assert not [name for name in context if name.endswith(".pt")], "checkpoints in the image"
+    assert not [name for name in context if name.startswith(("benchmarks/results/", "tests/", "docs/", "examples/"))]
+    tracked_code = subprocess.run(["git", "ls-files", "*.py"], cwd=REPO, capture_output=True, text=True, check=True)
+    package = [n for n in tracked_code.stdout.split() if not n.startswith(("tests/", "examples/")) and (REPO / n).exists()]
+    assert set(package) <= set(context), "the image lacks package code"

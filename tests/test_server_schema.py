@@ -21,16 +21,30 @@ VALID_SCENE = "generated-valid-scene"
 # Cross-field rules (track columns of equal length, lane references) are not expressible in
 # JSON Schema, so schema-valid requests may be rejected with 422: positive_data_acceptance
 # does not apply. Everything about the responses does.
-CHECKS = [schemathesis.checks.not_a_server_error, schemathesis.checks.status_code_conformance,
-          schemathesis.checks.content_type_conformance, schemathesis.checks.response_schema_conformance,
-          schemathesis.checks.response_headers_conformance]
+CHECKS = [
+    schemathesis.checks.not_a_server_error,
+    schemathesis.checks.status_code_conformance,
+    schemathesis.checks.content_type_conformance,
+    schemathesis.checks.response_schema_conformance,
+    schemathesis.checks.response_headers_conformance,
+]
 
 
 @pytest.fixture(scope="module")
 def app(tiny_predictor):
     # Small limits keep generated scenes cheap; the lifespan runs once, for the whole module.
-    app = create_app(Settings(max_agents=8, max_lanes=8, max_lane_points=64, max_lane_km=20, max_timesteps=60, max_targets=8,
-                              max_body_bytes=256 * 1024), predictor=tiny_predictor)
+    app = create_app(
+        Settings(
+            max_agents=8,
+            max_lanes=8,
+            max_lane_points=64,
+            max_lane_km=20,
+            max_timesteps=60,
+            max_targets=8,
+            max_body_bytes=256 * 1024,
+        ),
+        predictor=tiny_predictor,
+    )
     with TestClient(app):
         yield app
 
@@ -48,12 +62,35 @@ def valid_scenarios(draw):
         timesteps = sorted(timesteps | {observed - 1} if i == 0 else timesteps)  # someone is seen at the prediction time
         n = len(timesteps)
         column = lambda values: draw(st.lists(values, min_size=n, max_size=n))  # noqa: E731
-        tracks.append({"id": f"t{i}", "timesteps": timesteps, "x": [anchor[0] + v for v in column(near)],
-                       "y": [anchor[1] + v for v in column(near)], "heading": column(st.floats(-7, 7)),
-                       "vx": column(st.floats(-1e3, 1e3)), "vy": column(st.floats(-1e3, 1e3))})
-    lanes = [{"id": j, "centerline": [[anchor[0] + dx, anchor[1] + dy] for dx, dy in draw(st.lists(st.tuples(near, near), min_size=2, max_size=10))]}
-             for j in range(draw(st.integers(0, 3)))]
-    return {"scenario": {"scenario_id": VALID_SCENE, "num_timesteps": steps, "num_observed": observed, "tracks": tracks, "lanes": lanes}}
+        tracks.append(
+            {
+                "id": f"t{i}",
+                "timesteps": timesteps,
+                "x": [anchor[0] + v for v in column(near)],
+                "y": [anchor[1] + v for v in column(near)],
+                "heading": column(st.floats(-7, 7)),
+                "vx": column(st.floats(-1e3, 1e3)),
+                "vy": column(st.floats(-1e3, 1e3)),
+            }
+        )
+    lanes = [
+        {
+            "id": j,
+            "centerline": [
+                [anchor[0] + dx, anchor[1] + dy] for dx, dy in draw(st.lists(st.tuples(near, near), min_size=2, max_size=10))
+            ],
+        }
+        for j in range(draw(st.integers(0, 3)))
+    ]
+    return {
+        "scenario": {
+            "scenario_id": VALID_SCENE,
+            "num_timesteps": steps,
+            "num_observed": observed,
+            "tracks": tracks,
+            "lanes": lanes,
+        }
+    }
 
 
 def _with_body(pair):
@@ -83,13 +120,21 @@ def test_no_server_errors_and_responses_match_the_schema(app):
             strategy = st.tuples(strategy, st.booleans()).map(lambda pair: _with_model_name(pair, model_name))
 
         @given(case=strategy)
-        @settings(max_examples=EXAMPLES_PER_OPERATION * (3 if operation.path == "/v1/predict" else 1), deadline=None, suppress_health_check=list(HealthCheck), derandomize=True,
-                  database=None)
+        @settings(
+            max_examples=EXAMPLES_PER_OPERATION * (3 if operation.path == "/v1/predict" else 1),
+            deadline=None,
+            suppress_health_check=list(HealthCheck),
+            derandomize=True,
+            database=None,
+        )
         def check(case):
             response = case.call_and_validate(checks=CHECKS)
             assert response.status_code < 500 or response.status_code == 503, (case.method, case.path, response.text)
-            if isinstance(case.body, dict) and isinstance(case.body.get("scenario"), dict) \
-                    and case.body["scenario"].get("scenario_id") == VALID_SCENE:
+            if (
+                isinstance(case.body, dict)
+                and isinstance(case.body.get("scenario"), dict)
+                and case.body["scenario"].get("scenario_id") == VALID_SCENE
+            ):
                 assert response.status_code == 200, response.text  # a valid scene always gets its prediction
             calls.append((operation.path, response.status_code))
 

@@ -7,8 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import AV2_FIXTURE, NGSIM_VAL, REPO
 from macformer.runtime.predictor import BUNDLED_MODEL, Predictor
+
+from conftest import AV2_FIXTURE, NGSIM_VAL, REPO
 
 CHECKPOINT = REPO / "model" / "checkpoints" / "macformer-s-av1.pt"
 
@@ -36,7 +37,7 @@ def test_cpu_predictor_without_the_skip_layer_norm_fusion_gives_the_same_answers
     import onnxruntime as ort
 
     from macformer.data import cut_window, read_scenario
-    from macformer.runtime.batching import pack_batches
+    from macformer.runtime.packing import pack_batches
     from macformer.runtime.predictor import CPU_DISABLED_OPTIMIZERS
 
     predictor = Predictor(threads=2, warmup=0)
@@ -50,8 +51,8 @@ def test_cpu_predictor_without_the_skip_layer_norm_fusion_gives_the_same_answers
 def test_bundled_onnx_is_the_export_of_the_bundled_checkpoint():
     import onnx
 
-    from macformer.runtime.predictor import weights_sha256
     from macformer.model.checkpoint import load_model
+    from macformer.runtime.predictor import weights_sha256
 
     model, _ = load_model(CHECKPOINT)  # a network or a mixture of them
     names = {t.name: onnx.numpy_helper.to_array(t) for t in onnx.load(str(BUNDLED_MODEL)).graph.initializer}
@@ -73,11 +74,23 @@ def test_the_bundled_onnx_gives_the_bundled_checkpoints_answers_on_real_scenes()
     assert report.max_difference["trajectories"] <= 1e-4 and len(report.checks) == 6
 
 
-def test_eval_without_model_uses_the_shipped_model(tmp_path):
+def test_the_published_accuracy_is_the_shipped_models(tmp_path):
+    """`macformer eval` without --model evaluates the shipped model; on Lankershim's focal agents it gives the
+    figures of benchmarks/results/accuracy.json, from which the tables of the README and the model card are
+    written (tests/test_docs_tables.py holds the tables to that file)."""
     out = tmp_path / "eval.json"
-    result = subprocess.run([sys.executable, "-m", "macformer", "eval", str(NGSIM_VAL), "--json", str(out)],
-                            capture_output=True, text=True, timeout=600)
+    result = subprocess.run(
+        [sys.executable, "-m", "macformer", "eval", str(NGSIM_VAL), "--json", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert result.returncode == 0, result.stderr
     results = json.loads(out.read_text())["results"]
-    assert "macformer:macformer-s-av1.pt" in results and results["macformer:macformer-s-av1.pt"]["agents"] == 36
+    assert "macformer-s-av1" in results and results["macformer-s-av1"]["agents"] == 36
     assert {"baseline:cv", "baseline:cv6", "baseline:lane"} <= set(results)
+    published = json.loads((REPO / "benchmarks" / "results" / "accuracy.json").read_text())
+    row = published["sets"]["NGSIM Lankershim val (real), focal agents"]["results"]
+    for name in ("macformer-s-av1", "baseline:cv", "baseline:cv6", "baseline:lane"):
+        for metric in ("minFDE6", "minFDE1", "MR6", "minADE6"):
+            assert results[name][metric] == pytest.approx(row[name][metric], abs=1e-6), (name, metric)

@@ -13,14 +13,14 @@ import pytest
 
 pytest.importorskip("sumo", reason="the sim extra (eclipse-sumo) is not installed")
 
-from macformer.benchmarks.realism import agent_statistics, centerline_segments, distance_to_segments, summarize  # noqa: E402
 from macformer.data import AV1, iter_scenario_dirs, read_scenario  # noqa: E402
 from macformer.sim.convert import front_to_centre, lane_map_from_net, tracks_from_fcd, yaw_from_sumo_angle  # noqa: E402
 from macformer.sim.generate import generate  # noqa: E402
-from macformer.sim.network import (GREEN_STRETCH, SPEED_LIMIT_MPS, NetworkSpec, _randomise_tls_plans, build_network,  # noqa: E402
-                                   random_spec)
-from macformer.sim.windows import FOCAL_TYPES, FREEWAY_WARMUP_S  # noqa: E402
+from macformer.sim.network import GREEN_STRETCH, SPEED_LIMIT_MPS, NetworkSpec, _randomise_tls_plans, build_network, random_spec  # noqa: E402
+from macformer.sim.statistics import agent_statistics, centerline_segments, distance_to_segments, summarize  # noqa: E402
 from macformer.sim.traffic import random_traffic, simulate  # noqa: E402
+from macformer.sim.windows import FOCAL_TYPES, FREEWAY_WARMUP_S  # noqa: E402
+
 from synthetic import realism_statistics  # noqa: E402
 
 
@@ -141,8 +141,11 @@ def test_freeway_simulations_give_dense_traffic_windows_after_their_longer_warm_
 
 
 def test_cruising_share_by_speed_band():
-    stats = realism_statistics(4, speed_mps=[0.0, 9.0, 10.0, 12.0],  # one standing, two at 8-11 m/s, one at 11-14
-                               speed_change_mps=[0.0, 0.5, 3.0, 0.2])  # of the two at 8-11, one keeps its speed
+    stats = realism_statistics(
+        4,
+        speed_mps=[0.0, 9.0, 10.0, 12.0],  # one standing, two at 8-11 m/s, one at 11-14
+        speed_change_mps=[0.0, 0.5, 3.0, 0.2],
+    )  # of the two at 8-11, one keeps its speed
     cruising = summarize(stats)["cruising_share_by_speed"]
     assert cruising == {"2-5": None, "5-8": None, "8-11": 0.5, "11-14": 1.0, "14-inf": None}
 
@@ -156,8 +159,9 @@ def test_fast_share_counts_moving_vehicles_only():
 
 def digest(root: Path) -> dict[str, str]:
     """Each file under root, by relative path, to its SHA-256."""
-    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()
+    }
 
 
 def test_same_seed_gives_byte_identical_files_whatever_the_workers(dataset, tmp_path):
@@ -232,8 +236,12 @@ def test_an_internal_sumo_error_mid_run_counts_as_a_crash(simulation, tmp_path, 
 def test_traffic_light_plans_stretch_green_phases_only(tmp_path):
     tll = tmp_path / "plain.tll.xml"
     phases = [("GGrr", 31.0), ("yyrr", 3.0), ("rrGG", 31.0), ("rryy", 3.0), ("rrrr", 2.0)]
-    logics = "".join(f'<tlLogic id="{name}" type="static" programID="0" offset="0">'
-                     + "".join(f'<phase duration="{d}" state="{state}"/>' for state, d in phases) + "</tlLogic>" for name in "ab")
+    logics = "".join(
+        f'<tlLogic id="{name}" type="static" programID="0" offset="0">'
+        + "".join(f'<phase duration="{d}" state="{state}"/>' for state, d in phases)
+        + "</tlLogic>"
+        for name in "ab"
+    )
     tll.write_text(f"<tlLogics>{logics}</tlLogics>")
     _randomise_tls_plans(tll, np.random.default_rng(3))
     for logic in ET.parse(tll).getroot().iter("tlLogic"):
@@ -307,9 +315,29 @@ def test_lane_map_of_a_network(simulation):
 def test_generate_command(tmp_path):
     summary_file = tmp_path / "summary.json"
     result = subprocess.run(
-        [sys.executable, "-m", "macformer", "generate", "--out", str(tmp_path / "d"), "--scenarios", "3", "--seed", "6",
-         "--workers", "1", "--freeway-share", "0", "--windows-per-simulation", "2", "--summary", str(summary_file)],
-        capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "macformer",
+            "generate",
+            "--out",
+            str(tmp_path / "d"),
+            "--scenarios",
+            "3",
+            "--seed",
+            "6",
+            "--workers",
+            "1",
+            "--freeway-share",
+            "0",
+            "--windows-per-simulation",
+            "2",
+            "--summary",
+            str(summary_file),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert result.returncode == 0, result.stderr
     assert "wrote 3 av1 scenarios from 2 simulations" in result.stdout
@@ -322,7 +350,9 @@ def test_generate_command(tmp_path):
 
 
 def test_generated_scenarios_load_with_the_official_av2_devkit(dataset):
-    serialization = pytest.importorskip("av2.datasets.motion_forecasting.scenario_serialization", reason="av2 devkit not installed")
+    serialization = pytest.importorskip(
+        "av2.datasets.motion_forecasting.scenario_serialization", reason="av2 devkit not installed"
+    )
     map_api = pytest.importorskip("av2.map.map_api", reason="av2 devkit map API not installed")
     out, _ = dataset
     for folder in list(iter_scenario_dirs(out))[:3]:

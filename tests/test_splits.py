@@ -2,9 +2,10 @@
 
 import pytest
 
-from conftest import NGSIM_TRAIN, NGSIM_VAL
 from macformer.data.splits import in_split, select
 from macformer.evaluation.runner import scenario_paths
+
+from conftest import NGSIM_TRAIN, NGSIM_VAL
 
 
 def test_us101_heldout_holds_whole_recordings():

@@ -10,23 +10,56 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import NGSIM_TRAIN, NGSIM_VAL
-from macformer.model import dataset
 from macformer.data import cut_window, get_protocol, load_scenario
 from macformer.evaluation.metrics import heading_change, turning
 from macformer.evaluation.runner import evaluation_targets
-from macformer.model.dataset import (Augmentation, SampleSet, bow_junction_lanes, build_cache, collate, repeat_turns, repeated_indices,
-                                     samples_of_scenario, turning_targets)
-from macformer.runtime.contract import POINT_ATTRIBUTE_INDEX
-from macformer.runtime.geometry import latest_observed_step
-from macformer.model.checkpoint import load_checkpoint, load_model, release_checkpoint, save_mixture
-from macformer.model.train import CALIBRATION_STEPS, Trainer, build_parser, model_config
+from macformer.model import dataset
 from macformer.model import train as train_module
+from macformer.model.checkpoint import load_checkpoint, load_model, release_checkpoint, save_mixture
+from macformer.model.dataset import (
+    Augmentation,
+    SampleSet,
+    bow_junction_lanes,
+    build_cache,
+    collate,
+    repeat_turns,
+    repeated_indices,
+    samples_of_scenario,
+    turning_targets,
+)
+from macformer.model.train import CALIBRATION_STEPS, Trainer, build_parser, model_config
 from macformer.model.train import main as train_main
+from macformer.runtime.contract import POINT_ATTRIBUTE_INDEX
+from macformer.runtime.reference_geometry import latest_observed_step
 
-COMMON = ["--data", str(NGSIM_TRAIN), "--val", str(NGSIM_VAL), "--targets", "scored", "--limit", "2", "--dim", "16",
-          "--batch-size", "4", "--log-every", "1", "--cache-workers", "1", "--warmup-steps", "1",
-          "--val-every", "1000", "--val-limit", "4"]
+from conftest import NGSIM_TRAIN, NGSIM_VAL
+
+COMMON = [
+    "--data",
+    str(NGSIM_TRAIN),
+    "--val",
+    str(NGSIM_VAL),
+    "--targets",
+    "scored",
+    "--limit",
+    "2",
+    "--dim",
+    "16",
+    "--batch-size",
+    "4",
+    "--log-every",
+    "1",
+    "--cache-workers",
+    "1",
+    "--warmup-steps",
+    "1",
+    "--val-every",
+    "1000",
+    "--val-limit",
+    "4",
+    "--recipe",
+    "paper",
+]
 
 
 @pytest.fixture(scope="module")
@@ -280,9 +313,24 @@ def test_ddp_with_two_processes_matches_one_process(cache, tmp_path):
     train_main(args + ["--out", str(tmp_path / "single")])
     env = dict(os.environ, OMP_NUM_THREADS="1")
     result = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533",
-         "-m", "macformer.model.train", *args, "--out", str(tmp_path / "ddp")],
-        capture_output=True, text=True, timeout=600, env=env,
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node",
+            "2",
+            "--master_port",
+            "29533",
+            "-m",
+            "macformer.model.train",
+            *args,
+            "--out",
+            str(tmp_path / "ddp"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
     )
     assert result.returncode == 0, result.stderr[-3000:]
     single = [r["total"] for r in _log(tmp_path / "single") if "total" in r]
@@ -303,29 +351,29 @@ def ranking_start(tmp_path_factory):
     args[args.index("--limit") + 1] = "4"
     args += ["--cache", str(root / "cache"), "--lr", "3e-3"]
     train_main(args + ["--out", str(root / "paper"), "--epochs", "1"])
-    train_main(args + ["--out", str(root / "deploy"), "--recipe", "deploy", "--init", str(root / "paper" / "last.pt"),
-                       "--epochs", "2"])
+    train_main(
+        args + ["--out", str(root / "deploy"), "--recipe", "deploy", "--init", str(root / "paper" / "last.pt"), "--epochs", "2"]
+    )
     return args, root
 
 
 def test_deploy_recipe_fine_tunes_a_paper_checkpoint_and_learns_to_rank(tmp_path, ranking_start):
-    """The shipped model's recipe (with the Euclidean regression loss and the top-1 term): from a paper-recipe checkpoint, the loss,
+    """The shipped model's recipe (with its Euclidean regression loss): from a paper-recipe checkpoint, the loss,
     the regression and the ranking cross-entropy fall on a repeated batch (four focal samples, batch 4)."""
     args, root = ranking_start
     paper, deploy = root / "paper", tmp_path / "deploy"
-    train_main(args + ["--out", str(deploy), "--recipe", "deploy", "--init", str(paper / "last.pt"), "--epochs", "30",
-                       "--regression-loss", "distance", "--top1-weight", "0.5"])
+    train_main(args + ["--out", str(deploy), "--recipe", "deploy", "--init", str(paper / "last.pt"), "--epochs", "30"])
     config = json.loads((deploy / "config.json").read_text())["model"]
     assert (config["anchor"], config["ranking_head"], config["losses"]) == ("kinematic", "mode_state", "balanced")
-    assert (config["regression_loss"], config["top1_weight"]) == ("distance", 0.5)
+    assert (config["regression_loss"], config["stay_mode"]) == ("distance", True)
     rows = [row for row in _log(deploy) if "total" in row]
-    assert {"regression", "top1", "attributes", "ranking", "couple", "capture"} <= set(rows[0])
-    for term in ("total", "regression", "top1", "ranking"):
+    assert {"regression", "attributes", "ranking", "couple", "capture"} <= set(rows[0])
+    for term in ("total", "regression", "ranking"):
         assert rows[-1][term] < rows[0][term], (term, [r[term] for r in rows])
 
 
 def test_trainable_ranking_head_changes_only_the_ranking(tmp_path, ranking_start):
-    """`--trainable ranking_head` (here with soft ranking targets) from a deploy checkpoint: the ranking
+    """`--trainable ranking_head` from a deploy checkpoint: the ranking
     loss falls, the ranking head's weights move and every other weight stays bit for bit what it was."""
     args, root = ranking_start
     deploy, ranking = root / "deploy", tmp_path / "ranking"
@@ -333,32 +381,34 @@ def test_trainable_ranking_head_changes_only_the_ranking(tmp_path, ranking_start
     with pytest.raises(SystemExit, match="--init"):
         train_main(args + ["--out", str(ranking), "--recipe", "deploy", "--trainable", "ranking_head", *unbuilt])
     with pytest.raises(SystemExit, match="balanced losses"):
-        train_main(args + ["--out", str(ranking), "--ranking-temperature", "1.0", *unbuilt])  # paper recipe: no ranking target
-    with pytest.raises(SystemExit, match="balanced losses"):
         train_main(args + ["--out", str(ranking), "--regression-loss", "distance", *unbuilt])  # paper recipe: a GMM
-    with pytest.raises(SystemExit, match="balanced losses"):
-        train_main(args + ["--out", str(ranking), "--top1-weight", "0.5", *unbuilt])
-    with pytest.raises(SystemExit, match="anchor is 'none'"):
-        train_main(args + ["--out", str(ranking), "--offset-deadzone", "0.1", *unbuilt])  # paper recipe: no anchor
     with pytest.raises(SystemExit, match="stay_mode keeps the kinematic anchors"):
         train_main(args + ["--out", str(ranking), "--stay-mode", *unbuilt])
     with pytest.raises(SystemExit, match="lane_turns snaps the kinematic anchors' turn modes"):
         train_main(args + ["--out", str(ranking), "--lane-turns", *unbuilt])
     assert not (tmp_path / "unbuilt").exists()
-    assert model_config(build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", "--recipe", "deploy",
-                                                   "--offset-deadzone", "0.1"])).offset_deadzone == 0.1
-    assert model_config(build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", "--recipe", "deploy",
-                                                   "--stay-mode"])).stay_mode
-    assert model_config(build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", "--recipe", "deploy",
-                                                   "--lane-turns"])).lane_turns
-    assert model_config(build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", "--recipe", "deploy",
-                                                   "--lane-turns", "--lane-changes"])).lane_changes
-    with pytest.raises(SystemExit, match="lane_changes moves the lane-following turn modes"):
-        model_config(build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", "--recipe", "deploy",
-                                                "--lane-changes"]))
-    train_main(args + ["--out", str(ranking), "--recipe", "deploy", "--init", str(deploy / "last.pt"), "--epochs", "20",
-                       "--trainable", "ranking_head", "--ranking-temperature", "1.0"])
-    assert json.loads((ranking / "config.json").read_text())["model"]["ranking_temperature"] == 1.0
+    assert model_config(build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o"])).stay_mode  # deploy
+    assert not model_config(build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", "--no-stay-mode"])).stay_mode
+    assert model_config(
+        build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", "--recipe", "deploy", "--lane-turns"])
+    ).lane_turns
+    with pytest.raises(SystemExit, match="junction_turns keeps the lane-following turn modes"):
+        model_config(build_parser().parse_args(["--data", "d", "--val", "v", "--out", "o", "--junction-turns"]))
+    train_main(
+        args
+        + [
+            "--out",
+            str(ranking),
+            "--recipe",
+            "deploy",
+            "--init",
+            str(deploy / "last.pt"),
+            "--epochs",
+            "20",
+            "--trainable",
+            "ranking_head",
+        ]
+    )
     rows = [row for row in _log(ranking) if "total" in row]
     assert rows[-1]["ranking"] < rows[0]["ranking"], [r["ranking"] for r in rows]
     before = torch.load(deploy / "last.pt", weights_only=True)["state_dict"]
@@ -388,8 +438,9 @@ def test_ranking_passes_train_the_head_on_inputs_computed_once(tmp_path, ranking
     first_pass = 2 * (len(SampleSet.load(root / "cache" / "train")) // 4)  # steps of --epochs 2 at batch size 4
     # The same LR schedule (6 epochs' steps) cut after the first pass: the uncached run and the cached one.
     train_main(ranking + ["--epochs", "6", "--max-steps", str(first_pass), "--out", str(tmp_path / "uncached")])
-    train_main(ranking + ["--epochs", "2", "--ranking-passes", "3", "--max-steps", str(first_pass),
-                          "--out", str(tmp_path / "cached")])
+    train_main(
+        ranking + ["--epochs", "2", "--ranking-passes", "3", "--max-steps", str(first_pass), "--out", str(tmp_path / "cached")]
+    )
     # Compared by what they rank, not weight by weight: Adam turns the float noise of gradients that are zero in
     # exact arithmetic (a bias shared by every mode's score, which the softmax ignores) into steps of the learning rate.
     samples = SampleSet.load(root / "cache" / "val")
@@ -417,8 +468,10 @@ def test_a_mixture_trains_its_pooled_ranking_alone_and_resumes_exactly(tmp_path,
     networks and their heads stay exactly as they were; a run stopped and resumed ends where an unbroken one does."""
     args, root = ranking_start
     other = tmp_path / "other"
-    train_main(args + ["--out", str(other), "--recipe", "deploy", "--init", str(root / "paper" / "last.pt"),
-                       "--epochs", "1", "--seed", "1"])
+    train_main(
+        args
+        + ["--out", str(other), "--recipe", "deploy", "--init", str(root / "paper" / "last.pt"), "--epochs", "1", "--seed", "1"]
+    )
     save_mixture([[root / "deploy" / "last.pt"], [other / "last.pt"]], tmp_path / "mixture.pt")
     pooled = args + ["--recipe", "deploy", "--init", str(tmp_path / "mixture.pt"), "--trainable", "ranking_head", "--epochs", "2"]
     with pytest.raises(SystemExit, match="is a mixture: only its pooled ranking trains"):

@@ -8,11 +8,12 @@ import pytest
 httpclient = pytest.importorskip("tritonclient.http")
 from tritonclient.utils import InferenceServerException  # noqa: E402
 
-from conftest import AV2_FIXTURE  # noqa: E402
 from macformer.benchmarks.serving import free_port, serve, stop  # noqa: E402
 from macformer.data import AV1, cut_window, read_scenario  # noqa: E402
-from macformer.runtime.batching import pack_batches  # noqa: E402
 from macformer.runtime.contract import input_specs  # noqa: E402
+from macformer.runtime.packing import pack_batches  # noqa: E402
+
+from conftest import AV2_FIXTURE  # noqa: E402
 
 DATATYPES = {"float32": "FP32", "bool": "BOOL"}
 
@@ -47,7 +48,8 @@ def test_health_and_metadata(triton):
     assert "binary_tensor_data" in triton.get_server_metadata()["extensions"]
     metadata = triton.get_model_metadata("macformer-tiny")
     assert [(t["name"], t["datatype"], t["shape"]) for t in metadata["inputs"]] == [
-        (s.name, DATATYPES[s.dtype], list(s.shape)) for s in input_specs(AV1)]
+        (s.name, DATATYPES[s.dtype], list(s.shape)) for s in input_specs(AV1)
+    ]
     assert [t["name"] for t in metadata["outputs"]] == ["trajectories", "probabilities"]
 
 

@@ -8,6 +8,9 @@ from macformer.data.json_format import json_schema, parse_scenario, read_json, s
 from macformer.data.protocol import AV1, AV2, PROTOCOLS, Protocol, cut_window, get_protocol
 from macformer.data.scenario import LaneMap, LaneSegment, Scenario, Tracks
 
+# A real NGSIM window shipped in the package (samples/PROVENANCE.md): what `macformer predict --sample` reads.
+SAMPLE_SCENARIO = Path(__file__).resolve().parent / "samples" / "ngsim-lankershim-1432.json"
+
 
 def load_scenario(path) -> Scenario:
     """A scenario from an AV2 folder (or its parquet file) or a JSON file, by what `path` is."""
@@ -22,6 +25,7 @@ __all__ = [
     "LaneSegment",
     "Protocol",
     "Scenario",
+    "SAMPLE_SCENARIO",
     "ScenarioError",
     "Tracks",
     "cut_window",

@@ -57,6 +57,11 @@ def scenario_files(path: str | Path) -> tuple[Path, Path]:
     parquets = [path] if path.suffix == ".parquet" else sorted(folder.glob("scenario_*.parquet"))
     maps = sorted(folder.glob("log_map_archive_*.json"))
     where = str(folder.resolve()) if str(folder) == "." else str(folder)  # name the folder, never "."
+    if not parquets and path.suffix != ".parquet":
+        inside = sorted(p.name for p in folder.iterdir() if p.is_dir() and any(p.glob("scenario_*.parquet")))
+        if inside:  # a dataset folder: name what it holds
+            shown = ", ".join(inside[:3]) + (f" and {len(inside) - 3} more" if len(inside) > 3 else "")
+            raise ScenarioError(where, f"is a dataset folder of {len(inside)} scenarios ({shown}); give one of them")
     if len(parquets) != 1:
         raise ScenarioError(where, f"expected one scenario_*.parquet, found {len(parquets)}")
     if len(maps) != 1:
@@ -175,7 +180,9 @@ def _read_tracks(parquet_path: Path) -> Scenario:
     unknown = ~np.isin(object_type_of_row, OBJECT_TYPES)
     if unknown.any():
         raise ScenarioError(
-            f"{source}: column 'object_type'", f"unknown object type {str(object_type_of_row[np.argmax(unknown)])!r} (row {np.argmax(unknown)}); expected one of {OBJECT_TYPES}"
+            f"{source}: column 'object_type'",
+            f"unknown object type {str(object_type_of_row[np.argmax(unknown)])!r} (row {np.argmax(unknown)}); "
+            f"expected one of {OBJECT_TYPES}",
         )
     for name, per_row in (("object_type", object_type_of_row), ("object_category", category_of_row)):
         changes = per_row[rows_by_track][1:] != per_row[rows_by_track][:-1]
@@ -198,7 +205,9 @@ def _read_tracks(parquet_path: Path) -> Scenario:
         focal_track_id=focal,
         city=str(_single_value(_column(table, "city", "string", source), "city", source)),
         map_id=int(_single_value(_column(table, "map_id", "integer", source), "map_id", source)) if "map_id" in has else 0,
-        slice_id=str(_single_value(_column(table, "slice_id", "string", source), "slice_id", source)) if "slice_id" in has else "",
+        slice_id=str(_single_value(_column(table, "slice_id", "string", source), "slice_id", source))
+        if "slice_id" in has
+        else "",
         start_timestamp_ns=float(_single_value(_column(table, "start_timestamp", "number", source), "start_timestamp", source)),
     )
 

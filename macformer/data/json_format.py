@@ -30,7 +30,9 @@ from macformer.data.scenario import (
 
 FORMAT = "macformer.scenario/1"
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False, strict=True)]  # a JSON number: not NaN or Infinity, not true/false or "1"
+FiniteFloat = Annotated[
+    float, Field(allow_inf_nan=False, strict=True)
+]  # a JSON number: not NaN or Infinity, not true/false or "1"
 Point = Annotated[list[FiniteFloat], Field(min_length=2, max_length=3, description="[x, y] or [x, y, z] in metres")]
 ObjectType = Literal[OBJECT_TYPES]  # type: ignore[valid-type]
 LaneType = Literal[LANE_TYPES]  # type: ignore[valid-type]
@@ -59,7 +61,7 @@ class TrackJSON(_Strict):
     vy: list[FiniteFloat]
 
     @model_validator(mode="after")
-    def _columns_agree(self) -> "TrackJSON":
+    def _columns_agree(self) -> TrackJSON:
         n = len(self.timesteps)
         for name in ("x", "y", "heading", "vx", "vy"):
             if len(getattr(self, name)) != n:
@@ -86,7 +88,7 @@ class LaneJSON(_Strict):
     right_mark_type: MarkType = "UNKNOWN"
 
     @model_validator(mode="after")
-    def _boundaries_usable(self) -> "LaneJSON":
+    def _boundaries_usable(self) -> LaneJSON:
         for name in ("left_boundary", "right_boundary"):
             if len(getattr(self, name)) == 1:
                 raise ValueError(f"{name} needs at least 2 points (or none)")
@@ -129,7 +131,7 @@ class LaneMapJSON(_Strict):
     pedestrian_crossings: list[CrossingJSON] = Field(default_factory=list)
 
     @model_validator(mode="after")
-    def _consistent(self) -> "LaneMapJSON":
+    def _consistent(self) -> LaneMapJSON:
         _check_lane_references(self.lanes)
         return self
 
@@ -152,7 +154,7 @@ class ScenarioJSON(_Strict):
     pedestrian_crossings: list[CrossingJSON] = Field(default_factory=list)
 
     @model_validator(mode="after")
-    def _consistent(self) -> "ScenarioJSON":
+    def _consistent(self) -> ScenarioJSON:
         if self.num_observed > self.num_timesteps:
             raise ValueError(f"num_observed ({self.num_observed}) exceeds num_timesteps ({self.num_timesteps})")
         track_ids = [track.id for track in self.tracks]

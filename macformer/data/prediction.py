@@ -18,6 +18,10 @@ class Prediction:
 def prediction_entries(predictions: dict[str, Prediction]) -> list[dict]:
     """The JSON form of predictions (CLI and HTTP API): one entry per track, in order."""
     return [
-        {"track_id": track_id, "probabilities": p.probabilities.round(6).tolist(), "trajectories": p.trajectories.round(3).tolist()}
+        {
+            "track_id": track_id,
+            "probabilities": p.probabilities.round(6).tolist(),
+            "trajectories": p.trajectories.round(3).tolist(),
+        }
         for track_id, p in predictions.items()
     ]

@@ -110,9 +110,7 @@ class LaneMap:
                 # Boundaries may be absent (empty); a centerline never.
                 least = 2 if name == "centerline" else 0
                 if points.ndim != 2 or points.shape[1] != 3 or points.shape[0] < least or points.shape[0] == 1:
-                    raise ScenarioError(
-                        f"{where}.{name}", f"needs at least 2 points of (x, y, z), got shape {points.shape}"
-                    )
+                    raise ScenarioError(f"{where}.{name}", f"needs at least 2 points of (x, y, z), got shape {points.shape}")
                 if not np.isfinite(points).all():
                     raise ScenarioError(f"{where}.{name}", "contains NaN or infinite coordinates")
             if lane.lane_type not in LANE_TYPES:
@@ -235,7 +233,7 @@ class Scenario:
         """[T] float64 seconds since the first step."""
         return np.arange(self.num_timesteps) * TIMESTEP_S
 
-    def validate(self, source: str | None = None) -> "Scenario":
+    def validate(self, source: str | None = None) -> Scenario:
         source = source or f"scenario {self.scenario_id}"
         self.tracks.validate(source)
         if not 0 < self.num_observed <= self.num_timesteps:

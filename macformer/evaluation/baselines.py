@@ -14,8 +14,8 @@ import numpy as np
 
 from macformer.data.prediction import Prediction
 from macformer.data.scenario import TIMESTEP_S, Scenario
-from macformer.runtime.geometry import latest_observed_step
 from macformer.runtime.lanes import resample_polylines
+from macformer.runtime.reference_geometry import latest_observed_step
 
 # Kinematic modes: (acceleration m/s^2, yaw-rate offset rad/s, use the observed yaw rate).
 KINEMATIC_MODES = (
@@ -134,7 +134,9 @@ class LaneFollowing:
         dense = self._dense_centerlines(lanes)
         out = {}
         for i, track_id in enumerate(targets):
-            lines = self._candidate_lines(window, lanes, dense, state.position[i], state.direction[i], state.speed[i] * state.times[i, -1])
+            lines = self._candidate_lines(
+                window, lanes, dense, state.position[i], state.direction[i], state.speed[i] * state.times[i, -1]
+            )
             out[track_id] = self._modes(lines, state, i, kinematic[i])
         return out
 

@@ -11,7 +11,7 @@ import dataclasses
 import numpy as np
 
 from macformer.data.scenario import Scenario
-from macformer.runtime.geometry import latest_observed_step
+from macformer.runtime.reference_geometry import latest_observed_step
 
 
 def corrupt_history(window: Scenario, drop: float, noise_m: float, rng: np.random.Generator) -> Scenario:

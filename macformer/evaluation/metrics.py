@@ -21,11 +21,10 @@ from __future__ import annotations
 
 import numpy as np
 
-MISS_THRESHOLD_M = 2.0
-STANDING_MPS = 0.5  # below this an agent counts as standing
-SPEED_BOUNDS_MPS = (STANDING_MPS, 3.0, 8.0)  # standing | creeping or starting | slow urban | fast
+from macformer.thresholds import MISS_THRESHOLD_M, STANDING_SPEED_MPS, TURN_DEG
+
+SPEED_BOUNDS_MPS = (STANDING_SPEED_MPS, 3.0, 8.0)  # standing | creeping or starting | slow urban | fast
 STARTS_M = 1.0  # a standing agent that covers this much by the horizon starts
-TURN_DEG = 30.0  # a moving agent whose heading changes by more by the horizon turns (sim/windows.py's threshold)
 
 
 def displacement_errors(trajectories: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -39,7 +38,9 @@ def displacement_errors(trajectories: np.ndarray, truth: np.ndarray, valid: np.n
     return ade, error[..., -1]
 
 
-def agent_metrics(trajectories: np.ndarray, probabilities: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> dict[str, np.ndarray]:
+def agent_metrics(
+    trajectories: np.ndarray, probabilities: np.ndarray, truth: np.ndarray, valid: np.ndarray
+) -> dict[str, np.ndarray]:
     """Per-agent metrics [N] for predictions [N, K, f, 2] with probabilities [N, K]."""
     ade, fde = displacement_errors(trajectories, truth, valid)
     rows = np.arange(len(fde))
@@ -65,8 +66,15 @@ def merge(chunks: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
 
 def summarise(per_agent: dict[str, np.ndarray], num_modes: int) -> dict[str, float]:
     """Means over agents, named with K (minADE6, ...), plus the agent count."""
-    names = {"minADE": f"minADE{num_modes}", "minFDE": f"minFDE{num_modes}", "MR": f"MR{num_modes}",
-             "brier-minFDE": f"brier-minFDE{num_modes}", "ADE1": "minADE1", "FDE1": "minFDE1", "top1-hit": "top1-hit"}
+    names = {
+        "minADE": f"minADE{num_modes}",
+        "minFDE": f"minFDE{num_modes}",
+        "MR": f"MR{num_modes}",
+        "brier-minFDE": f"brier-minFDE{num_modes}",
+        "ADE1": "minADE1",
+        "FDE1": "minFDE1",
+        "top1-hit": "top1-hit",
+    }
     count = len(per_agent["minFDE"])
     summary = {names[key]: float(np.mean(values)) if count else float("nan") for key, values in per_agent.items()}
     summary["agents"] = count
@@ -81,7 +89,7 @@ def heading_change(start: np.ndarray, end: np.ndarray) -> np.ndarray:
 
 def turning(speed: np.ndarray, turned: np.ndarray) -> np.ndarray:
     """[N] moving agents (speed in m/s) whose heading changes by more than TURN_DEG (`turned`, rad) by the horizon."""
-    return (speed >= STANDING_MPS) & (turned > np.radians(TURN_DEG))
+    return (speed >= STANDING_SPEED_MPS) & (turned > np.radians(TURN_DEG))
 
 
 def motion_groups(speed: np.ndarray, moved: np.ndarray, turned: np.ndarray) -> dict[str, np.ndarray]:
@@ -102,10 +110,15 @@ def motion_groups(speed: np.ndarray, moved: np.ndarray, turned: np.ndarray) -> d
     }
 
 
-def by_motion(per_predictor: dict[str, dict[str, np.ndarray]], speed: np.ndarray, moved: np.ndarray, turned: np.ndarray,
-              num_modes: int) -> dict[str, dict[str, dict]]:
+def by_motion(
+    per_predictor: dict[str, dict[str, np.ndarray]], speed: np.ndarray, moved: np.ndarray, turned: np.ndarray, num_modes: int
+) -> dict[str, dict[str, dict]]:
     """group -> predictor -> `summarise` of its per-agent metrics within the group, with the group's share of the agents."""
-    return {group: {name: summarise({key: values[mask] for key, values in metrics.items()}, num_modes)
-                    | {"share": float(mask.mean()) if len(mask) else float("nan")}
-                    for name, metrics in per_predictor.items()}
-            for group, mask in motion_groups(speed, moved, turned).items()}
+    return {
+        group: {
+            name: summarise({key: values[mask] for key, values in metrics.items()}, num_modes)
+            | {"share": float(mask.mean()) if len(mask) else float("nan")}
+            for name, metrics in per_predictor.items()
+        }
+        for group, mask in motion_groups(speed, moved, turned).items()
+    }

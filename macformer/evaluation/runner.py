@@ -17,7 +17,7 @@ from macformer.data.protocol import Protocol
 from macformer.data.scenario import FOCAL_CATEGORY, SCORED_CATEGORY, Scenario
 from macformer.evaluation.baselines import BASELINES
 from macformer.evaluation.metrics import agent_metrics, by_motion, heading_change, merge, summarise
-from macformer.runtime.geometry import latest_observed_step
+from macformer.runtime.reference_geometry import latest_observed_step
 
 TABLE_MODES = 6
 
@@ -34,9 +34,9 @@ def load_predictor(spec: str):
     if path.suffix == ".onnx":
         return OnnxPredictor(path)
     try:
-        from macformer.model.predictor import TorchPredictor
+        from macformer.model.torch_predictor import TorchPredictor
     except ImportError:
-        raise ScenarioError("--model", "a PyTorch checkpoint needs torch: pip install 'macformer[train]'") from None
+        raise ScenarioError("--model", "a PyTorch checkpoint needs torch: pip install -e '.[train]'") from None
     try:
         return TorchPredictor(path)
     except (ValueError, FileNotFoundError) as error:
@@ -85,8 +85,9 @@ def evaluation_targets(window, agents: str) -> list[str]:
     return [tracks.ids[i] for i in rows]
 
 
-def scenario_paths(roots: list[str | Path], limit: int | None = None, split: str | None = None,
-                   exclude_split: str | None = None) -> list[Path]:
+def scenario_paths(
+    roots: list[str | Path], limit: int | None = None, split: str | None = None, exclude_split: str | None = None
+) -> list[Path]:
     """Scenario folders (or .json files) under roots, optionally only those in `split` or not in `exclude_split`
     (macformer.data.splits), then the first `limit`."""
     paths = []
@@ -100,12 +101,21 @@ def scenario_paths(roots: list[str | Path], limit: int | None = None, split: str
         raise ScenarioError(", ".join(map(str, roots)), "holds no scenario")
     paths = splits.select(paths, split, exclude_split)
     if not paths:
-        raise ScenarioError(", ".join(map(str, roots)), f"holds no scenario with split={split!r}, exclude_split={exclude_split!r}")
+        raise ScenarioError(
+            ", ".join(map(str, roots)), f"holds no scenario with split={split!r}, exclude_split={exclude_split!r}"
+        )
     return paths[:limit] if limit else paths
 
 
-def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: str = "focal", progress: bool = True,
-             corrupt: Callable[[Scenario, int], Scenario] | None = None, motion_groups: bool = False) -> dict:
+def evaluate(
+    predictors: list,
+    paths: list[Path],
+    protocol: Protocol,
+    agents: str = "focal",
+    progress: bool = True,
+    corrupt: Callable[[Scenario, int], Scenario] | None = None,
+    motion_groups: bool = False,
+) -> dict:
     """Every predictor on every window; `corrupt(window, index)` degrades the history first (robustness);
     `motion_groups` adds the same table within each group of `metrics.motion_groups` (report["by_motion"])."""
     per_agent = {p.name: [] for p in predictors}
@@ -139,17 +149,30 @@ def evaluate(predictors: list, paths: list[Path], protocol: Protocol, agents: st
             per_agent[predictor.name].append(agent_metrics(trajectories, probabilities, truth, valid))
     if not scored:
         where = str(paths[0].parent) if paths else "the data"
-        raise ScenarioError(where, f"none of its {len(paths)} scenario(s) has a {agents} agent observed in the history and at "
-                                   f"the last of the {protocol.future} future steps: there is nothing to score "
-                                   "(`macformer predict` works on scenes without a future)")
+        raise ScenarioError(
+            where,
+            f"none of its {len(paths)} scenario(s) has a {agents} agent observed in the history and at "
+            f"the last of the {protocol.future} future steps: there is nothing to score "
+            "(`macformer predict` works on scenes without a future)",
+        )
     metrics = {name: merge(chunks) for name, chunks in per_agent.items()}  # predictor -> per-agent metrics [N]
     results = {}
     for predictor in predictors:
         results[predictor.name] = summarise(metrics[predictor.name], TABLE_MODES) | {
-            "modes": predictor.num_modes, "seconds_per_scenario": seconds[predictor.name] / max(len(paths), 1)}
-    report = {"protocol": protocol.name, "agents": agents, "scenarios": len(paths), "results": results, "_predictions": predictions}
+            "modes": predictor.num_modes,
+            "seconds_per_scenario": seconds[predictor.name] / max(len(paths), 1),
+        }
+    report = {
+        "protocol": protocol.name,
+        "agents": agents,
+        "scenarios": len(paths),
+        "results": results,
+        "_predictions": predictions,
+    }
     if motion_groups:
-        report["by_motion"] = by_motion(metrics, np.concatenate(speeds), np.concatenate(moved), np.concatenate(turned), TABLE_MODES)
+        report["by_motion"] = by_motion(
+            metrics, np.concatenate(speeds), np.concatenate(moved), np.concatenate(turned), TABLE_MODES
+        )
     return report
 
 
@@ -159,8 +182,9 @@ def format_table(report: dict) -> str:
     header = "| model | " + " | ".join(columns) + " |"
     lines = [header, "|" + "---|" * (len(columns) + 1)]
     for name, row in report["results"].items():
-        cells = [str(row[c]) if c == "agents" else "-" if c == "top1-hit" and row["modes"] == 1 else f"{row[c]:.3f}"
-                 for c in columns]  # one mode is always its own best: no top-1 hit rate to speak of
+        cells = [
+            str(row[c]) if c == "agents" else "-" if c == "top1-hit" and row["modes"] == 1 else f"{row[c]:.3f}" for c in columns
+        ]  # one mode is always its own best: no top-1 hit rate to speak of
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -170,8 +194,10 @@ def format_motion_table(report: dict) -> str:
     k = TABLE_MODES
     groups = report["by_motion"]
     names = list(next(iter(groups.values())))
-    lines = ["| agents | share | count | " + " | ".join(f"{name} minFDE{k} / minFDE1" for name in names) + " |",
-             "|" + "---|" * (len(names) + 3)]
+    lines = [
+        "| agents | share | count | " + " | ".join(f"{name} minFDE{k} / minFDE1" for name in names) + " |",
+        "|" + "---|" * (len(names) + 3),
+    ]
     for group, rows in groups.items():
         first = rows[names[0]]
         cells = [f"{rows[name][f'minFDE{k}']:.3f} / {rows[name]['minFDE1']:.3f}" if first["agents"] else "-" for name in names]
@@ -182,7 +208,9 @@ def format_motion_table(report: dict) -> str:
 def write_submission(predictions: dict, path: str | Path) -> int:
     """Argoverse 2 challenge layout: one row per (scenario, track, mode) with
     scenario_id, track_id, probability, predicted_trajectory_x, predicted_trajectory_y."""
-    columns = {name: [] for name in ("scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y")}
+    columns = {
+        name: [] for name in ("scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y")
+    }
     for scenario_id, tracks in predictions.items():
         for track_id, prediction in tracks.items():
             for mode, probability in enumerate(prediction.probabilities):
@@ -191,7 +219,14 @@ def write_submission(predictions: dict, path: str | Path) -> int:
                 columns["probability"].append(float(probability))
                 columns["predicted_trajectory_x"].append(prediction.trajectories[mode, :, 0].tolist())
                 columns["predicted_trajectory_y"].append(prediction.trajectories[mode, :, 1].tolist())
-    schema = pa.schema([("scenario_id", pa.string()), ("track_id", pa.string()), ("probability", pa.float64()),
-                        ("predicted_trajectory_x", pa.list_(pa.float64())), ("predicted_trajectory_y", pa.list_(pa.float64()))])
+    schema = pa.schema(
+        [
+            ("scenario_id", pa.string()),
+            ("track_id", pa.string()),
+            ("probability", pa.float64()),
+            ("predicted_trajectory_x", pa.list_(pa.float64())),
+            ("predicted_trajectory_y", pa.list_(pa.float64())),
+        ]
+    )
     pq.write_table(pa.table(columns, schema=schema), path)
     return len(columns["scenario_id"])
