@@ -9,7 +9,7 @@ dense (an NGSIM val scene with 32 agents): the graph computes only occupied agen
 the segment slots its targets use, so the cost depends on the scene. Reports p50/p99, the
 FLOPs the graph does on that scene (matmuls, convolutions and attention, torch's
 FlopCounterMode), achieved GFLOP/s and
-their share of this machine's GEMM peak, measured in the same run (a large numpy and
+their share of the machine's GEMM peak, measured in the same run (a large numpy and
 onnxruntime MatMul). --ablation adds the paper's context-fusion ablation: bilateral
 query vs stack attention (parameters and latency ratio). Writes benchmarks/results/latency.json.
 """
@@ -141,7 +141,7 @@ def benchmark_checkpoint(name: str, protocol: str, workdir: Path, **changes) -> 
         return SHIPPED
     torch.manual_seed(0)
     path = workdir / f"{name}-{protocol}-{'-'.join(f'{k}={v}' for k, v in changes.items()) or 'base'}.pt"
-    save_checkpoint(path, MacFormer(preset(name, protocol=protocol, **changes)))
+    save_checkpoint(path, MacFormer(preset(name, "paper", protocol=protocol, **changes)))
     return path
 
 

@@ -53,6 +53,8 @@ def train_command(variant: str, args: argparse.Namespace, seed: int = 0) -> list
         str(shared_data_dir() / "ngsim" / "val"),
         "--out",
         str(run_dir(args.runs_dir, variant, seed)),
+        "--recipe",
+        "paper",
         "--preset",
         "S",
         "--protocol",

@@ -24,6 +24,13 @@ class HelpWithDefaults(argparse.HelpFormatter):
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="macformer train", description="train MacFormer with MTOS", formatter_class=HelpWithDefaults)
+    for add in (_add_model_options, _add_schedule_options, _add_data_options, _add_run_options, add_switches):
+        add(p)
+    return p
+
+
+def _add_model_options(p: argparse.ArgumentParser) -> None:
+    """Where the data and the run live, and which model is trained."""
     p.add_argument("--data", nargs="+", required=True, help="AV2 dataset folder(s) to train on")
     p.add_argument("--val", nargs="+", required=True, help="AV2 dataset folder(s) to validate on (focal agents)")
     p.add_argument("--out", required=True, help="run folder: checkpoints, log.jsonl, config")
@@ -38,6 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dim", type=int, default=None, help="override the preset's D (quick experiments and tests)")
     p.add_argument("--protocol", choices=("av1", "av2"), default="av1", help="av1: 2 s history, 3 s future; av2: 5 s, 6 s")
     p.add_argument("--targets", choices=("focal", "scored"), default="focal", help="training targets per scenario")
+
+
+def _add_schedule_options(p: argparse.ArgumentParser) -> None:
+    """The optimiser's schedule and where it runs."""
     p.add_argument("--epochs", type=float, default=10, help="may be fractional: the LR schedule spans exactly this much data")
     p.add_argument("--batch-size", type=int, default=32, help="global batch (split across DDP ranks)")
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (Adam, warm-up then cosine decay)")
@@ -52,6 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="bf16: autocast the network to bfloat16 (about 2x faster on CPUs with AMX and on GPUs; "
         "geometry, positions and losses stay fp32)",
     )
+
+
+def _add_data_options(p: argparse.ArgumentParser) -> None:
+    """The training cache, how samples are drawn, and augmentation."""
     p.add_argument("--cache", default=None, help="cache folder (default: <out>/cache)")
     p.add_argument("--cache-workers", type=int, default=os.cpu_count() or 1, help="processes that build the feature cache")
     p.add_argument("--limit", type=int, default=None, help="use only the first N scenarios of each --data folder")
@@ -88,6 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="augmentation: bend each junction lane segment sideways by up to M metres at its middle, so "
         "that the map's junction arcs are not exactly the drivers' paths",
     )
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    """Fine-tuning, resuming, validation, logging and budgets."""
     p.add_argument(
         "--init",
         default=None,
@@ -125,8 +144,6 @@ def build_parser() -> argparse.ArgumentParser:
         "(--epochs of them) and train the head on them N times over, each pass in a new order; every step "
         "after that first pass takes milliseconds",
     )
-    add_switches(p)
-    return p
 
 
 def add_switches(p: argparse.ArgumentParser) -> None:

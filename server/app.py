@@ -47,6 +47,20 @@ class _BodyTooLarge(Exception):
     pass
 
 
+class JsonBodies:
+    """ASGI middleware: a /v1 request body is JSON whatever its Content-Type says (curl's --data sends
+    application/x-www-form-urlencoded, other clients send none), as the OIP route reads its body too."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] == "http" and scope["path"].startswith("/v1/") and scope["method"] in ("POST", "PUT", "PATCH"):
+            headers = [(k, v) for k, v in scope["headers"] if k != b"content-type"]
+            scope = {**scope, "headers": [*headers, (b"content-type", b"application/json")]}
+        return await self.app(scope, receive, send)
+
+
 class BodyLimit:
     """ASGI middleware: a body over `max_bytes` gets 413 before it is read into memory."""
 
@@ -128,6 +142,31 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
     """The service. `predictor`: an already loaded one (tests); default: load settings.model."""
     settings = settings or Settings()
     metrics = Metrics()
+    app = FastAPI(
+        title="MacFormer trajectory prediction",
+        version=__version__,
+        lifespan=_lifespan(settings, metrics, predictor),
+        responses=ERRORS,
+        description="MacFormer (map-agent coupled transformer) on onnxruntime: scenario JSON in, "
+        "K trajectories with probabilities per agent out.",
+    )
+    app.state.service = None
+    app.include_router(routes.router)
+    app.include_router(oip.router)
+    app.include_router(oip.health)
+    _document_oip_bodies(app)
+
+    @app.get("/metrics", tags=["monitoring"], response_class=Response, responses={200: {"content": {CONTENT_TYPE_LATEST: {}}}})
+    async def prometheus_metrics() -> Response:
+        return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+    _add_error_handlers(app)
+    _add_middleware(app, settings, metrics)
+    return app
+
+
+def _lifespan(settings: Settings, metrics: Metrics, predictor: Predictor | None):
+    """Load the model and start the batcher when the service starts; stop the batcher when it stops."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -143,34 +182,23 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
             app.state.service = None
             await batcher.stop()
 
-    def authorised(request: Request) -> bool:
-        scheme, _, token = request.headers.get("authorization", "").partition(" ")
-        return scheme.lower() == "bearer" and hmac.compare_digest(token.encode(), settings.token.encode())
+    return lifespan
 
-    app = FastAPI(
-        title="MacFormer trajectory prediction",
-        version=__version__,
-        lifespan=lifespan,
-        responses=ERRORS,
-        description="MacFormer (map-agent coupled transformer) on onnxruntime: scenario JSON in, "
-        "K trajectories with probabilities per agent out.",
-    )
-    app.state.service = None
-    app.include_router(routes.router)
-    app.include_router(oip.router)
-    app.include_router(oip.health)
+
+def _document_oip_bodies(app: FastAPI) -> None:
+    """The OIP infer route reads its body itself (JSON, or JSON + binary tensors): add its schemas to OpenAPI."""
     default_openapi = app.openapi
 
-    def openapi() -> dict:  # the OIP infer route reads its body itself (JSON, or JSON + binary tensors)
+    def openapi() -> dict:
         if app.openapi_schema is None:
             default_openapi().setdefault("components", {}).setdefault("schemas", {}).update(oip.request_schemas())
         return app.openapi_schema
 
     app.openapi = openapi
 
-    @app.get("/metrics", tags=["monitoring"], response_class=Response, responses={200: {"content": {CONTENT_TYPE_LATEST: {}}}})
-    async def prometheus_metrics() -> Response:
-        return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+def _add_error_handlers(app: FastAPI) -> None:
+    """Every error as JSON that names the field and the reason (`_error`), a bug included."""
 
     @app.exception_handler(ApiError)
     async def api_error(request: Request, error: ApiError):
@@ -199,6 +227,14 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
     async def unexpected(request: Request, error: Exception):  # a bug, not the client's fault: say so, keep serving
         # Connection: close, so the client does not reuse a connection the server may drop after the error.
         return _error(500, f"internal error ({type(error).__name__}); please report it", headers={"Connection": "close"})
+
+
+def _add_middleware(app: FastAPI, settings: Settings, metrics: Metrics) -> None:
+    """Auth, request counting, CORS and the body limit (the last added runs first)."""
+
+    def authorised(request: Request) -> bool:
+        scheme, _, token = request.headers.get("authorization", "").partition(" ")
+        return scheme.lower() == "bearer" and hmac.compare_digest(token.encode(), settings.token.encode())
 
     @app.middleware("http")
     async def require_token(request: Request, call_next):
@@ -229,5 +265,5 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
             allow_methods=["*"],
             allow_headers=["Authorization", "Content-Type"],
         )
+    app.add_middleware(JsonBodies)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
-    return app

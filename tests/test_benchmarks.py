@@ -1,4 +1,4 @@
-"""The GPU benchmark's machinery, on this CPU machine: engines that cannot run are recorded, not fatal."""
+"""The GPU benchmark's machinery, on a CPU: engines that cannot run are recorded, not fatal."""
 
 import numpy as np
 import pytest
@@ -52,24 +52,25 @@ def test_mtos_ablation_variants_share_one_budget_and_differ_only_in_their_losses
     import argparse
 
     from macformer.benchmarks import mtos_ablation
-    from macformer.model.train import build_parser
+    from macformer.model.train_options import build_parser
 
     args = argparse.Namespace(data=["train-a", "train-b"], runs_dir="runs/mtos", epochs=0.2129, precision="bf16", cache="cache")
     parsed = {
         variant: vars(build_parser().parse_args(mtos_ablation.train_command(variant, args)[4:]))
         for variant in mtos_ablation.VARIANTS
     }
-    switches = ("out", "no_couple_loss", "no_capture_loss")
+    switches = ("out", "couple_loss", "capture_loss")
     recipe = {key: value for key, value in parsed["full"].items() if key not in switches}
     for variant, values in parsed.items():
         assert {key: value for key, value in values.items() if key not in switches} == recipe
         assert values["out"] == f"runs/mtos/{variant}"
     assert recipe["epochs"] == 0.2129 and recipe["seed"] == 0 and recipe["data"] == ["train-a", "train-b"]
-    assert [(v["no_couple_loss"], v["no_capture_loss"]) for v in parsed.values()] == [
+    assert recipe["recipe"] == "paper"  # the paper's ablation
+    assert [(v["couple_loss"], v["capture_loss"]) for v in parsed.values()] == [
+        (None, None),  # the recipe's: both on
+        (False, None),
+        (None, False),
         (False, False),
-        (True, False),
-        (False, True),
-        (True, True),
     ]
     other_seed = vars(build_parser().parse_args(mtos_ablation.train_command("no-both", args, seed=1)[4:]))
     assert other_seed["seed"] == 1 and other_seed["out"] == "runs/mtos/no-both-seed1"

@@ -120,3 +120,55 @@ def test_bench_vs_torch_checks_its_arguments_before_the_run():
     result = macformer("bench", "--vs", "torch", "--runs", "50")
     assert result.returncode == 2 and "--checkpoint" in result.stderr.strip().splitlines()[-1]
     assert result.stdout == ""  # refused before the onnxruntime run, which prints its table
+
+
+def test_predict_sample_runs_on_the_bundled_scene_and_names_the_model_as_the_api_does(tmp_path):
+    out = tmp_path / "prediction.json"
+    result = macformer("predict", "--sample", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    document = json.loads(out.read_text())
+    assert document["model"] == {"name": "macformer-s-av1", "version": "0.1.0", "protocol": "av1"}
+    assert document["scenario_id"] == "ngsim-lankershim-1_2_t-1-1432-000" and len(document["predictions"]) > 20
+    both = macformer("predict", "--sample", str(AV2_FIXTURE))
+    assert both.returncode == 2 and "or --sample" in both.stderr
+
+
+def test_the_bundled_sample_is_small_and_says_where_it_comes_from():
+    from macformer.data import SAMPLE_SCENARIO
+
+    assert SAMPLE_SCENARIO.stat().st_size <= 200_000
+    assert read_json(SAMPLE_SCENARIO).scenario_id.startswith("ngsim-lankershim")
+    provenance = (SAMPLE_SCENARIO.parent / "PROVENANCE.md").read_text()
+    assert "NGSIM" in provenance and "public data" in provenance
+
+
+def test_predict_on_a_dataset_folder_names_the_scenarios_inside():
+    result = macformer("predict", str(NGSIM_VAL))
+    assert result.returncode == 2 and "is a dataset folder of 36 scenarios" in result.stderr
+    assert "ngsim-lankershim-" in result.stderr and "give one of them" in result.stderr
+
+
+def test_serve_on_a_port_in_use_fails_in_one_line_before_starting():
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        result = macformer("serve", "--port", str(port))
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip().splitlines() == [f"error: --port: cannot listen on 127.0.0.1:{port}: Address already in use"]
+
+
+def test_train_help_works_without_torch_and_shows_the_defaults():
+    block = "import sys\nsys.modules['torch'] = None\nfrom macformer.cli import main\nsys.exit(main(['train', '--help']))"
+    result = subprocess.run([sys.executable, "-c", block], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert "(default: deploy)" in result.stdout and "--stay-mode, --no-stay-mode" in result.stdout
+    untrained = subprocess.run(
+        [sys.executable, "-c", block.replace("'--help'", "'--data', 'd', '--val', 'v', '--out', 'o'")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert untrained.returncode == 1 and "training needs torch: pip install -e '.[train]'" in untrained.stderr

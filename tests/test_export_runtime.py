@@ -278,9 +278,10 @@ def test_array_files_round_trip(tmp_path):
         np.testing.assert_array_equal(back[spec.name], batch.graph_inputs()[spec.name])
 
 
-def test_node_example_runs_as_written_and_matches_python():
-    """The bash block of examples/README.md, as written, from the repository root: Node's outputs
-    of the bundled model equal onnxruntime-python's."""
+def test_node_example_runs_as_written_and_matches_python(tmp_path):
+    """The bash block of examples/README.md, as written, from the root of a copy of the repository that links
+    to this one (so node_modules and the arrays land in tmp_path, not in the checkout): Node's outputs of the
+    bundled model equal onnxruntime-python's."""
     import onnxruntime as ort
 
     from macformer.runtime.predictor import BUNDLED_MODEL
@@ -293,13 +294,19 @@ def test_node_example_runs_as_written_and_matches_python():
         pytest.skip("the example calls the README set-up's .venv/bin/python, which this checkout does not have")
     readme = (REPO / "examples" / "README.md").read_text()
     (block,) = re.findall(r"## Node.js.*?```bash\n(.*?)```", readme, re.S)
-    out = REPO / "examples" / "node" / "out"
-    shutil.rmtree(out, ignore_errors=True)
-    run = subprocess.run(["bash", "-e", "-c", block], cwd=REPO, capture_output=True, text=True, timeout=900)
+    root = tmp_path / "repository"  # the block's relative paths: .venv, runtime/ and ../shared from the root
+    shutil.copytree(
+        REPO / "examples" / "node", root / "examples" / "node", ignore=shutil.ignore_patterns("node_modules", "in", "out")
+    )
+    for name in (".venv", "runtime"):
+        (root / name).symlink_to(REPO / name)
+    (tmp_path / "shared").symlink_to(REPO.parent / "shared")
+    out = root / "examples" / "node" / "out"
+    run = subprocess.run(["bash", "-e", "-c", block], cwd=root, capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stderr[-3000:]
     assert "wrote trajectories [32, 6, 30, 2], probabilities [32, 6]" in run.stdout
     from_node = read_arrays(out)
-    inputs = read_arrays(REPO / "examples" / "node" / "in")
+    inputs = read_arrays(root / "examples" / "node" / "in")
     (batch,) = pack_batches(cut_window(read_scenario(AV2_FIXTURE), AV1))
     for name, value in batch.graph_inputs().items():
         np.testing.assert_array_equal(inputs[name], value, err_msg=name)

@@ -8,6 +8,7 @@ from conftest import AV2_FIXTURE, tiny_deploy_model
 torch = pytest.importorskip("torch")
 
 
+@pytest.mark.slow
 def test_standard_ops_export_has_no_contrib_operator_and_answers_like_pytorch(tmp_path):
     """Like the fused export (test_export_runtime), within 1e-4 of PyTorch on a real scene, so the two agree; the model
     also has the stay mode (--stay-mode; the scene has standing agents), the lane-following turn modes for junctions

@@ -178,6 +178,7 @@ def test_a_pooled_ranking_starts_as_the_plain_mixture_and_reweights_its_pooled_m
     torch.testing.assert_close(trained["probabilities"].sum(-1), torch.ones(trained["probabilities"].shape[:2]))
 
 
+@pytest.mark.slow
 def test_a_mixture_with_a_pooled_ranking_exports_to_the_same_contract_and_matches_pytorch(mixture_file, ngsim_val_dirs):
     from macformer.evaluation.runner import load_predictor
     from macformer.export.onnx_export import export

@@ -303,13 +303,13 @@ def test_predictions_move_with_the_scene(av1_window):
 
 @pytest.mark.parametrize("name", ["S", "L"])
 def test_parameter_counts_near_the_paper(name):
-    count = count_parameters(MacFormer(preset(name)))
+    count = count_parameters(MacFormer(preset(name, "paper")))
     paper = PAPER_PARAMETERS[name]
     assert abs(count - paper) / paper <= 0.20, f"{name}: {count} vs paper {paper}"
 
 
 def test_ablation_switches_change_the_architecture(av1_window):
-    base = preset("S")
+    base = preset("S", "paper")
     full = count_parameters(MacFormer(base))
     stack = MacFormer(base.with_(context_fusion="stack"))
     assert isinstance(stack.fusion, StackAttention) and count_parameters(stack) > full

@@ -41,7 +41,7 @@ def test_each_target_gets_a_panel_that_fits_it(window, tmp_path):
     import matplotlib.image
 
     image = matplotlib.image.imread(out)
-    assert image.shape[1] == pytest.approx(2 * image.shape[0], rel=0.05)  # two panels side by side
+    assert 2.0 * image.shape[0] < image.shape[1] < 2.6 * image.shape[0]  # two square panels side by side, the legend beside
     # Every rank's colour is drawn (the modes are told apart), and the truth's red.
     rgb = (image[..., :3] * 255).round().astype(int).reshape(-1, 3)
     colours = {tuple(int(MODE_COLOURS[r][i : i + 2], 16) for i in (1, 3, 5)) for r in range(6)}

@@ -449,3 +449,15 @@ def test_an_internal_error_is_a_json_500_that_closes_the_connection(tiny_predict
         response = c.get("/v1/broken")
     body = _assert_error(response, 500)
     assert "RuntimeError" in body["error"] and response.headers["connection"] == "close"
+
+
+def test_a_json_body_is_read_as_json_whatever_its_content_type(client, scenario_doc):
+    """curl --data sends application/x-www-form-urlencoded, other clients send no Content-Type: the body is JSON."""
+    body = json.dumps({"scenario": scenario_doc}).encode()
+    labelled = client.post("/v1/predict", content=body, headers={"Content-Type": "application/json"})
+    assert labelled.status_code == 200, labelled.text
+    for headers in ({}, {"Content-Type": "application/x-www-form-urlencoded"}, {"Content-Type": "text/plain"}):
+        response = client.post("/v1/predict", content=body, headers=headers)
+        assert response.status_code == 200, (headers, response.text)
+        assert response.json()["predictions"] == labelled.json()["predictions"]
+    _assert_error(client.post("/v1/predict", content=b"scenario=1", headers={"Content-Type": "text/plain"}), 422, "body")

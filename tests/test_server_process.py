@@ -168,8 +168,8 @@ def test_the_load_and_fault_benchmark_loses_no_accepted_request(tiny_onnx):
 
 
 def test_the_dockerfile_install_serves_the_bundled_model_without_torch(tmp_path, av2_scenario):
-    """What the Dockerfile does, in a fresh virtualenv: the pinned dependency layer, then the code
-    without dependencies, `pip check`, and `macformer serve` configured by MACFORMER_* variables only."""
+    """What the Dockerfile does, in a fresh virtualenv: the pinned dependency layer, then the code of the build
+    context without dependencies, `pip check`, and `macformer serve` configured by MACFORMER_* variables only."""
     dockerfile = (REPO / "Dockerfile").read_text()
     steps = [
         "RUN pip install --no-cache-dir -r requirements/serve.txt",
@@ -186,7 +186,11 @@ def test_the_dockerfile_install_serves_the_bundled_model_without_torch(tmp_path,
     python = str(venv / "bin" / "python")
     pip = [python, "-m", "pip", "install", "--quiet", "--disable-pip-version-check"]
     subprocess.run(pip + ["-r", str(REPO / "requirements" / "serve.txt")], check=True, cwd=tmp_path)
-    subprocess.run(pip + ["--no-deps", str(REPO)], check=True, cwd=tmp_path)
+    context = tmp_path / "context"  # what the image is built from (and setuptools' build/ stays out of the checkout)
+    for name in _docker_context(REPO):
+        (context / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(REPO / name, context / name)
+    subprocess.run(pip + ["--no-deps", str(context)], check=True, cwd=tmp_path)
     check = subprocess.run([python, "-m", "pip", "check"], capture_output=True, text=True)
     assert check.returncode == 0, f"requirements/serve.txt misses a dependency: {check.stdout}"
     assert subprocess.run([python, "-c", "import torch"], capture_output=True).returncode != 0, (

@@ -120,6 +120,7 @@ def _single_value(values: np.ndarray, name: str, source: str):
 
 
 def _read_tracks(parquet_path: Path) -> Scenario:
+    """The scenario's tracks from its parquet file (the map comes from the archive beside it)."""
     source = str(parquet_path)
     try:
         table = pq.read_table(parquet_path)
@@ -127,34 +128,53 @@ def _read_tracks(parquet_path: Path) -> Scenario:
         raise ScenarioError(source, f"cannot be read as parquet ({error})") from None
     if table.num_rows == 0:
         raise ScenarioError(source, "has no rows")
-
     track_ids = _column(table, "track_id", "string", source).astype(str)
     timestep = _column(table, "timestep", "integer", source).astype(np.int64)
-    observed = _column(table, "observed", "bool", source).astype(bool)
     num_timestamps = int(_single_value(_column(table, "num_timestamps", "integer", source), "num_timestamps", source))
-
     if timestep.min() < 0 or timestep.max() >= num_timestamps:
         raise ScenarioError(f"{source}: column 'timestep'", f"values must lie in 0..{num_timestamps - 1} (num_timestamps)")
+    rows = _TrackRows(track_ids)
+    rows.check_increasing(timestep, f"{source}: column 'timestep'")
+    num_observed = _num_observed(_column(table, "observed", "bool", source).astype(bool), timestep, source)
+    tracks = _tracks(table, rows, timestep, num_timestamps, source)
+    tracks.validate(source)  # NaN/Inf, unknown enum strings, with the file named
+    return _scenario(table, tracks, num_observed, source)
 
-    # Tracks in order of first appearance; rows of one track must have increasing timesteps.
-    unique_ids, first_row, track_of_row = np.unique(track_ids, return_index=True, return_inverse=True)
-    order_of_unique = np.argsort(first_row, kind="stable")
-    rank = np.empty_like(order_of_unique)
-    rank[order_of_unique] = np.arange(len(order_of_unique))
-    track_of_row = rank[track_of_row]
-    ids = [str(unique_ids[i]) for i in order_of_unique]
 
-    rows_by_track = np.lexsort((np.arange(len(track_of_row)), track_of_row))
-    same_track = track_of_row[rows_by_track][1:] == track_of_row[rows_by_track][:-1]
-    step_increase = np.diff(timestep[rows_by_track])
-    bad = same_track & (step_increase <= 0)
-    if bad.any():
-        row = rows_by_track[1:][np.argmax(bad)]
-        raise ScenarioError(
-            f"{source}: column 'timestep'",
-            f"track {str(track_ids[row])!r} has non-increasing timesteps (repeated or out of order at row {row})",
-        )
+class _TrackRows:
+    """Which track each parquet row belongs to: tracks in order of first appearance, and the rows grouped by track
+    (in file order within a track)."""
 
+    def __init__(self, track_ids: np.ndarray):
+        self.track_ids = track_ids
+        unique_ids, self.first_row, track_of_row = np.unique(track_ids, return_index=True, return_inverse=True)
+        self.order = np.argsort(self.first_row, kind="stable")  # unique index of the k-th track to appear
+        rank = np.empty_like(self.order)
+        rank[self.order] = np.arange(len(self.order))
+        self.track_of_row = rank[track_of_row]
+        self.ids = [str(unique_ids[i]) for i in self.order]
+        self.by_track = np.lexsort((np.arange(len(self.track_of_row)), self.track_of_row))
+        self.same_track = self.track_of_row[self.by_track][1:] == self.track_of_row[self.by_track][:-1]  # [rows - 1]
+
+    def check_increasing(self, timestep: np.ndarray, where: str) -> None:
+        bad = self.same_track & (np.diff(timestep[self.by_track]) <= 0)
+        if bad.any():
+            row = self.by_track[1:][np.argmax(bad)]
+            raise ScenarioError(
+                where, f"track {str(self.track_ids[row])!r} has non-increasing timesteps (repeated or out of order at row {row})"
+            )
+
+    def per_track(self, per_row: np.ndarray, where: str) -> np.ndarray:
+        """A per-row column that must be constant within each track, as one value per track."""
+        changes = self.same_track & (per_row[self.by_track][1:] != per_row[self.by_track][:-1])
+        if changes.any():
+            row = self.by_track[1:][np.argmax(changes)]
+            raise ScenarioError(where, f"changes within track {str(self.track_ids[row])!r}")
+        return per_row[self.first_row[self.order]]
+
+
+def _num_observed(observed: np.ndarray, timestep: np.ndarray, source: str) -> int:
+    """The number of observed steps: `observed` must be True exactly before the prediction time."""
     num_observed = int(timestep[observed].max()) + 1 if observed.any() else 0
     if num_observed == 0:
         raise ScenarioError(f"{source}: column 'observed'", "no row is observed")
@@ -162,21 +182,24 @@ def _read_tracks(parquet_path: Path) -> Scenario:
         raise ScenarioError(
             f"{source}: column 'observed'", f"must be True exactly for timesteps before {num_observed} (the prediction time)"
         )
+    return num_observed
 
-    n = len(ids)
+
+def _tracks(table: pa.Table, rows: _TrackRows, timestep: np.ndarray, num_timestamps: int, source: str) -> Tracks:
+    """Dense per-track states [N, T, ...] on the step grid, with their validity, types and categories."""
+    n, track = len(rows.ids), rows.track_of_row
     position = np.zeros((n, num_timestamps, 2))
     velocity = np.zeros((n, num_timestamps, 2))
     heading = np.zeros((n, num_timestamps))
     valid = np.zeros((n, num_timestamps), dtype=bool)
-    position[track_of_row, timestep, 0] = _column(table, "position_x", "number", source)
-    position[track_of_row, timestep, 1] = _column(table, "position_y", "number", source)
-    velocity[track_of_row, timestep, 0] = _column(table, "velocity_x", "number", source)
-    velocity[track_of_row, timestep, 1] = _column(table, "velocity_y", "number", source)
-    heading[track_of_row, timestep] = _column(table, "heading", "number", source)
-    valid[track_of_row, timestep] = True
+    position[track, timestep, 0] = _column(table, "position_x", "number", source)
+    position[track, timestep, 1] = _column(table, "position_y", "number", source)
+    velocity[track, timestep, 0] = _column(table, "velocity_x", "number", source)
+    velocity[track, timestep, 1] = _column(table, "velocity_y", "number", source)
+    heading[track, timestep] = _column(table, "heading", "number", source)
+    valid[track, timestep] = True
 
     object_type_of_row = _column(table, "object_type", "string", source).astype(str)
-    category_of_row = _column(table, "object_category", "integer", source).astype(np.int64)
     unknown = ~np.isin(object_type_of_row, OBJECT_TYPES)
     if unknown.any():
         raise ScenarioError(
@@ -184,31 +207,30 @@ def _read_tracks(parquet_path: Path) -> Scenario:
             f"unknown object type {str(object_type_of_row[np.argmax(unknown)])!r} (row {np.argmax(unknown)}); "
             f"expected one of {OBJECT_TYPES}",
         )
-    for name, per_row in (("object_type", object_type_of_row), ("object_category", category_of_row)):
-        changes = per_row[rows_by_track][1:] != per_row[rows_by_track][:-1]
-        if (same_track & changes).any():
-            row = rows_by_track[1:][np.argmax(same_track & changes)]
-            raise ScenarioError(f"{source}: column {name!r}", f"changes within track {str(track_ids[row])!r}")
-    object_types = [str(object_type_of_row[first_row[i]]) for i in order_of_unique]
-    categories = category_of_row[first_row[order_of_unique]]
+    object_types = rows.per_track(object_type_of_row, f"{source}: column 'object_type'")
+    categories = rows.per_track(
+        _column(table, "object_category", "integer", source).astype(np.int64), f"{source}: column 'object_category'"
+    )
+    return Tracks(rows.ids, [str(t) for t in object_types], categories, position, heading, velocity, valid)
 
-    tracks = Tracks(ids, object_types, categories, position, heading, velocity, valid)
-    tracks.validate(source)  # NaN/Inf, unknown enum strings, with the file named
 
-    focal = str(_single_value(_column(table, "focal_track_id", "string", source), "focal_track_id", source))
+def _scenario(table: pa.Table, tracks: Tracks, num_observed: int, source: str) -> Scenario:
+    """The scenario's fields, each column holding one value for the whole file."""
+
+    def single(name: str, kind: str):
+        return _single_value(_column(table, name, kind, source), name, source)
+
     has = set(table.column_names)
     return Scenario(
-        scenario_id=str(_single_value(_column(table, "scenario_id", "string", source), "scenario_id", source)),
+        scenario_id=str(single("scenario_id", "string")),
         tracks=tracks,
         num_observed=num_observed,
         lane_map=LaneMap(),
-        focal_track_id=focal,
-        city=str(_single_value(_column(table, "city", "string", source), "city", source)),
-        map_id=int(_single_value(_column(table, "map_id", "integer", source), "map_id", source)) if "map_id" in has else 0,
-        slice_id=str(_single_value(_column(table, "slice_id", "string", source), "slice_id", source))
-        if "slice_id" in has
-        else "",
-        start_timestamp_ns=float(_single_value(_column(table, "start_timestamp", "number", source), "start_timestamp", source)),
+        focal_track_id=str(single("focal_track_id", "string")),
+        city=str(single("city", "string")),
+        map_id=int(single("map_id", "integer")) if "map_id" in has else 0,
+        slice_id=str(single("slice_id", "string")) if "slice_id" in has else "",
+        start_timestamp_ns=float(single("start_timestamp", "number")),
     )
 
 
