@@ -13,8 +13,14 @@ the server's resident memory before and after:
 - disconnect: clients that send a dense-scene request and hang up; their graph calls must not
   run (counted in /metrics), and the next request must not wait behind them.
 - oip_flood: OIP v2 infers (the dense scene's packed call, binary tensors) beside small
-  /v1/predict requests; both routes share one admission path.
-- sigterm: SIGTERM while a burst is in flight; every accepted request must still be answered.
+  /v1/predict requests; both routes share one admission path. A probe asks /v2/health/ready every
+  50 ms meanwhile: its p99 must stay below 100 ms (the event loop is never stalled).
+- unauthenticated: chunked bodies sent without a token, still arriving: each must get its 401 at
+  once, unread, and the server's memory must not grow with them.
+- sigterm: SIGTERM while a burst is in flight; every accepted request must still be answered (a 503
+  once the shutdown's grace is over counts as an answer).
+
+Every phase also reports the share of admitted requests (those not refused with 503) that ended in 504.
 
 Writes benchmarks/results/service_load.json.
 """
@@ -95,8 +101,11 @@ class Outcomes:
         self.seconds.setdefault(key, []).append(seconds)
 
     def report(self) -> dict:
+        admitted = sum(n for key, n in self.statuses.items() if not key.endswith(" 503"))
+        timed_out = sum(n for key, n in self.statuses.items() if key.endswith(" 504"))
         return {
             "answers": dict(sorted(self.statuses.items())),
+            "admitted_504_share": timed_out / admitted if admitted else None,
             "not_accepted": self.not_accepted,
             "accepted_not_answered": self.lost,
             "latency": {key: summarize(values) for key, values in sorted(self.seconds.items())},
@@ -242,16 +251,71 @@ async def oip_flood_phase(model: Path, threads: int, inputs: dict, small: list[d
                 )
 
             started = time.perf_counter()
+            probe = asyncio.create_task(health_probe(phase.port))
             await asyncio.gather(*flood, predicts())
             wall = time.perf_counter() - started
+            probe.cancel()
+            await asyncio.gather(probe, return_exceptions=True)
         return {
             "settings": phase.settings,
             "oip_requests": 12 * scale,
             "predict_requests": len(small) * scale,
             "wall_s": wall,
+            "health_ready_during_flood": summarize(PROBED),
             **outcomes.report(),
             "rss_mib_before": before,
             "rss_mib_after": phase.rss(),
+        }
+    finally:
+        stop(phase.server)
+
+
+PROBED: list[float] = []  # seconds of each health probe of the running flood phase
+
+
+async def health_probe(port: int, every_s: float = 0.05) -> None:
+    """Ask /v2/health/ready every `every_s` on a connection of its own, recording each answer's seconds in PROBED."""
+    import httpx
+
+    PROBED.clear()
+    async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
+        while True:
+            started = time.perf_counter()
+            await client.get("/v2/health/ready")
+            PROBED.append(time.perf_counter() - started)
+            await asyncio.sleep(every_s)
+
+
+async def unauthenticated_phase(model: Path, threads: int, scale: int) -> dict:
+    """Chunked bodies without the token, each sending 1 MiB and then holding its connection open."""
+    phase = Phase(model, threads, token="benchmark-token")
+    connections, chunk = 20 * scale, b"x" * (1 << 20)
+    head = b"POST /v1/predict HTTP/1.1\r\nHost: 127.0.0.1\r\nTransfer-Encoding: chunked\r\n\r\n"
+    try:
+        before, seconds, statuses, opened = phase.rss(), [], Counter(), []
+
+        async def one() -> None:
+            reader, writer = await asyncio.open_connection("127.0.0.1", phase.port)
+            opened.append(writer)
+            started = time.perf_counter()
+            writer.write(head + f"{len(chunk):x}\r\n".encode() + chunk + b"\r\n")  # and no end: the body is still arriving
+            await writer.drain()
+            status = (await asyncio.wait_for(reader.readline(), 30)).split(b" ")[1].decode()
+            seconds.append(time.perf_counter() - started)
+            statuses[status] += 1
+
+        await asyncio.gather(*(one() for _ in range(connections)))
+        during = phase.rss()
+        for writer in opened:
+            writer.close()
+        return {
+            "settings": {"token": "set"},
+            "connections": connections,
+            "bytes_sent_each": len(chunk),
+            "answers": dict(statuses),
+            "answer_latency": summarize(seconds),
+            "rss_mib_before": before,
+            "rss_mib_with_the_connections_open": during,
         }
     finally:
         stop(phase.server)
@@ -315,6 +379,7 @@ def main() -> None:
         ("burst", lambda: burst_phase(model, args.threads, dense, args.scale)),
         ("disconnect", lambda: disconnect_phase(model, args.threads, dense, args.scale)),
         ("oip_flood", lambda: oip_flood_phase(model, args.threads, inputs, small, args.scale)),
+        ("unauthenticated", lambda: unauthenticated_phase(model, args.threads, args.scale)),
         ("sigterm", lambda: sigterm_phase(model, args.threads, dense, args.scale)),
     ):
         report["phases"][name] = result = asyncio.run(run())

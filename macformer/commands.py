@@ -364,9 +364,9 @@ def cmd_info(args) -> None:
 
 def cmd_serve(args) -> None:
     try:
-        import uvicorn
+        from pydantic import ValidationError
 
-        from macformer.server.app import create_app
+        from macformer.server.app import serve
         from macformer.server.settings import Settings
     except ImportError as error:
         raise ScenarioError(
@@ -381,14 +381,18 @@ def cmd_serve(args) -> None:
         "max_batch_wait_ms": args.max_batch_wait_ms,
         "batching": args.batching,
     }
-    settings = Settings(**{k: v for k, v in flags.items() if v is not None})  # flags, then MACFORMER_* variables, then defaults
+    try:  # flags, then MACFORMER_* variables, then defaults
+        settings = Settings(**{k: v for k, v in flags.items() if v is not None})
+    except ValidationError as error:
+        first = error.errors()[0]
+        raise ScenarioError(f"setting {'.'.join(map(str, first['loc']))}", first["msg"].removeprefix("Value error, ")) from None
     _check_port_free(settings.host, settings.port)
     print(
         f"serving {settings.model or 'the bundled model'} on http://{settings.host}:{settings.port} "
         f"(docs: /docs, auth: {'bearer token' if settings.token else 'off'})",
         file=sys.stderr,
     )
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=args.log_level)
+    serve(settings, args.log_level)
 
 
 def _check_port_free(host: str, port: int) -> None:

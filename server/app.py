@@ -5,127 +5,48 @@ uvicorn --factory macformer.server.app:create_app      # or: macformer serve
 
 from __future__ import annotations
 
-import hmac
-import time
+import asyncio
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 from starlette.routing import Match
 
 from macformer import __version__
+from macformer.data.json_format import error_loc
 from macformer.runtime.predictor import Predictor
 from macformer.server import oip, routes
 from macformer.server.batcher import Batcher
 from macformer.server.maps import MapCache
 from macformer.server.metrics import Metrics
+from macformer.server.middleware import BodyLimit, CountResponses, JsonBodies, RequireToken
+from macformer.server.middleware import error_response as _error
 from macformer.server.schemas import ErrorResponse
 from macformer.server.service import ApiError, Service
 from macformer.server.settings import Settings
 
-ERRORS = {code: {"model": ErrorResponse} for code in (400, 401, 404, 413, 422, 503, 504)}
+ERRORS = {code: {"model": ErrorResponse} for code in (400, 401, 404, 408, 413, 422, 503, 504)}
 
 
 UNDECODABLE = {  # why FastAPI's JSON decoding of a body failed, in words
     UnicodeDecodeError: "the body is not valid UTF-8",
     RecursionError: "the JSON is nested too deeply",
 }
-OPEN_PATHS = ("/v2/health/",)  # liveness and readiness probes never need the token
-DOC_PATHS = ("/openapi.json", "/docs", "/redoc")  # open with a token only when MACFORMER_PUBLIC_DOCS=true
-
-
-def _error(status: int, message: str, detail: list[dict] | None = None, headers: dict | None = None) -> JSONResponse:
-    return JSONResponse({"error": message, "detail": detail or []}, status_code=status, headers=headers)
-
-
-class _BodyTooLarge(Exception):
-    pass
-
-
-class JsonBodies:
-    """ASGI middleware: a /v1 request body is JSON whatever its Content-Type says (curl's --data sends
-    application/x-www-form-urlencoded, other clients send none), as the OIP route reads its body too."""
-
-    def __init__(self, app):
-        self.app = app
-
-    async def __call__(self, scope, receive, send):
-        if scope["type"] == "http" and scope["path"].startswith("/v1/") and scope["method"] in ("POST", "PUT", "PATCH"):
-            headers = [(k, v) for k, v in scope["headers"] if k != b"content-type"]
-            scope = {**scope, "headers": [*headers, (b"content-type", b"application/json")]}
-        return await self.app(scope, receive, send)
-
-
-class BodyLimit:
-    """ASGI middleware: a body over `max_bytes` gets 413 before it is read into memory."""
-
-    def __init__(self, app, max_bytes: int):
-        self.app, self.max_bytes = app, max_bytes
-
-    async def __call__(self, scope, receive, send):
-        if scope["type"] != "http":
-            return await self.app(scope, receive, send)
-        declared = dict(scope["headers"]).get(b"content-length")
-        if declared is not None and (not declared.isdigit() or int(declared) > self.max_bytes):
-            return await self._refuse(scope, receive, send)
-        if declared is None:  # chunked: read it here, at most max_bytes, then replay it (an error raised
-            # while the app reads would reach FastAPI wrapped, and come out as a 400)
-            messages, size = [], 0
-            while True:
-                message = await receive()
-                messages.append(message)
-                size += len(message.get("body", b""))
-                if size > self.max_bytes:
-                    return await self._refuse(scope, receive, send)
-                if message["type"] != "http.request" or not message.get("more_body"):
-                    break
-
-            async def replay():
-                return messages.pop(0) if messages else await receive()
-
-            return await self.app(scope, replay, send)
-        received = 0
-
-        async def counted():
-            nonlocal received
-            message = await receive()
-            received += len(message.get("body", b""))
-            if received > self.max_bytes:
-                raise _BodyTooLarge
-            return message
-
-        try:
-            await self.app(scope, counted, send)
-        except _BodyTooLarge:
-            await self._refuse(scope, receive, send)
-
-    async def _refuse(self, scope, receive, send):
-        response = _error(
-            413,
-            f"the request body is larger than {self.max_bytes} bytes (MACFORMER_MAX_BODY_BYTES)",
-            [{"loc": "body", "msg": "too large"}],
-        )
-        await response(scope, receive, send)
 
 
 def _validation_detail(error: dict) -> dict:
     """A pydantic/FastAPI error as {"loc": dotted field path, "msg"}; JSON that does not parse is at "body"."""
-    parts = error["loc"][1:] if error["loc"][:1] == ("body",) else error["loc"]
+    loc = error_loc(error)  # with the path a check across fields names (json_format.FieldError)
+    parts = loc[1:] if loc[:1] == ("body",) else loc
     if error["type"] == "json_invalid":  # FastAPI's location here is a character offset, not a field
         reason = (error.get("ctx") or {}).get("error")
         where = f" at character {parts[0]}" if parts and isinstance(parts[0], int) else ""
         return {"loc": "body", "msg": f"not valid JSON{where}: {reason}" if reason else error["msg"]}
     return {"loc": ".".join(str(part) for part in parts) or "body", "msg": error["msg"]}
-
-
-def _route_label(request: Request) -> str:
-    route = request.scope.get("route")
-    return getattr(route, "path", "unmatched")  # templates, not raw paths: bounded label values
 
 
 def _allowed_methods(request: Request) -> list[str]:
@@ -230,34 +151,11 @@ def _add_error_handlers(app: FastAPI) -> None:
 
 
 def _add_middleware(app: FastAPI, settings: Settings, metrics: Metrics) -> None:
-    """Auth, request counting, CORS and the body limit (the last added runs first)."""
-
-    def authorised(request: Request) -> bool:
-        scheme, _, token = request.headers.get("authorization", "").partition(" ")
-        return scheme.lower() == "bearer" and hmac.compare_digest(token.encode(), settings.token.encode())
-
-    @app.middleware("http")
-    async def require_token(request: Request, call_next):
-        """With a token set, everything but the health probes needs it, the docs included unless
-        public_docs opens them; checked before any body is read."""
-        open_paths = OPEN_PATHS + DOC_PATHS if settings.public_docs else OPEN_PATHS
-        if settings.token is None or request.url.path.startswith(open_paths) or authorised(request):
-            return await call_next(request)
-        return _error(
-            401,
-            "a valid bearer token is required (Authorization: Bearer <token>)",
-            [{"loc": "header.authorization", "msg": "missing or wrong token"}],
-            {"WWW-Authenticate": "Bearer"},
-        )
-
-    @app.middleware("http")
-    async def count_requests(request: Request, call_next):
-        started = time.perf_counter()
-        response = await call_next(request)
-        metrics.requests.labels(_route_label(request), request.method, str(response.status_code)).inc()
-        metrics.stage_seconds.labels("http").observe(time.perf_counter() - started)
-        return response
-
+    """server/middleware.py's layers; the last added runs first: responses counted, CORS (a browser's preflight
+    carries no token), the token checked from the headers, the body read within its size and time limits."""
+    app.add_middleware(JsonBodies)
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes, timeout_s=settings.body_timeout_s)
+    app.add_middleware(RequireToken, token=settings.token, public_docs=settings.public_docs)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,
@@ -265,5 +163,31 @@ def _add_middleware(app: FastAPI, settings: Settings, metrics: Metrics) -> None:
             allow_methods=["*"],
             allow_headers=["Authorization", "Content-Type"],
         )
-    app.add_middleware(JsonBodies)
-    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(CountResponses, metrics=metrics)
+
+
+def serve(settings: Settings, log_level: str = "info") -> None:
+    """Run the service on uvicorn with the settings' connection bounds and graceful shutdown."""
+    import uvicorn
+
+    app = create_app(settings)
+    config = uvicorn.Config(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=log_level,
+        limit_concurrency=settings.max_connections,
+        timeout_keep_alive=settings.keep_alive_timeout_s,
+    )
+
+    class Server(uvicorn.Server):
+        async def shutdown(self, sockets=None) -> None:
+            """While uvicorn waits for the requests in flight, queued work runs for shutdown_timeout_s at most;
+            past it, what is still queued gets 503 with Retry-After, so the wait ends."""
+            service = app.state.service
+            closing = asyncio.ensure_future(service.batcher.close(settings.shutdown_timeout_s)) if service else None
+            await super().shutdown(sockets)
+            if closing is not None:
+                await closing
+
+    Server(config).run()

@@ -30,6 +30,13 @@ class QueueFull(RuntimeError):
         self.retry_after_s = retry_after_s  # when the backlog in front of it should be done
 
 
+class ShuttingDown(QueueFull):
+    """The server is stopping: the request is refused, or its queued work dropped, and may be sent again."""
+
+    def __init__(self):
+        super().__init__("the server is shutting down", 1.0)
+
+
 @dataclass
 class Job:
     """One request's scene (or an OIP v2 request's raw graph inputs) on its way through the batcher."""
@@ -96,6 +103,7 @@ class Batcher:
         self._arrived: asyncio.Event | None = None
         self._worker: asyncio.Task | None = None
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="macformer-inference")
+        self._closing = False
 
     async def start(self) -> None:
         self._arrived = asyncio.Event()
@@ -108,11 +116,23 @@ class Batcher:
                 await self._worker
             except asyncio.CancelledError:
                 pass
+        self._drop_queued()
+        self._executor.shutdown(wait=True)
+
+    async def close(self, grace_s: float) -> None:
+        """Refuse new work, let the queued work run for up to `grace_s`, then drop what is still queued: its
+        requests get ShuttingDown. The graph call in flight finishes either way."""
+        self._closing = True
+        deadline = time.perf_counter() + grace_s
+        while self._queue and time.perf_counter() < deadline:
+            await asyncio.sleep(0.05)
+        self._drop_queued()
+
+    def _drop_queued(self) -> None:
         for unit in self._queue:
             if not unit.job.future.done():
-                unit.job.future.set_exception(RuntimeError("the server is shutting down"))
+                unit.job.future.set_exception(ShuttingDown())
         self._queue.clear()
-        self._executor.shutdown(wait=True)
 
     def backlog_s(self) -> float:
         """Estimated seconds of the work waiting (0 before any call was measured)."""
@@ -120,6 +140,8 @@ class Batcher:
 
     def submit(self, scene: PreparedScene | None = None, raw: dict[str, np.ndarray] | None = None) -> Job:
         """Queue a scene's batches, or one raw graph call (OIP v2 infer): every inference takes this path."""
+        if self._closing:
+            raise ShuttingDown()
         job = Job(scene, asyncio.get_running_loop().create_future(), raw)
         units = [_Unit(job, i) for i in range(len(job.outputs))]
         backlog = self.backlog_s()

@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 from fastapi import APIRouter, Request, Response
+from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 from pydantic.json_schema import models_json_schema
@@ -89,7 +90,8 @@ def _split_body(body: bytes, header_length: str | None) -> tuple[bytes, bytes]:
     """(JSON header, binary tensor data) of an infer body; without the header length it is all JSON."""
     if header_length is None:
         return body, b""
-    if not header_length.isdigit() or int(header_length) > len(body):
+    # ASCII digits only: str.isdigit() is also true for "²", which int() refuses
+    if not (header_length.isascii() and header_length.isdigit()) or int(header_length) > len(body):
         raise ApiError(
             400,
             f"{HEADER_LENGTH} must be a byte count within the body ({len(body)} bytes), got {header_length!r}",
@@ -147,7 +149,12 @@ def _tensor_values(spec, tensor, loc: str, binary: bytes, offset: int) -> tuple[
             f"{spec.name}: {len(tensor.data)} values for shape {list(spec.shape)}",
             [{"loc": f"{loc}.data", "msg": f"needs {count} values"}],
         )
-    return np.asarray(tensor.data, dtype=np.float64 if spec.dtype == "float32" else None), offset
+    try:
+        return np.asarray(tensor.data, dtype=np.float64 if spec.dtype == "float32" else None), offset
+    except OverflowError:  # an integer literal beyond any float (309 digits and more)
+        raise ApiError(
+            400, f"{spec.name}: a value is too large for {DATATYPES[spec.dtype]}", [{"loc": f"{loc}.data", "msg": "out of range"}]
+        ) from None
 
 
 def _decode(request: InferRequest, binary: bytes, service: Service) -> dict[str, np.ndarray]:
@@ -240,14 +247,14 @@ def request_schemas() -> dict:
 async def infer(model_name: str, raw: Request, service: ServiceDep) -> Response:
     _model(model_name, service)
     json_header, binary = _split_body(await raw.body(), raw.headers.get(HEADER_LENGTH))
-    request = _parse(json_header)
+    request = await run_in_threadpool(_parse, json_header)  # a large body's parsing must not stall the event loop
     if request.model_name not in (None, model_name):
         raise ApiError(
             400,
             f"the body names model {request.model_name!r}, the path {model_name!r}",
             [{"loc": "model_name", "msg": "differs from the model in the path"}],
         )
-    inputs = _decode(request, binary, service)
+    inputs = await run_in_threadpool(_decode, request, binary, service)
     output_specs_ = _specs(service)[1]
     wanted = [o.name for o in request.outputs] if request.outputs else [s.name for s in output_specs_]
     unknown = sorted(set(wanted) - {s.name for s in output_specs_})

@@ -6,13 +6,14 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from macformer.data.json_format import LaneMapJSON, ScenarioJSON
+from macformer.data.json_format import LaneMapJSON, ScenarioJSON, Text
 
 MapId = Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9._-]+$")]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # strict: integers are JSON integers, not true/false or "5"
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class PredictRequest(_Strict):
@@ -20,7 +21,7 @@ class PredictRequest(_Strict):
     map_id: MapId | None = Field(
         None, description="use the map uploaded with PUT /v1/maps/{map_id}; scenario.lanes must then be empty"
     )
-    targets: list[Annotated[str, Field(min_length=1)]] | None = Field(
+    targets: list[Annotated[Text, Field(min_length=1)]] | None = Field(
         None, description="track ids to predict (default: focal and scored tracks, else every observed track)"
     )
     current_step: Annotated[int, Field(ge=0)] | None = Field(
@@ -114,7 +115,7 @@ class ServerMetadata(BaseModel):
 
 
 class InferTensor(_Strict):
-    name: str
+    name: Text
     shape: list[Annotated[int, Field(ge=0)]]
     datatype: Datatype
     data: list[float | int | bool] | None = Field(
@@ -124,15 +125,15 @@ class InferTensor(_Strict):
 
 
 class RequestedOutput(_Strict):
-    name: str
+    name: Text
     parameters: dict | None = None
 
 
 class InferRequest(_Strict):
-    id: str | None = None
+    id: Text | None = None
     # Not in the OIP v2 request body, but the KServe SDK sends them; a model_name must be the route's model.
-    model_name: str | None = None
-    model_version: str | None = None
+    model_name: Text | None = None
+    model_version: Text | None = None
     inputs: list[InferTensor]
     outputs: list[RequestedOutput] | None = None
     parameters: dict | None = None

@@ -12,7 +12,7 @@ import numpy as np
 from fastapi import Depends, Request
 
 from macformer.runtime.predictor import Predictor, PreparedScene
-from macformer.server.batcher import Batcher, Job, QueueFull
+from macformer.server.batcher import Batcher, Job, QueueFull, ShuttingDown
 from macformer.server.maps import MapCache
 from macformer.server.metrics import Metrics
 from macformer.server.settings import Settings
@@ -80,7 +80,10 @@ class Service:
                 raise ApiError(CLIENT_CLOSED, "the client closed the connection before the answer was ready")
             self.metrics.rejected.labels("timeout").inc()
             raise ApiError(504, f"no answer within {self.settings.request_timeout_s} s (MACFORMER_REQUEST_TIMEOUT_S)")
-        job.future.result()  # a failed graph call raises here
+        try:
+            job.future.result()  # a failed graph call raises here
+        except ShuttingDown as error:  # queued work dropped when the shutdown's grace ran out
+            raise ApiError(503, f"{error}; send the request again", headers={"Retry-After": "1"}) from None
         return job
 
 

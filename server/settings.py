@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -22,6 +22,19 @@ class Settings(BaseSettings):
     max_batch_wait_ms: float = Field(5.0, ge=0, description="how long a graph call waits for more requests to join")
     max_queue: int = Field(64, ge=1, description="requests waiting for the model; more are refused with 503")
     request_timeout_s: float = Field(30.0, gt=0, description="a request still unanswered after this gets 504")
+    shutdown_timeout_s: float = Field(
+        10.0,
+        ge=0,
+        description="on SIGTERM, how long queued requests may still run; past it they get 503 with Retry-After "
+        "(the graph call in flight always finishes)",
+    )
+
+    # Connections (uvicorn): a bound on open connections and a timeout on bodies that stop arriving.
+    max_connections: int = Field(256, ge=1, description="open connections at once; more get 503 (uvicorn limit_concurrency)")
+    keep_alive_timeout_s: float = Field(5.0, gt=0, description="idle keep-alive connections are closed after this")
+    body_timeout_s: float = Field(
+        10.0, gt=0, description="a request body that sends nothing for this long gets 408 and its connection is closed"
+    )
 
     # Input limits (checked before any work is done).
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024)
@@ -51,3 +64,10 @@ class Settings(BaseSettings):
         False, description="with a token, leave /openapi.json, /docs and /redoc open (the API's description, no model or data)"
     )
     cors_origins: list[str] = Field(default_factory=list, description="origins allowed by CORS (none: CORS off)")
+
+    @field_validator("token")
+    @classmethod
+    def _token_not_empty(cls, token: str | None) -> str | None:
+        if token is not None and not token.strip():
+            raise ValueError("MACFORMER_TOKEN is set but empty: give it a token, or unset it to serve without auth")
+        return token

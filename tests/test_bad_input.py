@@ -153,11 +153,11 @@ def _document(**changes):
         ({"start_timestamp_ns": float("nan")}, "start_timestamp_ns", "finite"),
         ({"lanes.0.centerline": [[0, 0]]}, "lanes.0.centerline", "at least 2"),
         ({"lanes.0.lane_type": "HOVERCRAFT"}, "lanes.0.lane_type", "Input should be"),
-        ({"lanes.0.successors": [3]}, "lanes[0].successors", "not in lanes"),
+        ({"lanes.0.successors": [3]}, "lanes.0.successors", "not in lanes"),
         ({"lanes.0.id": 2**63}, "lanes.0.id", "less than or equal to 9223372036854775807"),  # past int64: AV2 ids are int64
         ({"lanes.0.id": -(2**63) - 1}, "lanes.0.id", "greater than or equal to -9223372036854775808"),
         ({"lanes.1.predecessors": [10**30]}, "lanes.1.predecessors.0", "less than or equal to"),
-        ({"tracks.0.timesteps": [0, 7]}, "tracks[0]", ">= num_timesteps"),
+        ({"tracks.0.timesteps": [0, 7]}, "tracks.0.timesteps.1", ">= num_timesteps"),
         ({"focal_track_id": "zz"}, "focal_track_id", "not a track id"),
         ({"num_observed": 5}, "num_observed", "exceeds num_timesteps"),
     ],

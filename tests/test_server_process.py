@@ -160,9 +160,13 @@ def test_the_load_and_fault_benchmark_loses_no_accepted_request(tiny_onnx):
     assert disconnect["dropped_as_disconnected"] <= disconnect["clients_that_hung_up"]
     flood = asyncio.run(service_load.oip_flood_phase(tiny_onnx, 1, inputs, small_scenes(2), 1))
     assert flood["answers"].get("oip 200", 0) > 0 and flood["answers"].get("predict 200", 0) > 0
+    assert flood["health_ready_during_flood"]["runs"] > 0 and 0 <= flood["admitted_504_share"] <= 1
+    unauthenticated = asyncio.run(service_load.unauthenticated_phase(tiny_onnx, 1, 1))
+    assert unauthenticated["answers"] == {"401": unauthenticated["connections"]}
     sigterm = asyncio.run(service_load.sigterm_phase(tiny_onnx, 1, dense, 1))
     assert sigterm["exit_code"] in (0, -15)  # uvicorn re-raises SIGTERM once its graceful shutdown is done
-    assert sigterm["answers"].get("predict 200", 0) + sigterm["not_accepted"] == sigterm["requests_in_flight"] + 2
+    answered = sigterm["answers"].get("predict 200", 0) + sigterm["answers"].get("predict 503", 0)
+    assert answered + sigterm["not_accepted"] == sigterm["requests_in_flight"] + 2
     for outcomes in (burst, disconnect["idle"], disconnect["after"], flood, sigterm):
         assert outcomes["accepted_not_answered"] == 0
 
@@ -278,3 +282,71 @@ def test_the_docker_build_context_holds_the_package_and_the_onnx_model_only():
     tracked_code = subprocess.run(["git", "ls-files", "*.py"], cwd=REPO, capture_output=True, text=True, check=True)
     package = [n for n in tracked_code.stdout.split() if not n.startswith(("tests/", "examples/")) and (REPO / n).exists()]
     assert set(package) <= set(context), "the image lacks package code"
+
+
+def _raw_request(port: int, head: bytes, body_part: bytes, wait_s: float) -> bytes:
+    """Send a request's head and part of its body on a raw connection, then read what comes back within wait_s."""
+    import socket
+
+    with socket.create_connection(("127.0.0.1", port), timeout=wait_s) as connection:
+        connection.sendall(head + body_part)
+        answer = b""
+        try:
+            while chunk := connection.recv(65536):
+                answer += chunk
+        except TimeoutError:
+            pass
+    return answer
+
+
+def test_no_body_is_read_before_the_token_and_a_stalled_body_gets_408(tiny_onnx):
+    """Without a token, a chunked body still arriving gets its 401 at once, unread; with the token, a body that
+    stops arriving gets 408 after MACFORMER_BODY_TIMEOUT_S, and the server keeps serving."""
+    port = free_port()
+    server = _serve(tiny_onnx, port, token="secret", body_timeout_s=1)
+    try:
+        head = b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\nContent-Type: application/json\r\n\r\n"
+        started = time.time()
+        answer = _raw_request(port, head, b"400\r\n" + b" " * 1024 + b"\r\n", wait_s=3)
+        assert answer.startswith(b"HTTP/1.1 401") and time.time() - started < 2.9, answer[:200]
+        authorised = head.replace(b"Host: x\r\n", b"Host: x\r\nAuthorization: Bearer secret\r\n")
+        started = time.time()
+        piece = b'{"scenario": {}}'  # 16 bytes: one chunk, and then nothing more
+        answer = _raw_request(port, authorised, b"10\r\n" + piece + b"\r\n", wait_s=5)
+        assert answer.startswith(b"HTTP/1.1 408") and b"MACFORMER_BODY_TIMEOUT_S" in answer, answer[:300]
+        assert 0.9 < time.time() - started < 4.9
+        assert httpx.get(f"http://127.0.0.1:{port}/v2/health/ready").status_code == 200
+    finally:
+        stop(server)
+
+
+def test_shutdown_answers_queued_requests_503_once_its_grace_runs_out():
+    """SIGTERM with a queue of dense scenes and MACFORMER_SHUTDOWN_TIMEOUT_S=1: every request gets an answer,
+    the work past the grace a 503 with Retry-After, and the server exits long before the request timeout."""
+    from macformer.benchmarks.service_load import DENSE
+    from macformer.data import read_scenario
+    from macformer.runtime.predictor import bundled_model
+
+    body = {"scenario": scenario_to_dict(read_scenario(DENSE))}
+    port = free_port()
+    server = _serve(bundled_model(), port, shutdown_timeout_s=1, max_queue=64, request_timeout_s=120)
+
+    async def run():
+        sending = asyncio.create_task(burst(port, [body] * 6, concurrency=6))
+        await asyncio.sleep(1.5)  # the first call runs, the others wait in the queue
+        server.terminate()
+        stopped = time.time()
+        responses = (await sending)[0]
+        return responses, stopped
+
+    try:
+        responses, stopped = asyncio.run(run())
+        server.wait(timeout=60)
+        exited_after_s = time.time() - stopped
+    finally:
+        stop(server)
+    statuses = [r.status_code for r in responses]
+    assert 503 in statuses and set(statuses) <= {200, 503}, statuses
+    refused = next(r for r in responses if r.status_code == 503)
+    assert refused.headers["retry-after"] == "1" and "shutting down" in refused.json()["error"]
+    assert exited_after_s < 30, exited_after_s

@@ -13,7 +13,7 @@ import json
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from macformer.data.errors import ScenarioError
 from macformer.data.scenario import (
@@ -41,16 +41,42 @@ MarkType = Literal[LANE_MARK_TYPES]  # type: ignore[valid-type]
 MapId = Annotated[int, Field(ge=-(2**63), le=2**63 - 1)]
 
 
+def _unicode(value: str) -> str:
+    """A string that can be written back as UTF-8: JSON's \\udc80 escapes decode to lone surrogates, which cannot."""
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ValueError("must be valid Unicode text (it holds a lone surrogate)") from None
+    return value
+
+
+Text = Annotated[str, AfterValidator(_unicode)]  # every string a client sends, and may get back in an answer
+
+
+class FieldError(ValueError):
+    """A check across fields that names the field at fault: `loc` is its path below the model that raised it."""
+
+    def __init__(self, loc: tuple, message: str):
+        super().__init__(message)
+        self.loc = loc
+
+
+def error_loc(error: dict) -> tuple:
+    """The full path of one pydantic error, a FieldError's own path below the model included."""
+    return (*error["loc"], *getattr((error.get("ctx") or {}).get("error"), "loc", ()))
+
+
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # strict: integers are JSON integers, not true/false or "5"; floats are JSON numbers
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class TrackJSON(_Strict):
     """One agent: its kinematic state at each step where it was observed (10 Hz grid)."""
 
-    id: str = Field(min_length=1, description="track id, unique in the scenario")
+    id: Text = Field(min_length=1, description="track id, unique in the scenario")
     object_type: ObjectType = "vehicle"
-    category: Literal[0, 1, 2, 3] = Field(1, description="AV2 object_category: 0 fragment, 1 unscored, 2 scored, 3 focal")
+    category: int = Field(1, ge=0, le=3, description="AV2 object_category: 0 fragment, 1 unscored, 2 scored, 3 focal")
     timesteps: list[Annotated[int, Field(ge=0)]] = Field(
         min_length=1, description="steps (0-based, 10 Hz) where the track is present, strictly increasing"
     )
@@ -65,9 +91,10 @@ class TrackJSON(_Strict):
         n = len(self.timesteps)
         for name in ("x", "y", "heading", "vx", "vy"):
             if len(getattr(self, name)) != n:
-                raise ValueError(f"{name} has {len(getattr(self, name))} values but timesteps has {n}")
-        if any(b <= a for a, b in zip(self.timesteps, self.timesteps[1:])):
-            raise ValueError("timesteps must be strictly increasing")
+                raise FieldError((name,), f"{name} has {len(getattr(self, name))} values but timesteps has {n}")
+        for k, (a, b) in enumerate(zip(self.timesteps, self.timesteps[1:])):
+            if b <= a:
+                raise FieldError(("timesteps", k + 1), f"timesteps must be strictly increasing ({b} after {a})")
         return self
 
 
@@ -91,7 +118,7 @@ class LaneJSON(_Strict):
     def _boundaries_usable(self) -> LaneJSON:
         for name in ("left_boundary", "right_boundary"):
             if len(getattr(self, name)) == 1:
-                raise ValueError(f"{name} needs at least 2 points (or none)")
+                raise FieldError((name,), f"{name} needs at least 2 points (or none)")
         return self
 
 
@@ -107,9 +134,12 @@ class CrossingJSON(_Strict):
 
 
 def _check_lane_references(lanes: list[LaneJSON]) -> None:
-    lane_ids = {lane.id for lane in lanes}
-    if len(lane_ids) != len(lanes):
-        raise ValueError("lane ids are not unique")
+    seen = {}
+    for i, lane in enumerate(lanes):
+        if lane.id in seen:
+            raise FieldError(("lanes", i, "id"), f"lane id {lane.id} is used twice (lanes {seen[lane.id]} and {i})")
+        seen[lane.id] = i
+    lane_ids = set(seen)
     for i, lane in enumerate(lanes):
         refs = {
             "predecessors": lane.predecessors,
@@ -120,7 +150,7 @@ def _check_lane_references(lanes: list[LaneJSON]) -> None:
         for name, ids in refs.items():
             missing = [ref for ref in ids if ref not in lane_ids]
             if missing:
-                raise ValueError(f"lanes[{i}].{name}: lane id(s) {missing} are not in lanes")
+                raise FieldError(("lanes", i, name), f"lane id(s) {missing} are not in lanes")
 
 
 class LaneMapJSON(_Strict):
@@ -140,13 +170,13 @@ class ScenarioJSON(_Strict):
     """A scenario: tracks on a 10 Hz grid of `num_timesteps` steps and a lane map."""
 
     format: Literal["macformer.scenario/1"] = FORMAT
-    scenario_id: str = "scenario"
+    scenario_id: Text = "scenario"
     num_timesteps: int = Field(ge=1, description="length of the step grid")
     num_observed: int = Field(ge=1, description="steps 0..num_observed-1 are history; the last one is the prediction time")
-    focal_track_id: str | None = None
-    city: str = ""
+    focal_track_id: Text | None = None
+    city: Text = ""
     map_id: int = Field(0, ge=0)
-    slice_id: str = ""
+    slice_id: Text = ""
     start_timestamp_ns: FiniteFloat = 0.0
     tracks: list[TrackJSON] = Field(min_length=1)
     lanes: list[LaneJSON] = Field(default_factory=list)
@@ -156,15 +186,21 @@ class ScenarioJSON(_Strict):
     @model_validator(mode="after")
     def _consistent(self) -> ScenarioJSON:
         if self.num_observed > self.num_timesteps:
-            raise ValueError(f"num_observed ({self.num_observed}) exceeds num_timesteps ({self.num_timesteps})")
-        track_ids = [track.id for track in self.tracks]
-        if len(set(track_ids)) != len(track_ids):
-            raise ValueError("track ids are not unique")
+            raise FieldError(
+                ("num_observed",), f"num_observed ({self.num_observed}) exceeds num_timesteps ({self.num_timesteps})"
+            )
+        seen = {}
         for i, track in enumerate(self.tracks):
+            if track.id in seen:
+                raise FieldError(("tracks", i, "id"), f"track id {track.id!r} is used twice (tracks {seen[track.id]} and {i})")
+            seen[track.id] = i
             if track.timesteps[-1] >= self.num_timesteps:
-                raise ValueError(f"tracks[{i}] ({track.id}): timestep {track.timesteps[-1]} >= num_timesteps")
-        if self.focal_track_id is not None and self.focal_track_id not in track_ids:
-            raise ValueError(f"focal_track_id {self.focal_track_id!r} is not a track id")
+                raise FieldError(
+                    ("tracks", i, "timesteps", len(track.timesteps) - 1),
+                    f"track {track.id!r}: timestep {track.timesteps[-1]} >= num_timesteps ({self.num_timesteps})",
+                )
+        if self.focal_track_id is not None and self.focal_track_id not in seen:
+            raise FieldError(("focal_track_id",), f"focal_track_id {self.focal_track_id!r} is not a track id")
         _check_lane_references(self.lanes)
         return self
 
@@ -244,7 +280,7 @@ def scenario_from_model(doc: ScenarioJSON) -> Scenario:
 
 
 def _validation_error(error: ValidationError, source: str) -> ScenarioError:
-    details = [{"loc": ".".join(str(part) for part in e["loc"]), "msg": e["msg"]} for e in error.errors()]
+    details = [{"loc": ".".join(str(part) for part in error_loc(e)), "msg": e["msg"]} for e in error.errors()]
     first = details[0]
     where = f"{source}: {first['loc']}" if first["loc"] else source
     more = f" (and {len(details) - 1} more)" if len(details) > 1 else ""
