@@ -19,6 +19,7 @@ from macformer.commands import (
     cmd_mix,
     cmd_plot,
     cmd_predict,
+    cmd_replay,
     cmd_schema,
     cmd_serve,
     cmd_train,
@@ -194,6 +195,14 @@ def _add_runtime_commands(commands) -> None:
     )
     serve.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
     serve.set_defaults(run=cmd_serve)
+
+    replay = commands.add_parser("replay", help="stream a recorded scenario to a running service, one frame per step")
+    replay.add_argument("scenario", help="AV2 scenario folder or .json scenario")
+    replay.add_argument("--url", default="http://127.0.0.1:8000", help="the service")
+    replay.add_argument("--rate", type=float, default=10.0, help="frames per second (0: as fast as they are answered)")
+    replay.add_argument("--ws", action="store_true", help="send the frames on the stream's WebSocket")
+    replay.add_argument("--token", default=os.environ.get("MACFORMER_TOKEN"), help="bearer token (default: $MACFORMER_TOKEN)")
+    replay.set_defaults(run=cmd_replay)
 
     info = commands.add_parser("info", help="parameter counts of the presets next to the paper's")
     info.add_argument("--protocol", choices=("av1", "av2"), default="av1")

@@ -9,6 +9,8 @@ import sys
 import warnings
 from pathlib import Path
 
+import numpy as np
+
 from macformer import shared_data_dir
 from macformer.data.errors import ScenarioError
 
@@ -406,3 +408,80 @@ def _check_port_free(host: str, port: int) -> None:
             probe.bind((host, port))
         except OSError as error:
             raise ScenarioError("--port", f"cannot listen on {host}:{port}: {error.strerror or error}") from None
+
+
+def stream_frames(scenario, steps) -> list[dict]:
+    """One stream frame per step of `scenario`: the agents observed at it, time stamps 0.1 s apart."""
+    tracks = scenario.tracks
+    frames = []
+    for step in steps:
+        rows = np.flatnonzero(tracks.valid[:, step])
+        agents = [
+            {
+                "id": tracks.ids[i],
+                "x": float(tracks.position[i, step, 0]),
+                "y": float(tracks.position[i, step, 1]),
+                "heading": float(tracks.heading[i, step]),
+                "vx": float(tracks.velocity[i, step, 0]),
+                "vy": float(tracks.velocity[i, step, 1]),
+                "object_type": tracks.object_types[i],
+            }
+            for i in rows
+        ]
+        frames.append({"timestamp_s": round(0.1 * step, 6), "agents": agents})
+    return frames
+
+
+def cmd_replay(args) -> None:
+    """Stream a recorded scenario's observed steps to a running service, one frame each, at --rate frames/s."""
+    from macformer.client import StreamClient, StreamError
+    from macformer.data import load_scenario, scenario_to_dict
+    from macformer.runtime.timing import summarize
+
+    scenario = load_scenario(args.scenario)
+    doc = scenario_to_dict(scenario)
+    client = StreamClient(args.url, token=args.token)
+    frames = stream_frames(scenario, range(scenario.num_observed))
+    try:
+        stream_id = client.open(lane_map={k: doc[k] for k in ("lanes", "drivable_areas", "pedestrian_crossings")})
+        seconds, answers = _send_frames(client, stream_id, frames, args.rate, args.ws)
+        client.close(stream_id)
+    except (StreamError, OSError) as error:
+        raise ScenarioError(args.url, str(error)) from None
+    latency = summarize(seconds)
+    print(f"{len(frames)} frames: latency p50 {latency['p50_ms']:.1f} ms, p99 {latency['p99_ms']:.1f} ms")
+    fde = _final_errors(scenario, answers[-1]["predictions"])
+    if fde:
+        print(f"minFDE at the last frame against the recorded future: {np.mean(fde):.3f} m over {len(fde)} agents")
+    else:
+        print("the scenario has no recorded future at the prediction horizon: no minFDE")
+
+
+def _send_frames(client, stream_id: str, frames: list[dict], rate: float, websocket: bool) -> tuple[list[float], list]:
+    """Send the frames at `rate` per second (0: each as soon as the last is answered); each one's latency and answer."""
+    import contextlib
+    import time
+
+    seconds, answers, started = [], [], time.perf_counter()
+    with client.connect(stream_id) if websocket else contextlib.nullcontext(client) as sender:
+        for k, frame in enumerate(frames):
+            if rate > 0:
+                time.sleep(max(0.0, started + k / rate - time.perf_counter()))
+            sent = time.perf_counter()
+            answers.append(sender.frame(stream_id, **frame) if not websocket else sender.frame(**frame))
+            seconds.append(time.perf_counter() - sent)
+    return seconds, answers
+
+
+def _final_errors(scenario, predictions: list[dict]) -> list[float]:
+    """minFDE of each predicted agent whose recorded future reaches the horizon."""
+    tracks, horizon = scenario.tracks, scenario.num_observed - 1 + 30
+    if horizon >= scenario.num_timesteps:
+        return []
+    errors = []
+    for entry in predictions:
+        row = tracks.index(entry["track_id"])
+        if tracks.valid[row, horizon]:
+            ends = np.array(entry["trajectories"])[:, -1]  # [K, 2]
+            errors.append(float(np.linalg.norm(ends - tracks.position[row, horizon], axis=1).min()))
+    return errors

@@ -19,7 +19,7 @@ from starlette.routing import Match
 from macformer import __version__
 from macformer.data.json_format import error_loc
 from macformer.runtime.predictor import Predictor
-from macformer.server import oip, routes
+from macformer.server import oip, routes, stream_routes
 from macformer.server.batcher import Batcher
 from macformer.server.maps import MapCache
 from macformer.server.metrics import Metrics
@@ -28,6 +28,7 @@ from macformer.server.middleware import error_response as _error
 from macformer.server.schemas import ErrorResponse
 from macformer.server.service import ApiError, Service
 from macformer.server.settings import Settings
+from macformer.server.streams import StreamStore
 
 ERRORS = {code: {"model": ErrorResponse} for code in (400, 401, 404, 408, 413, 422, 503, 504)}
 
@@ -73,6 +74,7 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
     )
     app.state.service = None
     app.include_router(routes.router)
+    app.include_router(stream_routes.router)
     app.include_router(oip.router)
     app.include_router(oip.health)
     _document_oip_bodies(app)
@@ -96,7 +98,8 @@ def _lifespan(settings: Settings, metrics: Metrics, predictor: Predictor | None)
             loaded, metrics, settings.batching, settings.max_batch_wait_ms, settings.max_queue, settings.request_timeout_s
         )
         await batcher.start()
-        app.state.service = Service(settings, loaded, batcher, MapCache(settings.max_maps, settings.max_map_cache_bytes), metrics)
+        maps = MapCache(settings.max_maps, settings.max_map_cache_bytes)
+        app.state.service = Service(settings, loaded, batcher, maps, metrics, StreamStore(settings.max_streams))
         try:
             yield
         finally:

@@ -35,3 +35,7 @@ class Metrics:
         )
         self.maps_cached = Gauge("macformer_maps_cached", "Maps in the map cache", registry=self.registry)
         self.map_cache_bytes = Gauge("macformer_map_cache_bytes", "Memory held by the map cache", registry=self.registry)
+        self.streams = Gauge("macformer_streams", "Open streams", registry=self.registry)
+        self.frames = Counter(
+            "macformer_stream_frames", "Stream frames received, by outcome", ["outcome"], registry=self.registry
+        )

@@ -6,7 +6,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from macformer.data.json_format import LaneMapJSON, ScenarioJSON, Text
+from macformer.data.json_format import FiniteFloat, LaneMapJSON, ObjectType, ScenarioJSON, Text
 
 MapId = Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9._-]+$")]
 
@@ -58,6 +58,52 @@ class PredictResponse(BaseModel):
     timings_ms: StageTimings
     graph_calls: int = Field(description="32-agent graph calls this request needed")
     shared_calls: int = Field(description="of those, calls shared with other requests (dynamic batching)")
+
+
+class StreamRequest(_Strict):
+    map_id: MapId | None = Field(None, description="a map uploaded with PUT /v1/maps/{map_id}")
+    map: LaneMapJSON | None = Field(None, description="or the lane map itself, as a map upload's body")
+    targets: Literal["all", "named"] = Field(
+        "all", description="all: predict every agent of a frame (unless the frame names its targets); named: only those named"
+    )
+    ttl_s: float | None = Field(
+        None, gt=0, description="the stream ends this long after its last frame (default and maximum: MACFORMER_STREAM_TTL_S)"
+    )
+
+
+class StreamCreated(BaseModel):
+    stream_id: str
+    expires_in_s: float
+
+
+class StreamAgent(_Strict):
+    """One tracked object of a frame, in the map's frame."""
+
+    id: Annotated[Text, Field(min_length=1)]
+    x: FiniteFloat
+    y: FiniteFloat
+    heading: FiniteFloat = Field(description="radians, counter-clockwise from +x")
+    vx: FiniteFloat = Field(description="metres per second")
+    vy: FiniteFloat
+    object_type: ObjectType = "vehicle"
+
+
+class FrameRequest(_Strict):
+    timestamp_s: FiniteFloat = Field(description="seconds, increasing from frame to frame (about 0.1 apart)")
+    agents: list[StreamAgent] = Field(description="the objects tracked in this frame; an agent left out has a missing step")
+    targets: list[Annotated[Text, Field(min_length=1)]] | None = Field(
+        None, description="agents to predict at this frame (default: the stream's targets policy)"
+    )
+    predict: bool = Field(True, description="false: only add the frame to the history (warm-up)")
+
+
+class StreamInfo(BaseModel):
+    stream_id: str
+    agents: int = Field(description="agents in the history")
+    history_steps: int = Field(description="grid steps the predictions use")
+    frames: int = Field(description="frames received")
+    last_timestamp_s: float | None
+    expires_in_s: float
 
 
 class MapRequest(LaneMapJSON):

@@ -16,6 +16,7 @@ from macformer.server.batcher import Batcher, Job, QueueFull, ShuttingDown
 from macformer.server.maps import MapCache
 from macformer.server.metrics import Metrics
 from macformer.server.settings import Settings
+from macformer.server.streams import StreamStore
 
 CLIENT_CLOSED = 499  # nginx's status for "client closed request": logged and counted, never seen by the client
 
@@ -35,6 +36,7 @@ class Service:
     batcher: Batcher
     maps: MapCache
     metrics: Metrics
+    streams: StreamStore
 
     @property
     def model_name(self) -> str:

@@ -55,6 +55,10 @@ class Settings(BaseSettings):
     )
     max_timesteps: int = Field(400, ge=1, description="length of a scenario's step grid (history + future)")
 
+    # Streams (`POST /v1/streams`): the server keeps each stream's history, in memory only.
+    max_streams: int = Field(64, ge=1, description="open streams at once; one more gets 503")
+    stream_ttl_s: float = Field(60.0, gt=0, description="a stream ends this long after its last frame")
+
     # Map cache for `PUT /v1/maps/{map_id}`: least recently used maps are evicted beyond these.
     max_maps: int = Field(64, ge=1)
     max_map_cache_bytes: int = Field(512 * 1024 * 1024, ge=1)

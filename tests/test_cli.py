@@ -172,3 +172,19 @@ def test_train_help_works_without_torch_and_shows_the_defaults():
         timeout=60,
     )
     assert untrained.returncode == 1 and "training needs torch: pip install -e '.[train]'" in untrained.stderr
+
+
+def test_serve_refuses_an_empty_token_in_one_line():
+    import os
+
+    result = subprocess.run(
+        [sys.executable, "-m", "macformer", "serve"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "MACFORMER_TOKEN": ""},
+    )
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip().splitlines() == [
+        "error: setting token: MACFORMER_TOKEN is set but empty: give it a token, or unset it to serve without auth"
+    ]

@@ -350,3 +350,29 @@ def test_shutdown_answers_queued_requests_503_once_its_grace_runs_out():
     refused = next(r for r in responses if r.status_code == 503)
     assert refused.headers["retry-after"] == "1" and "shutting down" in refused.json()["error"]
     assert exited_after_s < 30, exited_after_s
+
+
+@pytest.mark.parametrize("websocket", [False, True])
+def test_replay_streams_a_scenario_to_a_running_service(tiny_onnx, websocket):
+    """`macformer replay` against `macformer serve`: a frame per observed step over HTTP or the WebSocket, the
+    latency percentiles, and minFDE against the recorded future (the NGSIM window has one)."""
+    from macformer.benchmarks.service_load import DENSE
+
+    port = free_port()
+    server = _serve(tiny_onnx, port, token="secret")
+    try:
+        command = [sys.executable, "-m", "macformer", "replay", str(DENSE), "--url", f"http://127.0.0.1:{port}", "--rate", "0"]
+        result = subprocess.run(
+            command + (["--ws"] if websocket else []),
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env={**os.environ, "MACFORMER_TOKEN": "secret"},
+        )
+        refused = subprocess.run(command + ["--token", "wrong"], capture_output=True, text=True, timeout=120)
+    finally:
+        stop(server)
+    assert result.returncode == 0, result.stderr
+    assert re.search(r"^20 frames: latency p50 [0-9.]+ ms, p99 [0-9.]+ ms$", result.stdout, re.M), result.stdout
+    assert re.search(r"^minFDE at the last frame against the recorded future: [0-9.]+ m over \d+ agents$", result.stdout, re.M)
+    assert refused.returncode == 2 and "401" in refused.stderr

@@ -13,8 +13,12 @@ from fastapi.testclient import TestClient  # noqa: E402
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
+from macformer.data import AV1, cut_window, read_scenario  # noqa: E402
+from macformer.runtime.packing import pack_batches  # noqa: E402
 from macformer.server.app import create_app  # noqa: E402
 from macformer.server.settings import Settings  # noqa: E402
+
+from conftest import AV2_FIXTURE  # noqa: E402
 
 EXAMPLES_PER_OPERATION = 40
 VALID_SCENE = "generated-valid-scene"
@@ -41,7 +45,7 @@ def app(tiny_predictor):
             max_lane_km=20,
             max_timesteps=60,
             max_targets=8,
-            max_body_bytes=256 * 1024,
+            max_body_bytes=8 * 1024 * 1024,  # a packed OIP call as JSON tensors is about 2 MB
         ),
         predictor=tiny_predictor,
     )
@@ -93,6 +97,27 @@ def valid_scenarios(draw):
     }
 
 
+@st.composite
+def valid_infer_bodies(draw, inputs: dict):
+    """OIP infer bodies the server must answer with 200: a real scene's packed call (the AV2 fixture), one agent's
+    observed position moved by up to 10 m and a random choice of the agents to predict."""
+    agent_history = inputs["agent_history"].copy()
+    agent_history[0, -1, :2] += draw(st.tuples(st.floats(-10, 10), st.floats(-10, 10)))
+    occupied = inputs["agent_valid"].any(-1)
+    target_mask = occupied & draw(st.lists(st.booleans(), min_size=len(occupied), max_size=len(occupied)))
+    arrays = {**inputs, "agent_history": agent_history, "target_mask": target_mask}
+    tensors = [
+        {
+            "name": name,
+            "shape": list(value.shape),
+            "datatype": "BOOL" if value.dtype == bool else "FP32",
+            "data": value.ravel().tolist(),
+        }
+        for name, value in arrays.items()
+    ]
+    return {"id": VALID_SCENE, "inputs": tensors}
+
+
 def _with_body(pair):
     case, body = pair
     case.body = body
@@ -111,6 +136,7 @@ def test_no_server_errors_and_responses_match_the_schema(app):
     operations = [result.ok() for result in schema.get_all_operations()]
     assert len(operations) >= 12
     model_name = app.state.service.model_name
+    packed = pack_batches(cut_window(read_scenario(AV2_FIXTURE), AV1))[0].graph_inputs()
     calls = []
     for operation in operations:
         strategy = operation.as_strategy()
@@ -118,6 +144,9 @@ def test_no_server_errors_and_responses_match_the_schema(app):
             strategy = st.one_of(strategy, st.tuples(strategy, valid_scenarios()).map(_with_body))
         if "{model_name}" in operation.path:  # random names give 404; the served name reaches the handlers
             strategy = st.tuples(strategy, st.booleans()).map(lambda pair: _with_model_name(pair, model_name))
+        if operation.path.endswith("/infer"):  # and real packed calls, under the served name, reach the model
+            valid = st.tuples(strategy, valid_infer_bodies(packed)).map(_with_body)
+            strategy = st.one_of(strategy, valid.map(lambda case: _with_model_name((case, True), model_name)))
 
         @given(case=strategy)
         @settings(
@@ -134,12 +163,13 @@ def test_no_server_errors_and_responses_match_the_schema(app):
                 isinstance(case.body, dict)
                 and isinstance(case.body.get("scenario"), dict)
                 and case.body["scenario"].get("scenario_id") == VALID_SCENE
-            ):
-                assert response.status_code == 200, response.text  # a valid scene always gets its prediction
+            ) or (isinstance(case.body, dict) and case.body.get("id") == VALID_SCENE):
+                assert response.status_code == 200, response.text  # a valid scene or call always gets its answer
             calls.append((operation.path, response.status_code))
 
         check()
     print(f"{len(calls)} generated requests:", sorted(collections.Counter(calls).items()))
     assert len(calls) >= 250, len(calls)
     answered = {path for path, status in calls if status == 200}
-    assert {"/v1/predict", "/v2/models/{model_name}", "/v2/models/{model_name}/ready"} <= answered, sorted(set(calls))
+    reached = {"/v1/predict", "/v2/models/{model_name}", "/v2/models/{model_name}/ready", "/v2/models/{model_name}/infer"}
+    assert reached <= answered, sorted(set(calls))
