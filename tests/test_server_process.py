@@ -376,3 +376,34 @@ def test_replay_streams_a_scenario_to_a_running_service(tiny_onnx, websocket):
     assert re.search(r"^20 frames: latency p50 [0-9.]+ ms, p99 [0-9.]+ ms$", result.stdout, re.M), result.stdout
     assert re.search(r"^minFDE at the last frame against the recorded future: [0-9.]+ m over \d+ agents$", result.stdout, re.M)
     assert refused.returncode == 2 and "401" in refused.stderr
+
+
+def test_the_streams_benchmark_runs_streams_and_requests_side_by_side(tiny_onnx):
+    from macformer.benchmarks import SCENES
+    from macformer.benchmarks.streams import eight_agent_scene, run_requests, run_streams
+
+    scenario = eight_agent_scene(SCENES["ngsim-dense"])
+    assert scenario.tracks.num_tracks == 8 and scenario.tracks.valid[:, scenario.num_observed - 1].all()
+    port = free_port()
+    server = _serve(tiny_onnx, port)
+    try:
+        streamed = asyncio.run(run_streams(port, scenario, 2, 0.5))
+        requested = asyncio.run(run_requests(port, scenario, 2, 0.5))
+    finally:
+        stop(server)
+    assert len(streamed) == len(requested) == 10 and min(streamed + requested) > 0
+
+
+def test_the_python_stream_example_of_the_docs_runs(tiny_onnx):
+    block = re.search(
+        r"```python\n(from macformer.client import StreamClient.*?)```", (REPO / "docs" / "server.md").read_text(), re.S
+    )
+    port = free_port()
+    server = _serve(tiny_onnx, port)
+    try:
+        code = block.group(1).replace("http://127.0.0.1:8000", f"http://127.0.0.1:{port}")
+        result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    finally:
+        stop(server)
+    assert result.returncode == 0, result.stderr
+    assert len(json.loads(result.stdout.replace("'", '"'))) == 6  # the six modes' probabilities
