@@ -23,6 +23,7 @@ from macformer.commands import (
     cmd_schema,
     cmd_serve,
     cmd_train,
+    cmd_view,
 )
 from macformer.data.errors import ScenarioError
 from macformer.data.splits import SPLITS
@@ -195,6 +196,15 @@ def _add_runtime_commands(commands) -> None:
     )
     serve.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
     serve.set_defaults(run=cmd_serve)
+
+    view = commands.add_parser("view", help="the service with a scenario in its browser viewer (/viewer)")
+    view.add_argument("scenario", help="AV2 scenario folder or .json scenario to show")
+    runtime_options(view, provider_default=None)
+    view.add_argument("--host", default=None, help="default 127.0.0.1")
+    view.add_argument("--port", type=int, default=None, help="default 8000")
+    view.add_argument("--no-browser", action="store_true", help="print the viewer's URL instead of opening a browser")
+    view.add_argument("--log-level", default="warning", choices=("critical", "error", "warning", "info", "debug"))
+    view.set_defaults(run=cmd_view, max_batch_wait_ms=None, batching=None)
 
     replay = commands.add_parser("replay", help="stream a recorded scenario to a running service, one frame per step")
     replay.add_argument("scenario", help="AV2 scenario folder or .json scenario")

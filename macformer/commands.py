@@ -397,6 +397,21 @@ def cmd_serve(args) -> None:
     serve(settings, args.log_level)
 
 
+def cmd_view(args) -> None:
+    """The service with a scenario preloaded in its viewer, and the browser opened at it."""
+    import webbrowser
+
+    from macformer.data import load_scenario
+
+    load_scenario(args.scenario)  # a bad scenario fails here, in one line, before the service starts
+    os.environ["MACFORMER_VIEWER_SCENARIO"] = str(Path(args.scenario).resolve())
+    url = f"http://{args.host or '127.0.0.1'}:{args.port or 8000}/viewer"
+    print(f"the viewer: {url}", file=sys.stderr, flush=True)
+    if not args.no_browser:
+        webbrowser.open(url)
+    cmd_serve(args)
+
+
 def _check_port_free(host: str, port: int) -> None:
     """One clear line, before anything starts, when the address is taken (uvicorn would log its start-up first)."""
     import socket

@@ -19,7 +19,7 @@ from starlette.routing import Match
 from macformer import __version__
 from macformer.data.json_format import error_loc
 from macformer.runtime.predictor import Predictor
-from macformer.server import oip, routes, stream_routes
+from macformer.server import oip, routes, stream_routes, viewer_routes
 from macformer.server.batcher import Batcher
 from macformer.server.maps import MapCache
 from macformer.server.metrics import Metrics
@@ -69,6 +69,8 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
         version=__version__,
         lifespan=_lifespan(settings, metrics, predictor),
         responses=ERRORS,
+        docs_url=None,  # served from the package by viewer_routes, not from a CDN
+        redoc_url=None,
         description="MacFormer (map-agent coupled transformer) on onnxruntime: scenario JSON in, "
         "K trajectories with probabilities per agent out.",
     )
@@ -77,6 +79,8 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
     app.include_router(stream_routes.router)
     app.include_router(oip.router)
     app.include_router(oip.health)
+    viewer_routes.mount(app)
+    app.state.viewer_scenario = _viewer_scenario(settings)
     _document_oip_bodies(app)
 
     @app.get("/metrics", tags=["monitoring"], response_class=Response, responses={200: {"content": {CONTENT_TYPE_LATEST: {}}}})
@@ -86,6 +90,15 @@ def create_app(settings: Settings | None = None, predictor: Predictor | None = N
     _add_error_handlers(app)
     _add_middleware(app, settings, metrics)
     return app
+
+
+def _viewer_scenario(settings: Settings) -> dict | None:
+    """The scenario to show in the viewer (settings.viewer_scenario: an AV2 folder or a JSON file), as JSON."""
+    if settings.viewer_scenario is None:
+        return None
+    from macformer.data import load_scenario, scenario_to_dict
+
+    return scenario_to_dict(load_scenario(settings.viewer_scenario))
 
 
 def _lifespan(settings: Settings, metrics: Metrics, predictor: Predictor | None):

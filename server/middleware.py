@@ -12,8 +12,10 @@ from fastapi.responses import JSONResponse
 
 from macformer.server.metrics import Metrics
 
-OPEN_PATHS = ("/v2/health/",)  # liveness and readiness probes never need the token
-DOC_PATHS = ("/openapi.json", "/docs", "/redoc")  # open with a token only when MACFORMER_PUBLIC_DOCS=true
+# Liveness and readiness probes never need the token, nor do the viewer's static files (the page asks for the
+# token, and sends it with every request that reads data).
+OPEN_PATHS = ("/v2/health/", "/viewer")
+DOC_PATHS = ("/openapi.json", "/docs")  # open with a token only when MACFORMER_PUBLIC_DOCS=true
 
 
 def error_response(status: int, message: str, detail: list[dict] | None = None, headers: dict | None = None) -> JSONResponse:

@@ -63,9 +63,13 @@ class Settings(BaseSettings):
     max_maps: int = Field(64, ge=1)
     max_map_cache_bytes: int = Field(512 * 1024 * 1024, ge=1)
 
+    viewer_scenario: str | None = Field(
+        None, description="an AV2 scenario folder or JSON file that /viewer opens (macformer view SCENARIO)"
+    )
+
     token: str | None = Field(None, description="if set, every route but health needs 'Authorization: Bearer <token>'")
     public_docs: bool = Field(
-        False, description="with a token, leave /openapi.json, /docs and /redoc open (the API's description, no model or data)"
+        False, description="with a token, leave /openapi.json and /docs open (the API's description, no model or data)"
     )
     cors_origins: list[str] = Field(default_factory=list, description="origins allowed by CORS (none: CORS off)")
 
