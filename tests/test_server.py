@@ -396,6 +396,7 @@ def test_a_request_whose_client_is_gone_is_dropped_before_its_graph_call(av2_sce
     from macformer.server.maps import MapCache
     from macformer.server.metrics import Metrics
     from macformer.server.service import ApiError, Service
+    from macformer.server.streams import StreamStore
 
     release, calls = threading.Event(), []
 
@@ -412,7 +413,7 @@ def test_a_request_whose_client_is_gone_is_dropped_before_its_graph_call(av2_sce
     async def run():
         metrics = Metrics()
         batcher = Batcher(BlockedPredictor(), metrics, batching=False, max_wait_ms=0, max_queue=64, timeout_s=30.0)
-        service = Service(Settings(), BlockedPredictor(), batcher, MapCache(4, 1 << 20), metrics)
+        service = Service(Settings(), BlockedPredictor(), batcher, MapCache(4, 1 << 20), metrics, StreamStore(4))
         await batcher.start()
         gone, never = asyncio.Event(), asyncio.Event()
         try:
