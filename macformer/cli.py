@@ -92,6 +92,12 @@ def _add_data_commands(commands) -> None:
         help=f"windows cut from each simulation (default {WINDOWS_PER_SIMULATION}); fewer spread the "
         "scenarios over more networks and vehicles, at the cost of more simulations",
     )
+    generate.add_argument(
+        "--ray",
+        metavar="auto|ADDRESS|local",
+        help="run the simulations as Ray tasks: join a cluster (auto, or its address) or start Ray here with --workers "
+        "CPUs (local); the files are those of a local run (the ray extra; every node needs SUMO)",
+    )
     generate.add_argument("--summary", help="also write the summary as JSON to this file")
     generate.set_defaults(run=cmd_generate)
 

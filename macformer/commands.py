@@ -138,6 +138,7 @@ def cmd_generate(args) -> None:
         workers=args.workers,
         freeway_share=args.freeway_share,
         windows_per_simulation=args.windows_per_simulation,
+        ray=args.ray,
     )
     print(
         f"wrote {summary['scenarios']} {summary['protocol']} scenarios from {summary['simulations']} simulations to {args.out}: "

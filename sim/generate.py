@@ -3,6 +3,11 @@
 Deterministic by seed: simulation i draws everything from numpy's generator seeded with
 (seed, i) and gets its quota of windows before any simulation runs, so the files do not
 depend on the number of workers or on which worker finishes first.
+
+The simulations run in local processes, or as Ray tasks (`ray="auto"` or a cluster address to join one,
+"local" to start one on this machine with `workers` CPUs; the `ray` extra). A Ray task writes its windows into
+a temporary folder of its node and returns their bytes, which are written here: the files are byte-identical to
+a local run's. Every node needs SUMO.
 """
 
 from __future__ import annotations
@@ -11,7 +16,7 @@ import math
 import resource
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -82,6 +87,54 @@ def run_simulation(
     return SimulationResult(index, len(windows), agents, sum(w.turning for w in windows), cpu, spec.kind, retried=retried)
 
 
+def simulated_files(
+    index: int, seed: int, quota: int, protocol: Protocol, freeway_share: float
+) -> tuple[SimulationResult, dict[str, bytes]]:
+    """One simulation as a Ray task: its result and the files it wrote, by path relative to the output folder."""
+    with tempfile.TemporaryDirectory(prefix="macformer-task-") as tmp:
+        result = run_simulation(index, seed, quota, protocol, Path(tmp), freeway_share)
+        files = {str(p.relative_to(tmp)): p.read_bytes() for p in sorted(Path(tmp).rglob("*")) if p.is_file()}
+    return result, files
+
+
+class _RayPool:
+    """Simulations as Ray tasks; each future's result is the SimulationResult, once its files are written."""
+
+    def __init__(self, address: str, workers: int, out: Path):
+        try:
+            import ray
+        except ImportError:
+            raise SystemExit("--ray needs Ray: pip install -e '.[ray]'") from None
+        self.ray, self.out = ray, out
+        if address == "local":
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+        self.task = ray.remote(simulated_files)
+
+    def submit(self, function, index, seed, quota, protocol, out, freeway_share) -> Future:
+        written: Future = Future()
+
+        def write(done: Future) -> None:
+            try:
+                result, files = done.result()
+                for name, data in files.items():
+                    (self.out / name).parent.mkdir(parents=True, exist_ok=True)
+                    (self.out / name).write_bytes(data)
+                written.set_result(result)
+            except BaseException as error:  # the task's failure is the future's
+                written.set_exception(error)
+
+        self.task.remote(index, seed, quota, protocol, freeway_share).future().add_done_callback(write)
+        return written
+
+    def __enter__(self) -> _RayPool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.ray.shutdown()
+
+
 def _simulate_retrying_once(net: Path, traffic, workdir: Path, index: int) -> tuple[Path, Path, bool]:
     """(vehicle FCD, person FCD, whether SUMO was retried). SUMO's sublane model segfaults on a few random
     networks, and not always on the same ones: `--seed 25` skipped one simulation in one run and two
@@ -102,6 +155,7 @@ def generate(
     progress: bool = True,
     freeway_share: float = FREEWAY_SHARE,
     windows_per_simulation: int = WINDOWS_PER_SIMULATION,
+    ray: str | None = None,
 ) -> dict:
     if windows_per_simulation < 1:
         raise ValueError(f"windows_per_simulation must be at least 1, got {windows_per_simulation}")
@@ -110,7 +164,7 @@ def generate(
     remaining, next_index = scenarios, 0
     wall = time.perf_counter()
     bar = tqdm(total=scenarios, desc="generate", unit="scenario", disable=not progress)
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with _RayPool(ray, workers, out) if ray else ProcessPoolExecutor(max_workers=workers) as pool:
         while remaining > 0:
             count = math.ceil(remaining / windows_per_simulation)
             quotas = [min(windows_per_simulation, remaining - i * windows_per_simulation) for i in range(count)]

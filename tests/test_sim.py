@@ -175,6 +175,15 @@ def test_same_seed_gives_byte_identical_files_whatever_the_workers(dataset, tmp_
     assert set(digest(other).values()).isdisjoint(digest(out).values())
 
 
+def test_a_local_ray_run_writes_the_same_bytes(dataset, tmp_path):
+    """The simulations as Ray tasks on a local Ray instance (ray.init(num_cpus=2)): the same files, byte for byte."""
+    pytest.importorskip("ray")
+    out, _ = dataset
+    on_ray = tmp_path / "ray"
+    summary = generate(on_ray, 8, seed=12, protocol=AV1, workers=2, progress=False, ray="local")
+    assert digest(on_ray) == digest(out) and summary["scenarios"] == 8
+
+
 def test_a_crashed_simulation_is_skipped_and_its_quota_made_up(tmp_path, monkeypatch):
     import macformer.sim.generate as generate_module
     from macformer.sim.tools import SimulatorCrash
