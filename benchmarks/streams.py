@@ -23,9 +23,9 @@ import numpy as np
 from macformer.benchmarks import SCENES
 from macformer.benchmarks.reports import RESULTS_DIR, environment, write_report
 from macformer.benchmarks.serving import free_port, serve, stop
-from macformer.commands import stream_frames
 from macformer.data import read_scenario, scenario_to_dict
 from macformer.data.scenario import Scenario
+from macformer.runtime.frames import scenario_frames
 from macformer.runtime.predictor import bundled_model
 from macformer.runtime.timing import summarize
 
@@ -83,7 +83,7 @@ async def run_streams(port: int, scenario: Scenario, streams: int, seconds: floa
     import httpx
 
     doc = scenario_to_dict(scenario)
-    frames = stream_frames(scenario, range(scenario.num_timesteps))
+    frames = scenario_frames(scenario, range(scenario.num_timesteps))
     history, live = frames[: scenario.num_observed], frames[scenario.num_observed :]
     count = min(len(live), int(seconds / PERIOD_S))
     async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=60) as client:

@@ -426,38 +426,17 @@ def _check_port_free(host: str, port: int) -> None:
             raise ScenarioError("--port", f"cannot listen on {host}:{port}: {error.strerror or error}") from None
 
 
-def stream_frames(scenario, steps) -> list[dict]:
-    """One stream frame per step of `scenario`: the agents observed at it, time stamps 0.1 s apart."""
-    tracks = scenario.tracks
-    frames = []
-    for step in steps:
-        rows = np.flatnonzero(tracks.valid[:, step])
-        agents = [
-            {
-                "id": tracks.ids[i],
-                "x": float(tracks.position[i, step, 0]),
-                "y": float(tracks.position[i, step, 1]),
-                "heading": float(tracks.heading[i, step]),
-                "vx": float(tracks.velocity[i, step, 0]),
-                "vy": float(tracks.velocity[i, step, 1]),
-                "object_type": tracks.object_types[i],
-            }
-            for i in rows
-        ]
-        frames.append({"timestamp_s": round(0.1 * step, 6), "agents": agents})
-    return frames
-
-
 def cmd_replay(args) -> None:
     """Stream a recorded scenario's observed steps to a running service, one frame each, at --rate frames/s."""
     from macformer.client import StreamClient, StreamError
     from macformer.data import load_scenario, scenario_to_dict
+    from macformer.runtime.frames import scenario_frames
     from macformer.runtime.timing import summarize
 
     scenario = load_scenario(args.scenario)
     doc = scenario_to_dict(scenario)
     client = StreamClient(args.url, token=args.token)
-    frames = stream_frames(scenario, range(scenario.num_observed))
+    frames = scenario_frames(scenario, range(scenario.num_observed))
     try:
         stream_id = client.open(lane_map={k: doc[k] for k in ("lanes", "drivable_areas", "pedestrian_crossings")})
         seconds, answers = _send_frames(client, stream_id, frames, args.rate, args.ws)

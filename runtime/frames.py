@@ -68,12 +68,13 @@ class FrameHistory:
     def scenario(self, lane_map: LaneMap, scenario_id: str = "stream") -> Scenario:
         """The history as a Scenario of `steps` observed steps, the last at the newest frame's time."""
         grid = self.frames[-1].timestamp_s - TIMESTEP_S * np.arange(self.steps - 1, -1, -1)  # [h] seconds
+        sources = [self._source(time_s) for time_s in grid]  # where each grid step comes from, once for all agents
         ids = self.agent_ids()
         states = np.zeros((len(ids), self.steps, len(STATE)))
         valid = np.zeros((len(ids), self.steps), dtype=bool)
-        for step, time_s in enumerate(grid):
-            for row, agent in enumerate(ids):
-                state = self._state_at(agent, time_s)
+        for row, agent in enumerate(ids):
+            for step, source in enumerate(sources):
+                state = None if source is None else self._state(agent, *source)
                 if state is not None:
                     states[row, step], valid[row, step] = state, True
         seen = valid.any(axis=1)  # agents only in the frame before the window have no step in it
@@ -90,20 +91,48 @@ class FrameHistory:
         )
         return Scenario(scenario_id, tracks, self.steps, lane_map)
 
-    def _state_at(self, agent: str, time_s: float) -> np.ndarray | None:
-        """[x, y, heading, vx, vy] of `agent` at `time_s`, or None where the grid step is missing."""
+    def _source(self, time_s: float) -> tuple[Frame, Frame | None, float] | None:
+        """Where the grid time `time_s` takes its states: (the frame that hits it, None, 0), (the frames around it,
+        the weight of the later one), or None where no frame hits it and none brackets it closely enough."""
         times = [frame.timestamp_s for frame in self.frames]
         after = int(np.searchsorted(times, time_s - HIT_S))  # the first frame at or after time_s (within HIT_S)
         if after < len(times) and abs(times[after] - time_s) <= HIT_S:
-            return self.frames[after].states.get(agent)
-        if after == 0 or after == len(times):
+            return self.frames[after], None, 0.0
+        if after == 0 or after == len(times) or times[after] - times[after - 1] > MAX_BRACKET_S:
             return None
-        early, late = self.frames[after - 1], self.frames[after]
-        if agent not in early.states or agent not in late.states or late.timestamp_s - early.timestamp_s > MAX_BRACKET_S:
+        return self.frames[after - 1], self.frames[after], (time_s - times[after - 1]) / (times[after] - times[after - 1])
+
+    @staticmethod
+    def _state(agent: str, early: Frame, late: Frame | None, weight: float) -> np.ndarray | None:
+        """[x, y, heading, vx, vy] of `agent` from its source frames, or None where the grid step is missing."""
+        if late is None:
+            return early.states.get(agent)
+        if agent not in early.states or agent not in late.states:
             return None
-        weight = (time_s - early.timestamp_s) / (late.timestamp_s - early.timestamp_s)
         a, b = early.states[agent], late.states[agent]
         state = a + weight * (b - a)
         turn = np.arctan2(np.sin(b[2] - a[2]), np.cos(b[2] - a[2]))  # the shorter way round
         state[2] = a[2] + weight * turn
         return state
+
+
+def scenario_frames(scenario: Scenario, steps) -> list[dict]:
+    """A recorded scenario as stream frames (the service's FrameRequest JSON), one per step: the agents observed at
+    it, time stamps 0.1 s apart. `macformer replay`, the streams benchmark and the tests send these."""
+    tracks = scenario.tracks
+    frames = []
+    for step in steps:
+        agents = [
+            {
+                "id": tracks.ids[i],
+                "x": float(tracks.position[i, step, 0]),
+                "y": float(tracks.position[i, step, 1]),
+                "heading": float(tracks.heading[i, step]),
+                "vx": float(tracks.velocity[i, step, 0]),
+                "vy": float(tracks.velocity[i, step, 1]),
+                "object_type": tracks.object_types[i],
+            }
+            for i in np.flatnonzero(tracks.valid[:, step])
+        ]
+        frames.append({"timestamp_s": round(TIMESTEP_S * step, 6), "agents": agents})
+    return frames

@@ -11,6 +11,13 @@ from macformer.server.settings import Settings
 
 MAX_COORDINATE_M = 1e7  # beyond any map frame in use (UTM northings are < 1e7)
 MAX_SPEED_M_S = 1e3  # far beyond any road user; larger values only overflow float32 features
+STATE_LIMITS = (  # a track's or a stream agent's state fields, the bound of each and what it is
+    ("x", MAX_COORDINATE_M, "coordinates (m)"),
+    ("y", MAX_COORDINATE_M, "coordinates (m)"),
+    ("vx", MAX_SPEED_M_S, "velocities (m/s)"),
+    ("vy", MAX_SPEED_M_S, "velocities (m/s)"),
+    ("heading", MAX_COORDINATE_M, "headings (rad)"),
+)
 
 
 def _out_of_range(loc: str, limit: float, what: str) -> ApiError:
@@ -72,15 +79,27 @@ def check_scenario(doc: ScenarioJSON, targets: list[str] | None, settings: Setti
     if targets is not None and len(targets) > settings.max_targets:
         raise _too_many("targets", len(targets), settings.max_targets, "targets")
     for i, track in enumerate(doc.tracks):
-        for name, limit, what in (
-            ("x", MAX_COORDINATE_M, "coordinates (m)"),
-            ("y", MAX_COORDINATE_M, "coordinates (m)"),
-            ("vx", MAX_SPEED_M_S, "velocities (m/s)"),
-            ("vy", MAX_SPEED_M_S, "velocities (m/s)"),
-            ("heading", MAX_COORDINATE_M, "headings (rad)"),
-        ):
+        for name, limit, what in STATE_LIMITS:
             _check_range(getattr(track, name), limit, f"scenario.tracks.{i}.{name}", what)
     check_lanes(doc, settings, "scenario.")
+
+
+def check_agents(agents: list, settings: Settings) -> None:
+    """A stream frame's agents (server.schemas.StreamAgent): their count, unique ids and the state bounds of a track."""
+    if len(agents) > settings.max_agents:
+        raise _too_many("agents", len(agents), settings.max_agents, "agents")
+    seen = {}
+    for i, agent in enumerate(agents):
+        if agent.id in seen:
+            raise ApiError(
+                422,
+                f"agents.{i}.id: agent {agent.id!r} is in the frame twice (agents {seen[agent.id]} and {i})",
+                [{"loc": f"agents.{i}.id", "msg": "repeated agent id"}],
+            )
+        seen[agent.id] = i
+        for name, limit, what in STATE_LIMITS:
+            if abs(getattr(agent, name)) > limit:
+                raise _out_of_range(f"agents.{i}.{name}", limit, what)
 
 
 def check_cost(scene: PreparedScene, defaulted: bool, settings: Settings) -> None:

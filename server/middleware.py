@@ -23,6 +23,12 @@ def error_response(status: int, message: str, detail: list[dict] | None = None, 
     return JSONResponse({"error": message, "detail": detail or []}, status_code=status, headers=headers)
 
 
+def bearer_matches(token: str, authorization: str) -> bool:
+    """Whether an Authorization header value carries `token` as a bearer token (compared in constant time)."""
+    scheme, _, given = authorization.partition(" ")
+    return scheme.lower() == "bearer" and hmac.compare_digest(given.encode("latin-1", "replace"), token.encode())
+
+
 def _route_label(scope: dict) -> str:
     route = scope.get("route")
     return getattr(route, "path", "unmatched")  # templates, not raw paths: bounded label values
@@ -67,8 +73,7 @@ class RequireToken:
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http" or self.token is None or scope["path"].startswith(self.open_paths):
             return await self.app(scope, receive, send)
-        scheme, _, given = dict(scope["headers"]).get(b"authorization", b"").decode("latin-1").partition(" ")
-        if scheme.lower() == "bearer" and hmac.compare_digest(given.encode("latin-1"), self.token.encode()):
+        if bearer_matches(self.token, dict(scope["headers"]).get(b"authorization", b"").decode("latin-1")):
             return await self.app(scope, receive, send)
         response = error_response(
             401,

@@ -6,7 +6,6 @@ Every route takes the same token, limits and admission as /v1/predict. A frame t
 
 from __future__ import annotations
 
-import hmac
 import json
 import time
 
@@ -19,7 +18,8 @@ from macformer.data.json_format import error_loc, lane_map_from_model
 from macformer.data.prediction import prediction_entries
 from macformer.runtime.frames import FrameHistory, StaleFrame
 from macformer.runtime.lanes import segment_lanes
-from macformer.server.limits import check_cost, check_lanes
+from macformer.server.limits import check_agents, check_cost, check_lanes
+from macformer.server.middleware import bearer_matches
 from macformer.server.schemas import FrameRequest, PredictResponse, StreamCreated, StreamInfo, StreamRequest
 from macformer.server.service import ApiError, Service, ServiceDep
 from macformer.server.streams import Stream, StreamsFull
@@ -103,29 +103,7 @@ async def post_frame(stream_id: str, body: FrameRequest, service: ServiceDep) ->
 
 def _check_frame(stream: Stream, body: FrameRequest, service: Service) -> None:
     """What makes a frame bad, before anything is changed: 409 for its time stamp, 422 for its content."""
-    settings = service.settings
-    if len(body.agents) > settings.max_agents:
-        raise ApiError(
-            422,
-            f"agents: {len(body.agents)} agents, more than the limit of {settings.max_agents}",
-            [{"loc": "agents", "msg": f"at most {settings.max_agents} agents"}],
-        )
-    seen = {}
-    for i, agent in enumerate(body.agents):
-        if agent.id in seen:
-            raise ApiError(
-                422,
-                f"agents.{i}.id: agent {agent.id!r} is in the frame twice (agents {seen[agent.id]} and {i})",
-                [{"loc": f"agents.{i}.id", "msg": "repeated agent id"}],
-            )
-        seen[agent.id] = i
-        for name in ("x", "y"):
-            if abs(getattr(agent, name)) > 1e7:
-                raise ApiError(
-                    422,
-                    f"agents.{i}.{name}: coordinates must be within ±1e7 m",
-                    [{"loc": f"agents.{i}.{name}", "msg": "out of range"}],
-                )
+    check_agents(body.agents, service.settings)
     try:
         stream.history.check(body.timestamp_s)
     except StaleFrame as error:
@@ -212,8 +190,7 @@ def _socket_error(status: int, message: str, detail: list | None = None) -> dict
 
 
 def _authorised(token: str | None, header: str) -> bool:
-    scheme, _, given = header.partition(" ")
-    return token is None or (scheme.lower() == "bearer" and hmac.compare_digest(given.encode(), token.encode()))
+    return token is None or bearer_matches(token, header)
 
 
 @router.websocket("/streams/{stream_id}/ws")

@@ -10,6 +10,7 @@ from fastapi.testclient import TestClient  # noqa: E402
 from starlette.websockets import WebSocketDisconnect  # noqa: E402
 
 from macformer.data import read_scenario, scenario_to_dict  # noqa: E402
+from macformer.runtime.frames import scenario_frames  # noqa: E402
 from macformer.server.app import create_app  # noqa: E402
 from macformer.server.settings import Settings  # noqa: E402
 
@@ -19,17 +20,10 @@ DENSE = NGSIM_VAL / "ngsim-lankershim-1_2_t-1-1432-000"
 
 
 def frames_of(scenario, steps, jitter_s=0.0, seed=0):
-    """One frame per step: the agents observed at it, time stamps 0.1 s apart (plus a jitter)."""
-    tracks, rng = scenario.tracks, np.random.default_rng(seed)
-    for step in steps:
-        agents = [
-            {"id": track_id, "x": float(tracks.position[i, step, 0]), "y": float(tracks.position[i, step, 1]),
-             "heading": float(tracks.heading[i, step]), "vx": float(tracks.velocity[i, step, 0]),
-             "vy": float(tracks.velocity[i, step, 1]), "object_type": tracks.object_types[i]}
-            for i, track_id in enumerate(tracks.ids)
-            if tracks.valid[i, step]
-        ]  # fmt: skip
-        yield {"timestamp_s": round(0.1 * step + rng.uniform(-jitter_s, jitter_s), 6), "agents": agents}
+    """The scenario's frames (runtime.frames.scenario_frames), their time stamps jittered by up to jitter_s."""
+    rng = np.random.default_rng(seed)
+    for frame in scenario_frames(scenario, steps):
+        yield {**frame, "timestamp_s": round(frame["timestamp_s"] + rng.uniform(-jitter_s, jitter_s), 6)}
 
 
 @pytest.fixture(scope="module")
