@@ -294,13 +294,22 @@ async def unauthenticated_phase(model: Path, threads: int, scale: int) -> dict:
     try:
         before, seconds, statuses, opened = phase.rss(), [], Counter(), []
 
+        async def body(writer) -> None:  # 1 MiB and no end: the body is still arriving
+            try:
+                writer.write(f"{len(chunk):x}\r\n".encode() + chunk + b"\r\n")
+                await writer.drain()
+            except (BrokenPipeError, ConnectionResetError):
+                pass  # the server answered and closed the connection without reading it: what is measured
+
         async def one() -> None:
             reader, writer = await asyncio.open_connection("127.0.0.1", phase.port)
             opened.append(writer)
             started = time.perf_counter()
-            writer.write(head + f"{len(chunk):x}\r\n".encode() + chunk + b"\r\n")  # and no end: the body is still arriving
+            writer.write(head)
             await writer.drain()
+            sending = asyncio.create_task(body(writer))  # while the answer is read, so a closed socket cannot lose it
             status = (await asyncio.wait_for(reader.readline(), 30)).split(b" ")[1].decode()
+            await sending
             seconds.append(time.perf_counter() - started)
             statuses[status] += 1
 
